@@ -1,0 +1,61 @@
+"""Shared test helpers.
+
+Official torch fixtures live in ``../shared/fixtures/torch_official`` (relative to the repository root) or in
+``$VOXDET_FIXTURES``. Without them tests skip with a message; under CI (``CI=true``) a missing fixture fails,
+so parity can never silently stop being tested.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def fixtures_dir() -> Path:
+    """The folder holding the official ``*.npz`` fixtures."""
+    env = os.environ.get("VOXDET_FIXTURES")
+    if env:
+        return Path(env)
+    return REPO_ROOT.parent / "shared" / "fixtures" / "torch_official"
+
+
+def in_ci() -> bool:
+    return os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
+def load_fixture(name: str) -> dict[str, np.ndarray]:
+    """Load ``NAME.npz`` as a dict of arrays (``meta`` parsed from ``meta_json``); skip (or fail in CI)."""
+    path = fixtures_dir() / f"{name}.npz"
+    if not path.exists():
+        msg = f"official fixture {path} not found (set VOXDET_FIXTURES)"
+        if in_ci():
+            pytest.fail(msg)
+        pytest.skip(msg)
+    with np.load(path, allow_pickle=False) as z:
+        out = {k: z[k] for k in z.files}
+    if "meta_json" in out:
+        out["meta"] = json.loads(str(out.pop("meta_json")))
+    return out
+
+
+@pytest.fixture
+def official():
+    """``official("voxnt")`` -> dict of the fixture's arrays."""
+    return load_fixture
+
+
+def torch_or_skip():
+    """Import torch, or skip (fail under CI, where torch is part of the test extra)."""
+    try:
+        import torch
+    except ImportError:
+        if in_ci():
+            pytest.fail("torch is not installed but CI=true (the test extra installs torch==2.13.0)")
+        pytest.skip("torch not installed")
+    return torch

@@ -1,0 +1,1 @@
+"""Whole networks assembled from :mod:`voxdet_jax.nn` blocks, and their named presets."""

@@ -1,0 +1,8 @@
+"""Pure array functions: no parameters, no Flax. Channel-last layouts (see ``shared/design.md``).
+
+* :mod:`voxdet_jax.ops.voxnt`        VoxNT run lengths, offset targets, instance scales, label refinement
+* :mod:`voxdet_jax.ops.sampling`     torch-exact ``grid_sample`` and ``interpolate``
+* :mod:`voxdet_jax.ops.deform`       deformable conv (torchvision ``deform_conv2d``) by bilinear gather
+* :mod:`voxdet_jax.ops.tpv`          TPV softmax projection onto the xy / yz / zx planes and back
+* :mod:`voxdet_jax.ops.aggregation`  offset-guided attention over the 6 regressed directions
+"""
