@@ -3,24 +3,25 @@ completion remap LUT with its 255 rule, official colours, class frequencies and 
 
 Everything about a dataset's classes lives here, in ONE table per dataset (``_SEMANTIC_KITTI_ROWS`` /
 ``_KITTI360_ROWS``): each row is ``(learning id, name, raw ids mapped to it, raw id it maps back to)``.
-``learning_map`` (raw -> learning) and ``learning_map_inv`` (learning -> raw) are both derived from that table,
-so they cannot disagree.
+``learning_map`` (raw -> learning) and ``learning_map_inv`` (learning -> raw) are both derived from that
+table, so they cannot disagree.
 
 Sources (see ``shared/spec/semantickitti_format.md`` §1.6, §1.7, §3 and ``official_voxdet.md`` §5):
 
-* ``learning_map`` / ``learning_map_inv`` / ``color_map``: semantic-kitti-api ``config/semantic-kitti.yaml`` and
-  SSCBench ``kitti360.yaml``. ``color_map`` there is **BGR** per raw id; :attr:`LabelSet.colors` holds **RGB**
-  ``uint8`` per learning id, taken from the raw id ``learning_map_inv[c]``. KITTI-360 uses the same per-raw-id
-  colours (SSCBench's yaml copies the SemanticKITTI colour map).
+* ``learning_map`` / ``learning_map_inv`` / ``color_map``: semantic-kitti-api
+  ``config/semantic-kitti.yaml`` and SSCBench ``kitti360.yaml``. ``color_map`` there is **BGR** per raw id;
+  :attr:`LabelSet.colors` holds **RGB** ``uint8`` per learning id, taken from the raw id
+  ``learning_map_inv[c]``. KITTI-360 uses the same per-raw-id colours (SSCBench's yaml copies the
+  SemanticKITTI colour map).
 * Class frequencies: ``semantic_kitti_class_frequencies`` (MonoScene / VoxDet / CGFormer) and
   ``kitti_360_class_frequencies`` (SSCBench / VoxDet KITTI-360 config). The CE weights ``1/ln(freq + 0.001)``
   computed from them reproduce the weights listed in ``official_voxdet.md`` §5 to the printed 6 decimals
   (tested).
 * The remap LUT (``evaluate_completion.py`` / ``io_data._get_remap_lut``): int table of length
-  ``max raw key + 100`` (359), zero-filled, filled from learning_map, then every 0 entry becomes 255 and entry 0
-  is set back to 0. So raw 0 -> 0, raw ids mapped to 0 (1 outlier, 52, 99 for SemanticKITTI) -> 255, raw ids in
-  ``0..358`` missing from the map -> 255. Raw ids ``>= 359`` make the official code raise ``IndexError``;
-  :func:`remap_raw_to_learning` raises ``ValueError`` naming them (or maps them to 255 with
+  ``max raw key + 100`` (359), zero-filled, filled from learning_map, then every 0 entry becomes 255 and
+  entry 0 is set back to 0. So raw 0 -> 0, raw ids mapped to 0 (1 outlier, 52, 99 for SemanticKITTI) -> 255,
+  raw ids in ``0..358`` missing from the map -> 255. Raw ids ``>= 359`` make the official code raise
+  ``IndexError``; :func:`remap_raw_to_learning` raises ``ValueError`` naming them (or maps them to 255 with
   ``out_of_range="ignore"``).
 """
 
@@ -34,7 +35,7 @@ import numpy as np
 IGNORE: int = 255
 """The ignore label used by every target, loss and metric (``ignore_index=255`` in the official code)."""
 
-# semantic-kitti.yaml ``labels`` (raw id -> raw name), shared by SemanticKITTI and SSCBench-KITTI-360 raw files.
+# semantic-kitti.yaml ``labels`` (raw id -> raw name), shared by SemanticKITTI and SSCBench-KITTI-360.
 RAW_NAMES: Mapping[int, str] = {
     0: "unlabeled",
     1: "outlier",
@@ -110,8 +111,8 @@ RAW_COLORS_BGR: Mapping[int, tuple[int, int, int]] = {
     259: (255, 0, 0),
 }
 
-# THE SemanticKITTI table: (learning id, name, raw ids -> this id, inverse raw id). Raw ids listed under 0 other
-# than 0 itself become 255 through the completion LUT.
+# THE SemanticKITTI table: (learning id, name, raw ids -> this id, inverse raw id). Raw ids listed under 0
+# other than 0 itself become 255 through the completion LUT.
 _SEMANTIC_KITTI_ROWS: tuple[tuple[int, str, tuple[int, ...], int], ...] = (
     (0, "empty", (0, 1, 52, 99), 0),
     (1, "car", (10, 252), 10),
@@ -250,7 +251,7 @@ class LabelSet:
         rows: tuple[tuple[int, str, tuple[int, ...], int], ...],
         frequencies: tuple[float, ...],
     ) -> LabelSet:
-        """Build a LabelSet from ``(learning id, name, raw ids, inverse raw id)`` rows (ids must be 0..C-1)."""
+        """Build a LabelSet from ``(learning id, name, raw ids, inverse raw id)`` rows (ids 0..C-1)."""
         ids = [r[0] for r in rows]
         if ids != list(range(len(rows))):
             raise ValueError(f"{name}: learning ids must be 0..{len(rows) - 1} in order, got {ids}")
@@ -259,7 +260,7 @@ class LabelSet:
         learning_map: dict[int, int] = {}
         for lid, _, raws, inv in rows:
             if inv not in raws:
-                raise ValueError(f"{name}: inverse raw id {inv} of class {lid} is not among its raw ids {raws}")
+                raise ValueError(f"{name}: inverse raw id {inv} of class {lid} not among its raw ids {raws}")
             for r in raws:
                 if r in learning_map:
                     raise ValueError(f"{name}: raw id {r} listed twice")
@@ -286,7 +287,9 @@ class LabelSet:
         )
 
 
-SEMANTIC_KITTI: LabelSet = LabelSet.from_rows("semantickitti", _SEMANTIC_KITTI_ROWS, _SEMANTIC_KITTI_FREQUENCIES)
+SEMANTIC_KITTI: LabelSet = LabelSet.from_rows(
+    "semantickitti", _SEMANTIC_KITTI_ROWS, _SEMANTIC_KITTI_FREQUENCIES
+)
 KITTI360: LabelSet = LabelSet.from_rows("kitti360", _KITTI360_ROWS, _KITTI360_FREQUENCIES)
 
 SEMANTIC_KITTI_CLASSES: tuple[str, ...] = SEMANTIC_KITTI.class_names
@@ -314,8 +317,8 @@ def remap_raw_to_learning(
       raw: integer array of any shape (uint16 voxel ``.label`` content, or uint32 point labels already
         ``& 0xFFFF``).
       labelset: :data:`SEMANTIC_KITTI` or :data:`KITTI360` (or their names).
-      out_of_range: ``"raise"`` (default; the official code raises IndexError) or ``"ignore"`` (-> 255) for raw
-        ids ``>= len(labelset.remap_lut)`` (359).
+      out_of_range: ``"raise"`` (default; the official code raises IndexError) or ``"ignore"`` (-> 255) for
+        raw ids ``>= len(labelset.remap_lut)`` (359).
 
     Returns:
       uint8 array, same shape, values in ``0..C-1`` or 255.
