@@ -1,0 +1,136 @@
+"""Basic layers against live torch (conv, GN, BN incl. running stats, Linear, DropPath)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import torch_or_skip
+from flax import nnx
+
+from voxdet_jax.nn.layers import (
+    BatchNorm,
+    Conv2d,
+    Conv3d,
+    ConvModule,
+    DropPath,
+    GroupNorm,
+    Linear,
+    count_params,
+)
+from voxdet_jax.porting.torch_state import export_torch_state_dict, load_torch_state_dict
+
+
+def _to_t(torch, x):  # channel-last numpy -> NC... torch
+    return torch.from_numpy(np.moveaxis(x, -1, 1).copy())
+
+
+def _from_t(t):
+    return np.moveaxis(t.detach().numpy(), 1, -1)
+
+
+@pytest.mark.parametrize("impl", ["xla", "fold"])
+@pytest.mark.parametrize("stride,padding,k", [(1, 1, 3), (2, 1, 3), ((1, 2, 2), 0, 1), (2, 0, 2)])
+def test_conv3d_matches_torch(impl, stride, padding, k):
+    torch = torch_or_skip()
+    tc = torch.nn.Conv3d(5, 7, k, stride=stride, padding=padding)
+    conv = Conv3d(5, 7, k, stride=stride, padding=padding, impl=impl, rngs=nnx.Rngs(0))
+    load_torch_state_dict(conv, tc.state_dict())
+    x = np.random.default_rng(0).standard_normal((2, 9, 6, 5, 5)).astype(np.float32)
+    with jax.default_matmul_precision("highest"):
+        y = np.asarray(conv(jnp.asarray(x)))
+    np.testing.assert_allclose(y, _from_t(tc(_to_t(torch, x))), rtol=1e-5, atol=1e-5)
+
+
+def test_conv2d_groups_dilation_matches_torch():
+    torch = torch_or_skip()
+    tc = torch.nn.Conv2d(8, 4, 3, stride=2, padding=2, dilation=2, groups=4)
+    conv = Conv2d(8, 4, 3, stride=2, padding=2, dilation=2, groups=4, rngs=nnx.Rngs(0))
+    load_torch_state_dict(conv, tc.state_dict())
+    x = np.random.default_rng(1).standard_normal((2, 11, 9, 8)).astype(np.float32)
+    with jax.default_matmul_precision("highest"):
+        y = np.asarray(conv(jnp.asarray(x)))
+    np.testing.assert_allclose(y, _from_t(tc(_to_t(torch, x))), rtol=1e-5, atol=1e-5)
+
+
+def test_linear_and_roundtrip():
+    torch = torch_or_skip()
+    tl = torch.nn.Linear(6, 3)
+    lin = Linear(6, 3, rngs=nnx.Rngs(0))
+    sd = {k: v.detach().numpy() for k, v in tl.state_dict().items()}
+    load_torch_state_dict(lin, sd)
+    x = np.random.default_rng(2).standard_normal((4, 6)).astype(np.float32)
+    with jax.default_matmul_precision("highest"):
+        np.testing.assert_allclose(
+            np.asarray(lin(jnp.asarray(x))), tl(torch.from_numpy(x)).detach().numpy(), 1e-5, 1e-6
+        )
+    back = export_torch_state_dict(lin)
+    assert set(back) == set(sd) and all(np.array_equal(back[k], sd[k]) for k in sd)
+
+
+def test_group_norm_two_pass_matches_torch():
+    torch = torch_or_skip()
+    tg = torch.nn.GroupNorm(4, 8)
+    with torch.no_grad():
+        tg.weight.normal_()
+        tg.bias.normal_()
+    gn = GroupNorm(4, 8)
+    load_torch_state_dict(gn, tg.state_dict())
+    # large offset: a one-pass E[x^2]-E[x]^2 variance would lose precision here
+    x = (np.random.default_rng(3).standard_normal((2, 5, 4, 3, 8)) * 0.1 + 300).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(gn(jnp.asarray(x))), _from_t(tg(_to_t(torch, x))), rtol=1e-4, atol=2e-3)
+
+
+def test_batch_norm_train_eval_and_running_stats():
+    torch = torch_or_skip()
+    tb = torch.nn.BatchNorm3d(6)
+    bn = BatchNorm(6)
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        x = (rng.standard_normal((2, 4, 3, 5, 6)) * 2 + 1).astype(np.float32)
+        np.testing.assert_allclose(np.asarray(bn(jnp.asarray(x))), _from_t(tb(_to_t(torch, x))), 1e-5, 1e-5)
+    np.testing.assert_allclose(np.asarray(bn.running_mean[...]), tb.running_mean.numpy(), 1e-6, 1e-6)
+    np.testing.assert_allclose(np.asarray(bn.running_var[...]), tb.running_var.numpy(), 1e-5, 1e-6)
+    assert int(bn.num_batches_tracked[...]) == int(tb.num_batches_tracked)
+    tb.eval()
+    bn.use_running_average = True
+    np.testing.assert_allclose(np.asarray(bn(jnp.asarray(x))), _from_t(tb(_to_t(torch, x))), 1e-5, 1e-5)
+
+
+def test_batch_norm_mask_ignores_padding():
+    x = np.random.default_rng(5).standard_normal((1, 10, 3)).astype(np.float32)
+    padded = np.concatenate([x, np.full((1, 6, 3), 1e3, np.float32)], axis=1)
+    mask = np.arange(16)[None] < 10
+    a, b = BatchNorm(3), BatchNorm(3)
+    np.testing.assert_allclose(
+        np.asarray(a(jnp.asarray(padded), jnp.asarray(mask)))[:, :10],
+        np.asarray(b(jnp.asarray(x))),
+        1e-5,
+        1e-5,
+    )
+    np.testing.assert_allclose(np.asarray(a.running_var[...]), np.asarray(b.running_var[...]), 1e-6)
+
+
+def test_drop_path_statistics_and_eval_identity():
+    dp = DropPath(0.25, rngs=nnx.Rngs(dropout=0))
+    x = jnp.ones((4000, 3))
+    y = np.asarray(dp(x))
+    kept = (y[:, 0] > 0).mean()
+    assert abs(kept - 0.75) < 0.03
+    np.testing.assert_allclose(y[y[:, 0] > 0], 1 / 0.75, rtol=1e-6)
+    assert (y == y[:, :1]).all(), "drop path must drop whole samples"
+    dp.deterministic = True
+    assert np.array_equal(np.asarray(dp(x)), np.asarray(x))
+
+
+def test_conv_module_keys_and_count():
+    m = ConvModule(4, 8, 3, padding=1, norm="gn", num_groups=2, rngs=nnx.Rngs(0))
+    assert sorted(export_torch_state_dict(m)) == ["conv.weight", "gn.bias", "gn.weight"]
+    assert count_params(m) == 8 * 4 * 27 + 16
+
+
+def test_bad_input_raises():
+    conv = Conv3d(4, 4, 3, rngs=nnx.Rngs(0))
+    with pytest.raises(ValueError, match="expects x of shape"):
+        conv(jnp.zeros((1, 4, 4, 4, 5)))
+    with pytest.raises(ValueError, match="divisible"):
+        GroupNorm(3, 8)

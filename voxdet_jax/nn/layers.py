@@ -1,0 +1,469 @@
+"""Basic layers with torch semantics and torch parameter names, channel-last.
+
+Every layer here names its parameters like its torch counterpart (``weight``, ``bias``, ``running_mean``,
+``running_var``, ``num_batches_tracked``) and declares, in ``TORCH_LAYOUT``, how each one maps to the torch
+state_dict (layout transform included). :mod:`voxdet_jax.porting.torch_state` walks a module tree and uses these
+declarations, so converting a checkpoint is a table of renames and transposes, not a second model.
+
+Weights are stored in the channel-last layout JAX wants: conv ``(k..., I // groups, O)`` (torch
+``(O, I // groups, k...)``), linear ``(I, O)`` (torch ``(O, I)``).
+
+Hand-written rather than ``nnx.Conv`` / ``nnx.GroupNorm`` / ``nnx.BatchNorm`` for fidelity: torch's parameter
+names and init, GroupNorm's two-pass variance, BatchNorm's unbiased running variance with momentum 0.1, masked
+BatchNorm statistics over padded points, and a faster 3-D convolution on CPU (``impl="fold"``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+# ----------------------------------------------------------------------------------------------------------
+# layout transforms between torch and channel-last (used by porting)
+
+
+def conv_weight_from_torch(w: np.ndarray) -> np.ndarray:
+    """torch conv weight ``(O, I, k1..kn)`` -> ``(k1..kn, I, O)``."""
+    nd = w.ndim - 2
+    return np.transpose(w, tuple(range(2, 2 + nd)) + (1, 0))
+
+
+def conv_weight_to_torch(w: np.ndarray) -> np.ndarray:
+    """``(k1..kn, I, O)`` -> torch ``(O, I, k1..kn)``."""
+    nd = w.ndim - 2
+    return np.transpose(w, (nd + 1, nd) + tuple(range(nd)))
+
+
+def linear_weight_from_torch(w: np.ndarray) -> np.ndarray:
+    """torch Linear weight ``(O, I)`` -> ``(I, O)``."""
+    return np.transpose(w)
+
+
+linear_weight_to_torch = linear_weight_from_torch
+
+
+def _identity(w: np.ndarray) -> np.ndarray:
+    return w
+
+
+# ----------------------------------------------------------------------------------------------------------
+# initialisers (torch defaults)
+
+
+def _torch_default_uniform(key, shape, fan_in, dtype=jnp.float32):
+    """torch's default ``kaiming_uniform_(a=sqrt(5))`` == U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
+    bound = 1.0 / math.sqrt(fan_in) if fan_in > 0 else 0.0
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+
+def _kaiming_normal_fan_out(key, shape, fan_out, dtype=jnp.float32):
+    """mmcv ConvModule's init: ``kaiming_normal_(mode='fan_out', nonlinearity='relu')``."""
+    std = math.sqrt(2.0 / fan_out)
+    return std * jax.random.normal(key, shape, dtype)
+
+
+def _tuple(v, n: int, name: str) -> tuple[int, ...]:
+    if isinstance(v, int):
+        return (v,) * n
+    v = tuple(int(i) for i in v)
+    if len(v) != n:
+        raise ValueError(f"{name} must be an int or a sequence of {n} ints, got {v}")
+    return v
+
+
+# ----------------------------------------------------------------------------------------------------------
+# convolutions
+
+
+class Conv(nnx.Module):
+    """N-d convolution, channel-last, torch ``nn.ConvNd`` semantics (zero padding, groups, dilation).
+
+    Args:
+      in_channels, out_channels: channel counts.
+      kernel_size, stride, padding, dilation: ints or per-axis tuples (torch's integer padding).
+      groups: grouped convolution (``in_channels`` and ``out_channels`` divisible by it).
+      use_bias: torch ``bias=``.
+      init: ``"torch"`` (nn.ConvNd default, weight and bias U(+-1/sqrt(fan_in))) or ``"kaiming_fan_out"``
+        (mmcv ConvModule: normal with std sqrt(2/fan_out), bias 0).
+      impl: 3-D only. ``"xla"`` = ``lax.conv_general_dilated`` on the 5-D input; ``"fold"`` = the kz taps
+        stacked into channels and Z folded into the batch, one 2-D convolution (same numbers; on XLA:CPU its
+        backward pass is much faster than the 3-D one). Groups and dilation need ``"xla"``.
+
+    Input ``(B, *spatial, in_channels)`` -> ``(B, *spatial_out, out_channels)``.
+    torch counterpart: ``nn.Conv2d`` / ``nn.Conv3d`` (weight ``(O, I/groups, k...)`` there).
+    """
+
+    TORCH_LAYOUT = {
+        "weight": ("weight", conv_weight_from_torch, conv_weight_to_torch),
+        "bias": ("bias", _identity, _identity),
+    }
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int | Sequence[int],
+        *,
+        ndim: int,
+        stride: int | Sequence[int] = 1,
+        padding: int | Sequence[int] = 0,
+        dilation: int | Sequence[int] = 1,
+        groups: int = 1,
+        use_bias: bool = True,
+        init: str = "torch",
+        impl: str = "xla",
+        rngs: nnx.Rngs,
+    ):
+        if in_channels % groups or out_channels % groups:
+            raise ValueError(
+                f"in_channels ({in_channels}) and out_channels ({out_channels}) must be divisible by groups ({groups})"
+            )
+        if impl not in ("xla", "fold"):
+            raise ValueError(f"impl must be 'xla' or 'fold', got {impl!r}")
+        self.ndim = ndim
+        self.in_channels = in_channels
+        self.out_channels = out_channels
+        self.kernel_size = _tuple(kernel_size, ndim, "kernel_size")
+        self.stride = _tuple(stride, ndim, "stride")
+        self.padding = _tuple(padding, ndim, "padding")
+        self.dilation = _tuple(dilation, ndim, "dilation")
+        self.groups = groups
+        self.impl = impl
+        shape = (*self.kernel_size, in_channels // groups, out_channels)
+        receptive = int(np.prod(self.kernel_size))
+        fan_in = in_channels // groups * receptive
+        key_w = rngs.params()
+        if init == "torch":
+            self.weight = nnx.Param(_torch_default_uniform(key_w, shape, fan_in))
+            bias = _torch_default_uniform(rngs.params(), (out_channels,), fan_in) if use_bias else None
+        elif init == "kaiming_fan_out":
+            self.weight = nnx.Param(_kaiming_normal_fan_out(key_w, shape, out_channels * receptive))
+            bias = jnp.zeros((out_channels,), jnp.float32) if use_bias else None
+        else:
+            raise ValueError(f"init must be 'torch' or 'kaiming_fan_out', got {init!r}")
+        self.bias = nnx.Param(bias) if use_bias else None
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if x.ndim != self.ndim + 2 or x.shape[-1] != self.in_channels:
+            raise ValueError(
+                f"{type(self).__name__} expects x of shape (B, {self.ndim} spatial dims, {self.in_channels}), "
+                f"got {x.shape}"
+            )
+        w = self.weight[...].astype(x.dtype)
+        if self.impl == "fold" and self.ndim == 3 and self.groups == 1 and self.dilation == (1, 1, 1):
+            y = _conv3d_folded(x, w, self.stride, self.padding)
+        else:
+            spec = {2: ("NHWC", "HWIO", "NHWC"), 3: ("NDHWC", "DHWIO", "NDHWC"), 1: ("NWC", "WIO", "NWC")}
+            y = jax.lax.conv_general_dilated(
+                x,
+                w,
+                window_strides=self.stride,
+                padding=[(p, p) for p in self.padding],
+                rhs_dilation=self.dilation,
+                dimension_numbers=spec[self.ndim],
+                feature_group_count=self.groups,
+            )
+        if self.bias is not None:
+            y = y + self.bias[...].astype(y.dtype)
+        return y
+
+
+def _conv3d_folded(x: jax.Array, w: jax.Array, stride, padding) -> jax.Array:
+    """3-D conv as one 2-D conv: the kz input slices stacked into channels, output Z folded into the batch.
+
+    ``x (B, X, Y, Z, I)``, ``w (kx, ky, kz, I, O)``. Exact (same sums in a different order).
+    """
+    b, _, _, nz, ci = x.shape
+    kx, ky, kz, _, co = w.shape
+    sz = stride[2]
+    pz = padding[2]
+    zo = (nz + 2 * pz - kz) // sz + 1
+    xp = jnp.pad(x, ((0, 0), (0, 0), (0, 0), (pz, pz), (0, 0))) if pz else x
+    # (B, X, Y, Zo, kz*I): slice dz of every output z, channel-major in (dz, I) order to match w's reshape.
+    taps = [jax.lax.slice_in_dim(xp, dz, dz + sz * (zo - 1) + 1, stride=sz, axis=3) for dz in range(kz)]
+    stacked = jnp.concatenate(taps, axis=-1) if kz > 1 else taps[0]
+    nx, ny = stacked.shape[1], stacked.shape[2]
+    folded = jnp.transpose(stacked, (0, 3, 1, 2, 4)).reshape(b * zo, nx, ny, kz * ci)
+    y = jax.lax.conv_general_dilated(
+        folded,
+        w.reshape(kx, ky, kz * ci, co),
+        window_strides=stride[:2],
+        padding=[(padding[0], padding[0]), (padding[1], padding[1])],
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
+    xo, yo = y.shape[1], y.shape[2]
+    return jnp.transpose(y.reshape(b, zo, xo, yo, co), (0, 2, 3, 1, 4))
+
+
+class Conv2d(Conv):
+    """2-D convolution on ``(B, H, W, C)``; torch ``nn.Conv2d``. See :class:`Conv`."""
+
+    def __init__(self, in_channels, out_channels, kernel_size, **kw):
+        super().__init__(in_channels, out_channels, kernel_size, ndim=2, **kw)
+
+
+class Conv3d(Conv):
+    """3-D convolution on ``(B, X, Y, Z, C)``; torch ``nn.Conv3d`` (``D, H, W`` = ``X, Y, Z``). See :class:`Conv`."""
+
+    def __init__(self, in_channels, out_channels, kernel_size, **kw):
+        super().__init__(in_channels, out_channels, kernel_size, ndim=3, **kw)
+
+
+class Linear(nnx.Module):
+    """``y = x @ W + b`` on the last axis; torch ``nn.Linear`` (weight ``(O, I)`` there, ``(I, O)`` here)."""
+
+    TORCH_LAYOUT = {
+        "weight": ("weight", linear_weight_from_torch, linear_weight_to_torch),
+        "bias": ("bias", _identity, _identity),
+    }
+
+    def __init__(self, in_features: int, out_features: int, *, use_bias: bool = True, rngs: nnx.Rngs):
+        self.in_features = in_features
+        self.out_features = out_features
+        self.weight = nnx.Param(_torch_default_uniform(rngs.params(), (in_features, out_features), in_features))
+        self.bias = nnx.Param(_torch_default_uniform(rngs.params(), (out_features,), in_features)) if use_bias else None
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if x.shape[-1] != self.in_features:
+            raise ValueError(f"Linear expects x with last axis {self.in_features}, got {x.shape}")
+        y = x @ self.weight[...].astype(x.dtype)
+        if self.bias is not None:
+            y = y + self.bias[...].astype(y.dtype)
+        return y
+
+
+# ----------------------------------------------------------------------------------------------------------
+# normalisation
+
+
+class GroupNorm(nnx.Module):
+    """GroupNorm over the channel-last axis; torch ``nn.GroupNorm(num_groups, C, eps=1e-5)``.
+
+    Statistics per sample and group over all spatial positions and the group's channels, two-pass variance
+    (mean first, then the mean squared deviation), computed in float32 whatever the input dtype.
+    ``x (B, ..., C)`` -> same shape and dtype.
+    """
+
+    TORCH_LAYOUT = {
+        "weight": ("weight", _identity, _identity),
+        "bias": ("bias", _identity, _identity),
+    }
+
+    def __init__(self, num_groups: int, num_channels: int, *, eps: float = 1e-5, rngs: nnx.Rngs | None = None):
+        if num_channels % num_groups:
+            raise ValueError(f"num_channels ({num_channels}) must be divisible by num_groups ({num_groups})")
+        self.num_groups = num_groups
+        self.num_channels = num_channels
+        self.eps = eps
+        self.weight = nnx.Param(jnp.ones((num_channels,), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((num_channels,), jnp.float32))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if x.shape[-1] != self.num_channels:
+            raise ValueError(f"GroupNorm expects {self.num_channels} channels, got x of shape {x.shape}")
+        return group_norm(x, self.weight[...], self.bias[...], self.num_groups, self.eps)
+
+
+def group_norm(x: jax.Array, weight: jax.Array, bias: jax.Array, num_groups: int, eps: float = 1e-5) -> jax.Array:
+    """Functional GroupNorm, channel-last: ``x (B, ..., C)``, ``weight``/``bias`` ``(C,)``."""
+    b, c = x.shape[0], x.shape[-1]
+    xf = x.astype(jnp.float32).reshape(b, -1, num_groups, c // num_groups)
+    mean = jnp.mean(xf, axis=(1, 3), keepdims=True)
+    var = jnp.mean(jnp.square(xf - mean), axis=(1, 3), keepdims=True)
+    y = ((xf - mean) * jax.lax.rsqrt(var + eps)).reshape(x.shape)
+    return (y * weight + bias).astype(x.dtype)
+
+
+class BatchNorm(nnx.Module):
+    """BatchNorm over the channel-last axis with torch semantics (``nn.BatchNorm1d/3d``, eps 1e-5, momentum 0.1).
+
+    Training (``use_running_average=False``, set by ``model.train()``): normalise with the biased batch
+    variance over every axis but the last, and update ``running_mean``/``running_var`` with momentum and the
+    *unbiased* variance, as torch does; ``num_batches_tracked`` counts updates. Eval (``model.eval()``): use the
+    running statistics. ``mask`` (broadcastable to ``x.shape[:-1]``) restricts the batch statistics to valid
+    entries (padded LiDAR points); under a sharded ``jit`` the statistics are global, i.e. SyncBatchNorm.
+    """
+
+    TORCH_LAYOUT = {
+        "weight": ("weight", _identity, _identity),
+        "bias": ("bias", _identity, _identity),
+        "running_mean": ("running_mean", _identity, _identity),
+        "running_var": ("running_var", _identity, _identity),
+        "num_batches_tracked": ("num_batches_tracked", _identity, _identity),
+    }
+
+    def __init__(
+        self,
+        num_features: int,
+        *,
+        eps: float = 1e-5,
+        momentum: float = 0.1,
+        use_running_average: bool = False,
+        rngs: nnx.Rngs | None = None,
+    ):
+        self.num_features = num_features
+        self.eps = eps
+        self.momentum = momentum
+        self.use_running_average = use_running_average
+        self.weight = nnx.Param(jnp.ones((num_features,), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((num_features,), jnp.float32))
+        self.running_mean = nnx.BatchStat(jnp.zeros((num_features,), jnp.float32))
+        self.running_var = nnx.BatchStat(jnp.ones((num_features,), jnp.float32))
+        self.num_batches_tracked = nnx.BatchStat(jnp.zeros((), jnp.int32))
+
+    def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+        if x.shape[-1] != self.num_features:
+            raise ValueError(f"BatchNorm expects {self.num_features} channels, got x of shape {x.shape}")
+        axes = tuple(range(x.ndim - 1))
+        xf = x.astype(jnp.float32)
+        if self.use_running_average:
+            mean, var = self.running_mean[...], self.running_var[...]
+        else:
+            if mask is None:
+                n = jnp.asarray(np.prod(x.shape[:-1]), jnp.float32)
+                mean = jnp.mean(xf, axis=axes)
+                var = jnp.mean(jnp.square(xf - mean), axis=axes)
+            else:
+                m = jnp.broadcast_to(mask, x.shape[:-1]).astype(jnp.float32)[..., None]
+                n = jnp.maximum(jnp.sum(m), 1.0)
+                mean = jnp.sum(xf * m, axis=axes) / n
+                var = jnp.sum(jnp.square(xf - mean) * m, axis=axes) / n
+            unbiased = var * n / jnp.maximum(n - 1.0, 1.0)
+            mom = self.momentum
+            self.running_mean[...] = (1 - mom) * self.running_mean[...] + mom * jax.lax.stop_gradient(mean)
+            self.running_var[...] = (1 - mom) * self.running_var[...] + mom * jax.lax.stop_gradient(unbiased)
+            self.num_batches_tracked[...] = self.num_batches_tracked[...] + 1
+        y = (xf - mean) * jax.lax.rsqrt(var + self.eps) * self.weight[...] + self.bias[...]
+        return y.astype(x.dtype)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# stochastic depth, containers
+
+
+class DropPath(nnx.Module):
+    """Stochastic depth per sample (timm ``DropPath``): zero whole samples with prob ``rate``, scale by 1/keep.
+
+    Active only in training (``deterministic=False``, set by ``model.train()``); identity when ``rate == 0``.
+    Uses the ``dropout`` RNG stream.
+    """
+
+    def __init__(self, rate: float, *, rngs: nnx.Rngs | None = None, deterministic: bool = False):
+        if not 0.0 <= rate < 1.0:
+            raise ValueError(f"DropPath rate must be in [0, 1), got {rate}")
+        self.rate = float(rate)
+        self.deterministic = deterministic
+        self.rngs = rngs["dropout"].fork() if (rngs is not None and rate > 0) else nnx.data(None)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if self.deterministic or self.rate == 0.0:
+            return x
+        if self.rngs is None:
+            raise ValueError("DropPath with rate > 0 needs rngs (a 'dropout' stream) to train")
+        keep = 1.0 - self.rate
+        shape = (x.shape[0],) + (1,) * (x.ndim - 1)
+        mask = jax.random.bernoulli(self.rngs(), keep, shape)
+        return jnp.where(mask, x / keep, 0).astype(x.dtype)
+
+
+class Sequential(nnx.Module):
+    """Calls its children in order; children are named ``"0"``, ``"1"``, ... as in torch ``nn.Sequential``.
+
+    Entries may be parameter-free callables (e.g. ``relu``) so the indices of parametrised children match the
+    torch state_dict keys (``bbox_convs.0.3.weight`` is child ``"3"``).
+    """
+
+    def __init__(self, *layers: Callable):
+        self.num_layers = len(layers)
+        for i, layer in enumerate(layers):
+            setattr(self, str(i), layer)
+
+    def __getitem__(self, i: int):
+        return getattr(self, str(i))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i in range(self.num_layers):
+            x = getattr(self, str(i))(x)
+        return x
+
+
+def relu(x: jax.Array) -> jax.Array:
+    """``nn.ReLU``."""
+    return jax.nn.relu(x)
+
+
+class ConvModule(nnx.Module):
+    """mmcv ``ConvModule``: conv -> norm -> act, with torch key names ``conv``, ``bn`` / ``gn``.
+
+    ``norm`` is ``"bn"`` (BatchNorm, eps 1e-5, momentum 0.1), ``"gn"`` (GroupNorm(``num_groups``) eps 1e-5)
+    or ``None``. When a norm is present the conv has no bias. Conv weights use mmcv's init (kaiming normal,
+    fan_out, relu), norms weight 1 bias 0. ``act`` is ``"relu"`` or ``None``.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        *,
+        ndim: int = 3,
+        stride: int = 1,
+        padding: int = 0,
+        norm: str | None = "gn",
+        num_groups: int = 32,
+        act: str | None = "relu",
+        conv_impl: str = "xla",
+        rngs: nnx.Rngs,
+    ):
+        if norm not in ("bn", "gn", None):
+            raise ValueError(f"norm must be 'bn', 'gn' or None, got {norm!r}")
+        if act not in ("relu", None):
+            raise ValueError(f"act must be 'relu' or None, got {act!r}")
+        impl = conv_impl if ndim == 3 else "xla"
+        self.conv = Conv(
+            in_channels,
+            out_channels,
+            kernel_size,
+            ndim=ndim,
+            stride=stride,
+            padding=padding,
+            use_bias=norm is None,
+            init="kaiming_fan_out",
+            impl=impl,
+            rngs=rngs,
+        )
+        self.norm_name = norm
+        if norm == "bn":
+            self.bn = BatchNorm(out_channels)
+        elif norm == "gn":
+            self.gn = GroupNorm(min(num_groups, out_channels), out_channels)
+        self.act = act
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = self.conv(x)
+        if self.norm_name == "bn":
+            x = self.bn(x)
+        elif self.norm_name == "gn":
+            x = self.gn(x)
+        if self.act == "relu":
+            x = jax.nn.relu(x)
+        return x
+
+
+def count_params(module: nnx.Module) -> int:
+    """Number of trainable parameters (``nnx.Param`` leaves), like ``sum(p.numel() for p in m.parameters())``."""
+    state = nnx.state(module, nnx.Param)
+    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(state)))
+
+
+def assert_channels_last(x: jax.Array, rank: int, channels: int, name: str) -> None:
+    """Raise ``ValueError`` unless ``x`` has ``rank`` dims and ``channels`` in the last one."""
+    if x.ndim != rank or x.shape[-1] != channels:
+        raise ValueError(f"{name} must have rank {rank} with {channels} channels last, got shape {x.shape}")
+    chex.assert_rank(x, rank)
