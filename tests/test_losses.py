@@ -1,0 +1,431 @@
+"""Tests of voxdet_jax.losses: official fixtures (values and gradients), NumPy references, live torch."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import torch_or_skip
+
+from voxdet_jax import losses as L
+
+# spec official_voxdet.md §5: w = 1/ln(freq + 0.001) as listed there
+SPEC_WEIGHTS_SEMANTICKITTI = np.array(
+    [0.044617, 0.060334, 0.085200, 0.085578, 0.074740, 0.073424, 0.080129, 0.079645, 0.081769, 0.055749,
+     0.065273, 0.056755, 0.068328, 0.056004, 0.060348, 0.052964, 0.068781, 0.057387, 0.071649, 0.078620],
+    np.float32,
+)  # fmt: skip
+SPEC_WEIGHTS_KITTI360 = np.array(
+    [0.046424, 0.059467, 0.086494, 0.087145, 0.071660, 0.065727, 0.085201, 0.054128, 0.060218, 0.056725,
+     0.060656, 0.053997, 0.063583, 0.051268, 0.056407, 0.070122, 0.077430, 0.058026, 0.069045],
+    np.float32,
+)  # fmt: skip
+
+
+def _cl(x):
+    """torch (N, C, X, Y, Z) -> channel-last (N, X, Y, Z, C)."""
+    return np.moveaxis(np.asarray(x), 1, -1)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# NumPy references: literal transcriptions of the official loops (float64)
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _softmax64(logits):
+    z = logits.astype(np.float64)
+    z = z - z.max(-1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(-1, keepdims=True)
+
+
+def _bce1(x):
+    return -max(np.log(x) if x > 0 else -np.inf, -100.0)
+
+
+def np_ce(logits, target, w, ignore=255):
+    p = _softmax64(logits).reshape(-1, logits.shape[-1])
+    y = target.reshape(-1)
+    num = den = 0.0
+    for n in range(y.size):
+        if y[n] == ignore:
+            continue
+        num += w[y[n]] * -np.log(p[n, y[n]])
+        den += w[y[n]]
+    return num / den
+
+
+def np_sem_scal(logits, target, ignore=255):
+    c = logits.shape[-1]
+    p_all = _softmax64(logits).reshape(-1, c)
+    y_all = target.reshape(-1)
+    keep = y_all != ignore
+    loss, count = 0.0, 0
+    for i in range(c):
+        p = p_all[keep, i]
+        t = (y_all[keep] == i).astype(np.float64)
+        if t.sum() > 0:
+            count += 1
+            nom = (p * t).sum()
+            lc = 0.0
+            if p.sum() > 0:
+                lc += _bce1(nom / p.sum())
+            lc += _bce1(nom / t.sum())
+            if (1 - t).sum() > 0:
+                lc += _bce1(((1 - p) * (1 - t)).sum() / (1 - t).sum())
+            loss += lc
+    return loss / count
+
+
+def np_geo_scal(logits, target, empty=0, ignore=255):
+    p = _softmax64(logits).reshape(-1, logits.shape[-1])
+    y = target.reshape(-1)
+    keep = y != ignore
+    pe = p[keep, empty]
+    po = 1 - pe
+    t = (y[keep] != empty).astype(np.float64)
+    inter = (t * po).sum()
+    prec = inter / (po.sum() + 1e-5)
+    rec = inter / (t.sum() + 1e-5)
+    spec = ((1 - t) * pe).sum() / ((1 - t).sum() + 1e-5)
+    return _bce1(prec) + _bce1(rec) + _bce1(spec)
+
+
+def np_reg(pred, gt_full, target, fidelity, ignore=255):
+    b, x, y, z, _ = pred.shape
+    sx, sy, sz = (target.shape[1] // x, target.shape[2] // y, target.shape[3] // z)
+    num_all = num_masked = 0.0
+    n_valid = 0
+    for bi in range(b):
+        for i in range(x):
+            for j in range(y):
+                for k in range(z):
+                    d = np.abs(pred[bi, i, j, k].astype(np.float64) - gt_full[bi, sx * i, sy * j, sz * k])
+                    num_all += d.sum()
+                    if target[bi, sx * i, sy * j, sz * k] != ignore:
+                        n_valid += 1
+                        num_masked += d.sum()
+    if fidelity == "official":
+        return num_all / (2 * n_valid + 1e-6)
+    return num_masked / (6 * n_valid) if n_valid else 0.0
+
+
+def _random_case(seed, shape=(2, 6, 5, 3), c=5, p_ignore=0.2, scale=2.0):
+    rng = np.random.default_rng(seed)
+    logits = (scale * rng.standard_normal(shape + (c,))).astype(np.float32)
+    target = rng.integers(0, c, size=shape).astype(np.int32)
+    target[rng.random(shape) < p_ignore] = 255
+    return logits, target
+
+
+# ------------------------------------------------------------------------------------------------------------
+# official fixture parity
+# ------------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("case", ["t1", "t2"])
+@pytest.mark.parametrize("name", ["ce", "sem_scal", "geo_scal"])
+def test_losses_fixture_values_and_grads(official, case, name):
+    fx = official("losses")
+    logits = jnp.asarray(_cl(fx["in/logits"]))
+    target = jnp.asarray(fx[f"in/target_{case}"])
+    w = jnp.asarray(fx["in/class_weights"])
+    fn = {
+        "ce": lambda lg: L.weighted_cross_entropy(lg, target, w),
+        "sem_scal": lambda lg: L.sem_scal_loss(lg, target),
+        "geo_scal": lambda lg: L.geo_scal_loss(lg, target),
+    }[name]
+    with jax.default_matmul_precision("highest"):
+        val, grad = jax.jit(jax.value_and_grad(fn))(logits)
+    np.testing.assert_allclose(float(val), float(fx[f"out/{name}_{case}"]), rtol=1e-5)
+    gref = _cl(fx[f"grad/{name}_{case}"])
+    np.testing.assert_allclose(np.asarray(grad), gref, rtol=1e-5, atol=1e-5 * np.abs(gref).max())
+
+
+def test_fixture_class_weights_are_the_spec_weights(official):
+    w = official("losses")["in/class_weights"]
+    np.testing.assert_allclose(w, SPEC_WEIGHTS_SEMANTICKITTI, atol=6e-7)
+
+
+@pytest.mark.parametrize("name", ["voxdet_head", "voxdet_head_b2"])
+def test_head_fixture_regression_loss_official(official, name):
+    """loss_voxel_ctr of the official VoxDetHead (B=1 and B=2: the unmasked quirk for both)."""
+    fx = official(name)
+    target = fx["in/target"]
+    x, y, z = target.shape[1:]
+    gt = _cl(fx["in/gt_offset"]).astype(np.float32) / np.array([x, x, y, y, z, z], np.float32)
+    bbox = _cl(fx["out/output_bbox"])
+    got = L.regression_loss(jnp.asarray(bbox), jnp.asarray(gt), jnp.asarray(target), fidelity="official")
+    np.testing.assert_allclose(float(got), float(fx["out/loss_voxel_ctr"]), rtol=1e-5)
+    # the fixture's target has 255 voxels on the sampling lattice, so the masked "paper" form differs
+    paper = L.regression_loss(jnp.asarray(bbox), jnp.asarray(gt), jnp.asarray(target), fidelity="paper")
+    np.testing.assert_allclose(float(paper), np_reg(bbox, gt, target, "paper"), rtol=1e-5)
+    assert abs(float(paper) - float(got)) > 1e-3
+
+
+def test_head_fixture_total_loss(official):
+    """voxdet_loss on the official head outputs reproduces every weighted term and the total (LiDAR weights)."""
+    fx = official("voxdet_head")
+    target = jnp.asarray(fx["in/target"])
+    x, y, z = target.shape[1:]
+    gt = _cl(fx["in/gt_offset"]).astype(np.float32) / np.array([x, x, y, y, z, z], np.float32)
+    outputs = {"logits": jnp.asarray(_cl(fx["out/output_voxels"])), "offsets": jnp.asarray(_cl(fx["out/output_bbox"]))}
+    total, terms = jax.jit(L.voxdet_loss, static_argnames=("weights", "fidelity"))(
+        outputs, target, jnp.asarray(gt), jnp.asarray(fx["in/class_weights"]), weights=L.LIDAR_SEMANTICKITTI
+    )
+    assert set(terms) == {"loss_voxel_sem_scal", "loss_voxel_geo_scal", "loss_voxel_ce", "loss_voxel_ctr"}
+    for k, v in terms.items():
+        np.testing.assert_allclose(float(v), float(fx[f"out/{k}"]), rtol=1e-5, err_msg=k)
+    np.testing.assert_allclose(float(total), float(fx["out/loss_total"]), rtol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# NumPy references on random inputs and edge cases
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _edge_cases():
+    cases = {}
+    lg, tg = _random_case(0)
+    cases["random"] = (lg, tg)
+    lg, tg = _random_case(1)
+    tg[np.isin(tg, [2, 4])] = 0  # absent classes
+    cases["absent_classes"] = (lg, tg)
+    lg, tg = _random_case(2, p_ignore=0.0)
+    tg[:] = 3  # a single class present: sum(1 - t) == 0 for it
+    tg[0, 0, 0, 0] = 255
+    cases["single_class"] = (lg, tg)
+    lg, tg = _random_case(3)
+    tg[tg != 255] = 0  # only empty: geo_scal's recall numerator and denominator are 0
+    cases["only_empty"] = (lg, tg)
+    lg, tg = _random_case(4, scale=40.0)  # saturated softmax: probabilities 0 and 1
+    cases["saturated"] = (lg, tg)
+    return cases
+
+
+@pytest.mark.parametrize("case", list(_edge_cases()))
+def test_losses_match_numpy_reference(case):
+    logits, target = _edge_cases()[case]
+    c = logits.shape[-1]
+    w = np.linspace(0.5, 2.0, c).astype(np.float32)
+    lg, tg = jnp.asarray(logits), jnp.asarray(target)
+    np.testing.assert_allclose(
+        float(L.weighted_cross_entropy(lg, tg, jnp.asarray(w))), np_ce(logits, target, w), rtol=1e-5
+    )
+    np.testing.assert_allclose(float(L.sem_scal_loss(lg, tg)), np_sem_scal(logits, target), rtol=1e-5)
+    np.testing.assert_allclose(float(L.geo_scal_loss(lg, tg)), np_geo_scal(logits, target), rtol=1e-5)
+    np.testing.assert_allclose(float(L.geo_scal_loss(lg, tg, empty_index=1)), np_geo_scal(logits, target, 1), rtol=1e-5)
+
+
+def test_ce_with_spec_weights_kitti360():
+    logits, target = _random_case(5, c=19)
+    w = SPEC_WEIGHTS_KITTI360
+    got = L.weighted_cross_entropy(jnp.asarray(logits), jnp.asarray(target), jnp.asarray(w))
+    np.testing.assert_allclose(float(got), np_ce(logits, target, w), rtol=1e-5)
+
+
+def test_all_ignored_is_finite_with_finite_grad():
+    logits, target = _random_case(6)
+    target[:] = 255
+    lg, tg = jnp.asarray(logits), jnp.asarray(target)
+    w = jnp.ones((logits.shape[-1],), jnp.float32)
+    for fn, expected in [
+        (lambda x: L.weighted_cross_entropy(x, tg, w), 0.0),  # torch: NaN
+        (lambda x: L.sem_scal_loss(x, tg), 0.0),  # torch: ZeroDivisionError
+        (lambda x: L.geo_scal_loss(x, tg), 300.0),  # torch: 300 too (three BCE(0) = 100)
+    ]:
+        val, g = jax.value_and_grad(fn)(lg)
+        assert float(val) == pytest.approx(expected)
+        assert np.all(np.isfinite(np.asarray(g)))
+        np.testing.assert_array_equal(np.asarray(g), 0.0)
+
+
+def test_bfloat16_logits_are_upcast():
+    logits, target = _random_case(7)
+    lg16 = jnp.asarray(logits).astype(jnp.bfloat16)
+    ref = np_sem_scal(np.asarray(lg16.astype(jnp.float32)), target)
+    got = L.sem_scal_loss(lg16, jnp.asarray(target))
+    assert got.dtype == jnp.float32
+    np.testing.assert_allclose(float(got), ref, rtol=1e-5)
+
+
+@pytest.mark.parametrize("fidelity", ["official", "paper"])
+@pytest.mark.parametrize(
+    "shape,coarse", [((2, 16, 8, 8), (4, 2, 2)), ((1, 30, 26, 10), (7, 6, 2)), ((1, 8, 8, 4), (4, 4, 2))]
+)
+def test_regression_loss_matches_numpy(fidelity, shape, coarse):
+    rng = np.random.default_rng(8)
+    target = rng.integers(0, 4, size=shape).astype(np.int32)
+    target[rng.random(shape) < 0.3] = 255
+    gt = rng.random(shape + (6,)).astype(np.float32)
+    pred = rng.random((shape[0],) + coarse + (6,)).astype(np.float32)
+    got = L.regression_loss(jnp.asarray(pred), jnp.asarray(gt), jnp.asarray(target), fidelity=fidelity)
+    np.testing.assert_allclose(float(got), np_reg(pred, gt, target, fidelity), rtol=1e-5)
+
+
+def test_regression_loss_no_valid_voxel():
+    target = np.full((1, 8, 8, 4), 255, np.int32)
+    gt = np.full((1, 8, 8, 4, 6), 0.25, np.float32)
+    pred = np.zeros((1, 2, 2, 1, 6), np.float32)
+    args = (jnp.asarray(gt), jnp.asarray(target))
+    off = jax.value_and_grad(lambda p: L.regression_loss(p, *args, fidelity="official"))(jnp.asarray(pred))
+    pap = jax.value_and_grad(lambda p: L.regression_loss(p, *args, fidelity="paper"))(jnp.asarray(pred))
+    np.testing.assert_allclose(float(off[0]), 24 * 0.25 / 1e-6, rtol=1e-5)  # as torch: sum / 1e-6
+    assert float(pap[0]) == 0.0 and np.all(np.asarray(pap[1]) == 0.0)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# live torch (MonoScene's loops transcribed into torch, torch CE and BCE), values and gradients
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _torch_sem_scal(torch, pred, ssc_target):
+    """The official sem_scal_loss loop (channel-first), literally."""
+    F = torch.nn.functional
+    pred = F.softmax(pred, dim=1)
+    loss, count = 0, 0
+    mask = ssc_target != 255
+    for i in range(pred.shape[1]):
+        p = pred[:, i][mask]
+        target = ssc_target[mask]
+        ct = torch.ones_like(target)
+        ct[target != i] = 0
+        if torch.sum(ct) > 0:
+            count += 1.0
+            nom = torch.sum(p * ct)
+            lc = 0
+            if torch.sum(p) > 0:
+                prec = nom / torch.sum(p)
+                lc += F.binary_cross_entropy(prec, torch.ones_like(prec))
+            if torch.sum(ct) > 0:
+                rec = nom / torch.sum(ct)
+                lc += F.binary_cross_entropy(rec, torch.ones_like(rec))
+            if torch.sum(1 - ct) > 0:
+                spec = torch.sum((1 - p) * (1 - ct)) / torch.sum(1 - ct)
+                lc += F.binary_cross_entropy(spec, torch.ones_like(spec))
+            loss += lc
+    return loss / count
+
+
+def _torch_geo_scal(torch, pred, ssc_target, empty=0):
+    F = torch.nn.functional
+    pred = F.softmax(pred, dim=1)
+    pe = pred[:, empty]
+    po = 1 - pe
+    mask = ssc_target != 255
+    t = (ssc_target != empty)[mask].float()
+    po, pe = po[mask], pe[mask]
+    inter = (t * po).sum()
+    prec = inter / (po.sum() + 1e-5)
+    rec = inter / (t.sum() + 1e-5)
+    spec = ((1 - t) * pe).sum() / ((1 - t).sum() + 1e-5)
+    one = torch.ones_like(prec)
+    return F.binary_cross_entropy(prec, one) + F.binary_cross_entropy(rec, one) + F.binary_cross_entropy(spec, one)
+
+
+@pytest.mark.parametrize("case", ["random", "absent_classes", "single_class", "saturated"])
+def test_losses_live_torch_with_grads(case):
+    torch = torch_or_skip()
+    logits, target = _edge_cases()[case]
+    c = logits.shape[-1]
+    w = np.linspace(0.5, 2.0, c).astype(np.float32)
+    lt = torch.tensor(np.moveaxis(logits, -1, 1), requires_grad=True)
+    tt = torch.tensor(target, dtype=torch.long)
+    ce = torch.nn.CrossEntropyLoss(weight=torch.tensor(w), ignore_index=255)
+    refs = {
+        "ce": (ce, lambda x: L.weighted_cross_entropy(x, jnp.asarray(target), jnp.asarray(w))),
+        "sem_scal": (lambda a, b: _torch_sem_scal(torch, a, b), lambda x: L.sem_scal_loss(x, jnp.asarray(target))),
+        "geo_scal": (lambda a, b: _torch_geo_scal(torch, a, b), lambda x: L.geo_scal_loss(x, jnp.asarray(target))),
+    }
+    for name, (tfn, jfn) in refs.items():
+        lt.grad = None
+        tv = tfn(lt, tt)
+        tv.backward()
+        tg = np.moveaxis(lt.grad.numpy(), 1, -1)
+        jv, jg = jax.value_and_grad(jfn)(jnp.asarray(logits))
+        np.testing.assert_allclose(float(jv), float(tv.detach()), rtol=1e-5, err_msg=name)
+        np.testing.assert_allclose(np.asarray(jg), tg, rtol=1e-4, atol=1e-5 * max(np.abs(tg).max(), 1e-6), err_msg=name)
+
+
+def test_bce_target_one_matches_torch_including_endpoints():
+    torch = torch_or_skip()
+    xs = np.array([0.0, 1e-45, 1e-13, 1e-6, 0.3, 0.999, 1.0 - 2**-24, 1.0], np.float32)
+    xt = torch.tensor(xs, requires_grad=True)
+    torch.nn.functional.binary_cross_entropy(xt, torch.ones_like(xt), reduction="sum").backward()
+    ref_v = [float(torch.nn.functional.binary_cross_entropy(torch.tensor(v), torch.tensor(1.0))) for v in xs]
+    v = L.bce_target_one(jnp.asarray(xs))
+    g = jax.grad(lambda x: jnp.sum(L.bce_target_one(x)))(jnp.asarray(xs))
+    np.testing.assert_allclose(np.asarray(v), ref_v, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(g), xt.grad.numpy(), rtol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# weighted total, presets, errors
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_loss_weight_presets():
+    as_tuple = dataclasses.astuple
+    assert as_tuple(L.LossWeights.preset("lidar_semantickitti")) == (3.0, 1.0, 5.0, 1.0, 0.5, 0.5, 0.5)
+    assert as_tuple(L.CAMERA_SEMANTICKITTI) == (3.0, 1.0, 1.0, 1.0, 0.2, 0.2, 0.2)
+    assert as_tuple(L.CAMERA_KITTI360) == (4.0, 4.0, 4.0, 1.0, 0.2, 0.2, 0.2)
+    with pytest.raises(ValueError, match="preset"):
+        L.LossWeights.preset("nope")
+
+
+def test_voxdet_loss_terms_aux_and_ablation():
+    rng = np.random.default_rng(9)
+    logits, target = _random_case(10, shape=(2, 8, 8, 4), c=4)
+    aux = (2 * rng.standard_normal(logits.shape)).astype(np.float32)
+    offsets = rng.random((2, 2, 2, 1, 6)).astype(np.float32)
+    gt = rng.random((2, 8, 8, 4, 6)).astype(np.float32)
+    w = np.array([0.5, 1.0, 1.5, 2.0], np.float32)
+    tg = jnp.asarray(target)
+    wt = L.CAMERA_KITTI360
+    out = {"logits": jnp.asarray(logits), "offsets": jnp.asarray(offsets), "aux_logits": jnp.asarray(aux)}
+    total, terms = L.voxdet_loss(out, tg, jnp.asarray(gt), jnp.asarray(w), wt, fidelity="paper")
+    expected = {
+        "loss_voxel_sem_scal": wt.sem_scal * np_sem_scal(logits, target),
+        "loss_voxel_geo_scal": wt.geo_scal * np_geo_scal(logits, target),
+        "loss_voxel_ce": wt.ce * np_ce(logits, target, w),
+        "loss_voxel_ctr": wt.reg * np_reg(offsets, gt, target, "paper"),
+        "loss_aux_voxel_ce": wt.aux_ce * np_ce(aux, target, w),
+        "loss_aux_voxel_sem_scal": wt.aux_sem_scal * np_sem_scal(aux, target),
+        "loss_aux_voxel_geo_scal": wt.aux_geo_scal * np_geo_scal(aux, target),
+    }
+    assert list(terms) == list(expected)
+    for k in expected:
+        np.testing.assert_allclose(float(terms[k]), expected[k], rtol=1e-5, err_msg=k)
+    np.testing.assert_allclose(float(total), sum(expected.values()), rtol=1e-5)
+    # ablation without the regression branch: no ctr term, gt offsets not needed
+    total2, terms2 = L.voxdet_loss({"logits": jnp.asarray(logits)}, tg, None, jnp.asarray(w), wt)
+    assert list(terms2) == ["loss_voxel_sem_scal", "loss_voxel_geo_scal", "loss_voxel_ce"]
+    np.testing.assert_allclose(float(total2), sum(expected[k] for k in terms2), rtol=1e-5)
+
+
+def test_errors_name_the_argument():
+    lg = jnp.zeros((1, 4, 4, 2, 3))
+    tg = jnp.zeros((1, 4, 4, 2), jnp.int32)
+    w = jnp.ones((3,))
+    with pytest.raises(ValueError, match="target"):
+        L.weighted_cross_entropy(lg, tg[:, :2], w)
+    with pytest.raises(ValueError, match="target"):
+        L.sem_scal_loss(lg, tg.astype(jnp.float32))
+    with pytest.raises(ValueError, match="class_weights"):
+        L.weighted_cross_entropy(lg, tg, jnp.ones((4,)))
+    with pytest.raises(ValueError, match="logits"):
+        L.geo_scal_loss(lg[0], tg[0])
+    gt = jnp.zeros((1, 4, 4, 2, 6))
+    with pytest.raises(ValueError, match="pred_offsets"):
+        L.regression_loss(jnp.zeros((1, 3, 2, 1, 6)), gt, tg)
+    with pytest.raises(ValueError, match="gt_offsets_full"):
+        L.regression_loss(jnp.zeros((1, 2, 2, 1, 6)), gt.astype(jnp.int32), tg)
+    with pytest.raises(ValueError, match="fidelity"):
+        L.regression_loss(jnp.zeros((1, 2, 2, 1, 6)), gt, tg, fidelity="masked")
+    with pytest.raises(ValueError, match="gt_offsets_full"):
+        L.voxdet_loss({"logits": lg, "offsets": jnp.zeros((1, 2, 2, 1, 6))}, tg, None, w)
+    with pytest.raises(ValueError, match="logits"):
+        L.voxdet_loss({"offsets": jnp.zeros((1, 2, 2, 1, 6))}, tg, gt, w)

@@ -1,0 +1,438 @@
+"""VoxDet training objectives, exactly as the released code computes them (spec ``official_voxdet.md`` §5).
+
+All functions are pure, channel-last and vectorised over classes (no Python loop over classes). The public losses
+are wrapped in ``jax.jit`` (static keyword arguments: ``ignore_index``, ``empty_index``, ``fidelity``, ``weights``)
+so eager calls compile once per shape; inside a jitted train step they simply inline.
+
+* :func:`weighted_cross_entropy` -- ``nn.CrossEntropyLoss(weight=w, ignore_index=255, reduction='mean')``.
+* :func:`sem_scal_loss` / :func:`geo_scal_loss` -- the MonoScene scene-class affinity losses
+  (``semkitti.py``: ``sem_scal_loss``, ``geo_scal_loss``) with their per-class skip rules and torch's BCE.
+* :func:`regression_loss` -- ``VoxDetHead.reg_loss`` in two fidelities (``official``: the released, unmasked form;
+  ``paper``: a masked mean over valid voxels).
+* :class:`LossWeights` and :func:`voxdet_loss` -- the weighted sum with the released loss-dict keys.
+
+Losses are always computed in float32 (bfloat16 logits are upcast first), whatever the compute dtype of the model.
+Class weights are an argument (``1 / ln(freq + 0.001)``, see ``voxdet_jax.data.labels``); this module does not import
+``data/`` (layering).
+
+Where torch would produce NaN or raise on a degenerate batch (no valid voxel at all), these functions return a
+finite value with a finite gradient instead; each docstring says what torch does there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Mapping
+from typing import Literal
+
+import chex
+import jax
+import jax.numpy as jnp
+
+__all__ = [
+    "IGNORE_INDEX",
+    "LossWeights",
+    "LIDAR_SEMANTICKITTI",
+    "CAMERA_SEMANTICKITTI",
+    "CAMERA_KITTI360",
+    "bce_target_one",
+    "weighted_cross_entropy",
+    "sem_scal_loss",
+    "geo_scal_loss",
+    "regression_loss",
+    "voxdet_loss",
+]
+
+IGNORE_INDEX = 255
+Fidelity = Literal["official", "paper"]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# validation helpers
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _check_logits_target(logits, target, name_logits: str = "logits", name_target: str = "target") -> None:
+    if logits.ndim != 5:
+        raise ValueError(f"{name_logits}: expected shape (B, X, Y, Z, C), got {tuple(logits.shape)}")
+    if not jnp.issubdtype(logits.dtype, jnp.floating):
+        raise ValueError(f"{name_logits}: expected a floating dtype, got {logits.dtype}")
+    if tuple(target.shape) != tuple(logits.shape[:-1]):
+        raise ValueError(
+            f"{name_target}: expected shape {tuple(logits.shape[:-1])} (the logits without C), got {tuple(target.shape)}"
+        )
+    if not jnp.issubdtype(target.dtype, jnp.integer):
+        raise ValueError(f"{name_target}: expected an integer dtype (labels, 255 = ignore), got {target.dtype}")
+
+
+def _safe_div(num: jax.Array, den: jax.Array) -> jax.Array:
+    """``num / den`` where ``den != 0``, else 0 -- with a finite gradient on both branches."""
+    ok = den != 0
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# torch's binary cross-entropy against a target of 1
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@jax.custom_jvp
+def bce_target_one(x: jax.Array) -> jax.Array:
+    """``F.binary_cross_entropy(x, ones_like(x))`` elementwise: ``-max(log x, -100)``.
+
+    Args:
+      x: float array of probabilities in [0, 1] (any shape).
+
+    Returns:
+      Same shape and dtype. The derivative reproduces torch's ``binary_cross_entropy_backward``:
+      ``(x - 1) / max(x (1 - x), 1e-12)``, i.e. ``-1/x`` inside (0, 1), 0 at ``x == 1`` and ``-1e12`` at ``x == 0``
+      (hand-written for fidelity: plain autodiff of the clamp would give -1 at x == 1 and 0 at x == 0).
+    """
+    return -jnp.maximum(jnp.log(x), -100.0)
+
+
+@bce_target_one.defjvp
+def _bce_target_one_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    y = bce_target_one(x)
+    grad = (x - 1.0) / jnp.maximum(x * (1.0 - x), 1e-12)
+    return y, grad * dx
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# classification losses
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnames=("ignore_index",))
+def weighted_cross_entropy(
+    logits: jax.Array,
+    target: jax.Array,
+    class_weights: jax.Array,
+    ignore_index: int = IGNORE_INDEX,
+) -> jax.Array:
+    """Class-weighted cross-entropy, the batch's weighted mean over non-ignored voxels.
+
+    Torch counterpart: ``nn.CrossEntropyLoss(weight=class_weights, ignore_index=255, reduction='mean')`` on
+    ``(B, C, X, Y, Z)`` logits (``CE_ssc_loss`` in the official ``semkitti.py``):
+    ``sum_v w[y_v] * (-log softmax(logits_v)[y_v]) / sum_v w[y_v]`` over voxels with ``y_v != ignore_index``.
+
+    Args:
+      logits: ``(B, X, Y, Z, C)`` float logits (upcast to float32).
+      target: ``(B, X, Y, Z)`` integer labels in ``[0, C)`` or ``ignore_index``.
+      class_weights: ``(C,)`` float weights (the official ``1/ln(freq + 0.001)``).
+      ignore_index: label value that is skipped.
+
+    Returns:
+      Scalar float32. If every voxel is ignored torch returns NaN (0/0); this returns 0 with a zero gradient.
+    """
+    _check_logits_target(logits, target)
+    num_classes = logits.shape[-1]
+    if tuple(class_weights.shape) != (num_classes,):
+        raise ValueError(f"class_weights: expected shape ({num_classes},), got {tuple(class_weights.shape)}")
+    logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
+    valid = target != ignore_index
+    safe_t = jnp.where(valid, target, 0).astype(jnp.int32)
+    nll = -jnp.take_along_axis(logp, safe_t[..., None], axis=-1)[..., 0]
+    w = jnp.where(valid, class_weights.astype(jnp.float32)[safe_t], 0.0)
+    return _safe_div(jnp.sum(w * nll), jnp.sum(w))
+
+
+def _class_probs(logits: jax.Array) -> jax.Array:
+    return jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
+
+
+@functools.partial(jax.jit, static_argnames=("ignore_index",))
+def sem_scal_loss(logits: jax.Array, target: jax.Array, ignore_index: int = IGNORE_INDEX) -> jax.Array:
+    """MonoScene semantic scene-class affinity loss (official ``sem_scal_loss``), vectorised over classes.
+
+    With ``P = softmax(logits)`` restricted to voxels whose label is not ``ignore_index`` (flattened over batch and
+    space), for every class ``i`` (empty included) with ``t = [y == i]`` and ``sum t > 0``:
+    ``BCE(sum P_i t / sum P_i)`` (only if ``sum P_i > 0``) ``+ BCE(sum P_i t / sum t)``
+    ``+ BCE(sum (1-P_i)(1-t) / sum (1-t))`` (only if ``sum (1-t) > 0``); the loss is the sum over present classes
+    divided by their number. ``BCE(x) = -max(log x, -100)`` (:func:`bce_target_one`).
+
+    Args:
+      logits: ``(B, X, Y, Z, C)`` float logits (upcast to float32).
+      target: ``(B, X, Y, Z)`` integer labels, ``ignore_index`` = ignore.
+      ignore_index: label value that is skipped.
+
+    Returns:
+      Scalar float32. If no class is present (every voxel ignored) torch raises ``ZeroDivisionError``
+      (``0 / count`` with integer count 0); this returns 0 with a zero gradient.
+    """
+    _check_logits_target(logits, target)
+    num_classes = logits.shape[-1]
+    probs = _class_probs(logits).reshape(-1, num_classes)  # (N, C)
+    y = target.reshape(-1)
+    valid = (y != ignore_index).astype(jnp.float32)  # (N,)
+    onehot = (y[:, None] == jnp.arange(num_classes, dtype=y.dtype)[None, :]).astype(jnp.float32)  # (N, C)
+    t = onehot * valid[:, None]  # masked one-hot
+    not_t = (1.0 - onehot) * valid[:, None]  # masked (1 - t)
+    sum_t = jnp.sum(t, axis=0)  # (C,)
+    sum_not_t = jnp.sum(not_t, axis=0)
+    nominator = jnp.sum(probs * t, axis=0)
+    sum_p = jnp.sum(probs * valid[:, None], axis=0)
+    spec_num = jnp.sum((1.0 - probs) * not_t, axis=0)
+
+    present = sum_t > 0
+    loss_prec = jnp.where(sum_p > 0, bce_target_one(_safe_div(nominator, sum_p)), 0.0)
+    loss_rec = bce_target_one(_safe_div(nominator, sum_t))
+    loss_spec = jnp.where(sum_not_t > 0, bce_target_one(_safe_div(spec_num, sum_not_t)), 0.0)
+    per_class = jnp.where(present, loss_prec + loss_rec + loss_spec, 0.0)
+    count = jnp.sum(present.astype(jnp.float32))
+    return _safe_div(jnp.sum(per_class), count)
+
+
+@functools.partial(jax.jit, static_argnames=("empty_index", "ignore_index"))
+def geo_scal_loss(
+    logits: jax.Array,
+    target: jax.Array,
+    empty_index: int = 0,
+    ignore_index: int = IGNORE_INDEX,
+) -> jax.Array:
+    """MonoScene geometric scene-class affinity loss (official ``geo_scal_loss(..., non_empty_idx=0)``).
+
+    ``pe = P_empty``, ``po = 1 - pe``, ``t = [y != empty_index]``, all restricted to ``y != ignore_index``:
+    ``BCE(sum t po / (sum po + 1e-5)) + BCE(sum t po / (sum t + 1e-5)) + BCE(sum (1-t) pe / (sum (1-t) + 1e-5))``.
+
+    Args:
+      logits: ``(B, X, Y, Z, C)`` float logits (upcast to float32).
+      target: ``(B, X, Y, Z)`` integer labels, ``ignore_index`` = ignore.
+      empty_index: the class index of "empty" (the official ``non_empty_idx=0`` really is the empty index).
+      ignore_index: label value that is skipped.
+
+    Returns:
+      Scalar float32. With no valid voxel every ratio is 0/1e-5 = 0, so the loss is 300 -- as in torch.
+    """
+    _check_logits_target(logits, target)
+    num_classes = logits.shape[-1]
+    if not 0 <= empty_index < num_classes:
+        raise ValueError(f"empty_index: expected a class in [0, {num_classes}), got {empty_index}")
+    probs = _class_probs(logits)
+    valid = (target != ignore_index).astype(jnp.float32)
+    pe = probs[..., empty_index]
+    po = 1.0 - pe
+    t = (target != empty_index).astype(jnp.float32) * valid
+    not_t = (1.0 - t) * valid
+    inter = jnp.sum(t * po)
+    precision = inter / (jnp.sum(po * valid) + 1e-5)
+    recall = inter / (jnp.sum(t) + 1e-5)
+    spec = jnp.sum(not_t * pe) / (jnp.sum(not_t) + 1e-5)
+    return bce_target_one(precision) + bce_target_one(recall) + bce_target_one(spec)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# regression loss
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _nearest_strides(full: tuple[int, ...], coarse: tuple[int, ...], name: str) -> tuple[int, int, int]:
+    strides = []
+    for n_full, n_coarse in zip(full, coarse):
+        s = n_full // n_coarse if n_coarse > 0 else 0
+        if s < 1 or n_full // s != n_coarse:
+            raise ValueError(
+                f"{name}: spatial shape {tuple(coarse)} is not an integer nearest-downsampling of the label grid "
+                f"{tuple(full)}"
+            )
+        strides.append(s)
+    return tuple(strides)  # type: ignore[return-value]
+
+
+@functools.partial(jax.jit, static_argnames=("fidelity", "ignore_index"))
+def regression_loss(
+    pred_offsets: jax.Array,
+    gt_offsets_full: jax.Array,
+    target_refined: jax.Array,
+    *,
+    fidelity: Fidelity = "official",
+    ignore_index: int = IGNORE_INDEX,
+) -> jax.Array:
+    """L1 loss on the six normalised VoxNT distances (official ``VoxDetHead.reg_loss``), in two fidelities.
+
+    Both the targets and the validity mask are nearest-downsampled from the label grid to the offset grid:
+    voxel ``(s_x i, s_y j, s_z k)`` with ``s = X // x`` per axis (torch ``F.interpolate(scale_factor=0.25,
+    mode='nearest')`` picks ``(4i, 4j, 4k)``). ``N_valid`` counts non-ignored voxels of the downsampled refined
+    target over the whole batch.
+
+    * ``official``: ``sum_{b,x,y,z,c} |pred - gt_down| / (2 N_valid + 1e-6)`` -- the released code's
+      ``mask.shape[0] > 1`` quirk never applies the mask, so ignored voxels count in the numerator and each valid
+      voxel weighs 3 channel-means. With ``N_valid == 0`` this is ``sum / 1e-6`` (finite, as in torch).
+    * ``paper``: ``sum mask |pred - gt_down| / (6 N_valid)``, the mean over valid voxels and channels
+      (0 with a zero gradient when ``N_valid == 0``).
+
+    Args:
+      pred_offsets: ``(B, x, y, z, 6)`` float predicted offsets (sigmoid outputs), order (x+, x-, y+, y-, z+, z-).
+      gt_offsets_full: ``(B, X, Y, Z, 6)`` float VoxNT run lengths normalised by ``(X, X, Y, Y, Z, Z)`` of the
+        full label grid, computed from the UNrefined labels (``voxdet_jax.ops.voxnt.official_offsets``).
+      target_refined: ``(B, X, Y, Z)`` integer labels after GT refinement (255 = ignore).
+      fidelity: ``"official"`` or ``"paper"``.
+      ignore_index: label value that is invalid.
+
+    Returns:
+      Scalar float32.
+    """
+    if fidelity not in ("official", "paper"):
+        raise ValueError(f"fidelity: expected 'official' or 'paper', got {fidelity!r}")
+    if pred_offsets.ndim != 5 or pred_offsets.shape[-1] != 6:
+        raise ValueError(f"pred_offsets: expected shape (B, x, y, z, 6), got {tuple(pred_offsets.shape)}")
+    if target_refined.ndim != 4 or not jnp.issubdtype(target_refined.dtype, jnp.integer):
+        raise ValueError(
+            f"target_refined: expected integer labels of shape (B, X, Y, Z), got {tuple(target_refined.shape)} "
+            f"{target_refined.dtype}"
+        )
+    if tuple(gt_offsets_full.shape) != tuple(target_refined.shape) + (6,):
+        raise ValueError(
+            f"gt_offsets_full: expected shape {tuple(target_refined.shape) + (6,)}, got {tuple(gt_offsets_full.shape)}"
+        )
+    if not jnp.issubdtype(gt_offsets_full.dtype, jnp.floating):
+        raise ValueError(
+            "gt_offsets_full: expected float offsets normalised by (X, X, Y, Y, Z, Z) "
+            f"(voxdet_jax.ops.voxnt.official_offsets), got dtype {gt_offsets_full.dtype}"
+        )
+    if pred_offsets.shape[0] != target_refined.shape[0]:
+        raise ValueError(
+            f"pred_offsets: batch {pred_offsets.shape[0]} does not match target_refined batch {target_refined.shape[0]}"
+        )
+    sx, sy, sz = _nearest_strides(tuple(target_refined.shape[1:]), tuple(pred_offsets.shape[1:4]), "pred_offsets")
+    x, y, z = pred_offsets.shape[1:4]
+    gt_down = gt_offsets_full[:, : x * sx : sx, : y * sy : sy, : z * sz : sz, :].astype(jnp.float32)
+    tgt_down = target_refined[:, : x * sx : sx, : y * sy : sy, : z * sz : sz]
+    chex.assert_equal_shape([gt_down, pred_offsets])
+    valid = (tgt_down != ignore_index).astype(jnp.float32)
+    n_valid = jnp.sum(valid)
+    abs_diff = jnp.abs(pred_offsets.astype(jnp.float32) - gt_down)
+    if fidelity == "official":
+        return jnp.sum(abs_diff) / (2.0 * n_valid + 1e-6)
+    return _safe_div(jnp.sum(abs_diff * valid[..., None]), 6.0 * n_valid)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# weighted total
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    """Per-term loss weights of a released config (spec §5 table; ``loss_weight_cfg`` of the heads).
+
+    Fields: ``ce``, ``sem_scal``, ``geo_scal``, ``reg`` (head, ``loss_voxel_ctr``) and ``aux_ce``, ``aux_sem_scal``,
+    ``aux_geo_scal`` (the auxiliary ``OccHead``). Presets: :data:`LIDAR_SEMANTICKITTI`,
+    :data:`CAMERA_SEMANTICKITTI`, :data:`CAMERA_KITTI360`, or ``LossWeights.preset(name)``.
+    """
+
+    ce: float = 3.0
+    sem_scal: float = 1.0
+    geo_scal: float = 5.0
+    reg: float = 1.0
+    aux_ce: float = 0.5
+    aux_sem_scal: float = 0.5
+    aux_geo_scal: float = 0.5
+
+    @classmethod
+    def preset(cls, name: str) -> LossWeights:
+        """``"lidar_semantickitti"``, ``"camera_semantickitti"`` or ``"camera_kitti360"``."""
+        try:
+            return _PRESETS[name]
+        except KeyError:
+            raise ValueError(f"LossWeights preset: expected one of {sorted(_PRESETS)}, got {name!r}") from None
+
+
+LIDAR_SEMANTICKITTI = LossWeights(3.0, 1.0, 5.0, 1.0, 0.5, 0.5, 0.5)
+CAMERA_SEMANTICKITTI = LossWeights(3.0, 1.0, 1.0, 1.0, 0.2, 0.2, 0.2)
+CAMERA_KITTI360 = LossWeights(4.0, 4.0, 4.0, 1.0, 0.2, 0.2, 0.2)
+_PRESETS = {
+    "lidar_semantickitti": LIDAR_SEMANTICKITTI,
+    "camera_semantickitti": CAMERA_SEMANTICKITTI,
+    "camera_kitti360": CAMERA_KITTI360,
+}
+
+
+_TERM_ORDER = (
+    "loss_voxel_sem_scal",
+    "loss_voxel_geo_scal",
+    "loss_voxel_ce",
+    "loss_voxel_ctr",
+    "loss_aux_voxel_ce",
+    "loss_aux_voxel_sem_scal",
+    "loss_aux_voxel_geo_scal",
+)
+
+
+def voxdet_loss(
+    outputs: Mapping[str, jax.Array],
+    target_refined: jax.Array,
+    gt_offsets_full: jax.Array | None,
+    class_weights: jax.Array,
+    weights: LossWeights = LIDAR_SEMANTICKITTI,
+    fidelity: Fidelity = "official",
+    ignore_index: int = IGNORE_INDEX,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The VoxDet training loss: the sum of the weighted terms of the released loss dict.
+
+    Torch counterpart: ``VoxDetHead.loss`` + ``OccHead.loss`` summed by the Lightning model.
+
+    Args:
+      outputs: ``logits (B, X, Y, Z, C)``; optional ``offsets (B, x, y, z, 6)`` (absent: the ablation without the
+        regression branch, no ``loss_voxel_ctr``); optional ``aux_logits (B, X, Y, Z, C)`` (the aux ``OccHead``).
+      target_refined: ``(B, X, Y, Z)`` integer labels after GT refinement (255 = ignore), used by every term.
+      gt_offsets_full: ``(B, X, Y, Z, 6)`` normalised VoxNT offsets of the unrefined labels; may be ``None`` when
+        ``outputs`` has no ``offsets``.
+      class_weights: ``(C,)`` CE class weights.
+      weights: per-term weights (:class:`LossWeights` preset).
+      fidelity: regression-loss fidelity, ``"official"`` or ``"paper"``.
+      ignore_index: label value that is skipped.
+
+    Returns:
+      ``(total, terms)``: scalar float32 total and a dict of the *weighted* scalar terms with keys
+      ``loss_voxel_sem_scal``, ``loss_voxel_geo_scal``, ``loss_voxel_ce``, ``loss_voxel_ctr`` (if offsets),
+      ``loss_aux_voxel_ce``, ``loss_aux_voxel_sem_scal``, ``loss_aux_voxel_geo_scal`` (if aux_logits).
+    """
+    if "logits" not in outputs:
+        raise ValueError(f"outputs: expected a 'logits' entry, got keys {sorted(outputs)}")
+    if outputs.get("offsets") is not None and gt_offsets_full is None:
+        raise ValueError("gt_offsets_full: required when outputs has 'offsets' (the regression branch)")
+    outputs = {k: outputs.get(k) for k in ("logits", "offsets", "aux_logits")}
+    total, terms = _voxdet_loss_jit(
+        outputs,
+        target_refined,
+        gt_offsets_full,
+        class_weights,
+        weights=weights,
+        fidelity=fidelity,
+        ignore_index=ignore_index,
+    )
+    return total, {k: terms[k] for k in _TERM_ORDER if k in terms}  # jit sorts dict keys; restore the released order
+
+
+@functools.partial(jax.jit, static_argnames=("weights", "fidelity", "ignore_index"))
+def _voxdet_loss_jit(outputs, target_refined, gt_offsets_full, class_weights, *, weights, fidelity, ignore_index):
+    logits = outputs["logits"]
+    terms: dict[str, jax.Array] = {}
+    terms["loss_voxel_sem_scal"] = weights.sem_scal * sem_scal_loss(logits, target_refined, ignore_index=ignore_index)
+    terms["loss_voxel_geo_scal"] = weights.geo_scal * geo_scal_loss(
+        logits, target_refined, empty_index=0, ignore_index=ignore_index
+    )
+    terms["loss_voxel_ce"] = weights.ce * weighted_cross_entropy(
+        logits, target_refined, class_weights, ignore_index=ignore_index
+    )
+    if outputs.get("offsets") is not None:
+        terms["loss_voxel_ctr"] = weights.reg * regression_loss(
+            outputs["offsets"], gt_offsets_full, target_refined, fidelity=fidelity, ignore_index=ignore_index
+        )
+    aux = outputs.get("aux_logits")
+    if aux is not None:
+        _check_logits_target(aux, target_refined, "aux_logits", "target_refined")
+        terms["loss_aux_voxel_ce"] = weights.aux_ce * weighted_cross_entropy(
+            aux, target_refined, class_weights, ignore_index=ignore_index
+        )
+        terms["loss_aux_voxel_sem_scal"] = weights.aux_sem_scal * sem_scal_loss(
+            aux, target_refined, ignore_index=ignore_index
+        )
+        terms["loss_aux_voxel_geo_scal"] = weights.aux_geo_scal * geo_scal_loss(
+            aux, target_refined, empty_index=0, ignore_index=ignore_index
+        )
+    total = sum(terms.values(), jnp.zeros((), jnp.float32))
+    return total, terms
