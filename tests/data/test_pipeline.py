@@ -1,0 +1,242 @@
+"""Input pipeline: NumPy VoxNT vs the official fixture and a loop, batches, determinism, resumption, workers,
+SemanticKITTI trees with a cache, and corrupted inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from voxdet_jax.data import pipeline as P
+from voxdet_jax.data import semantickitti as sk
+from voxdet_jax.data.lidar import downsample_labels, preprocess_points
+
+SMALL = (16, 16, 8)
+# metric range of a 16x16x8 grid of 0.2 m voxels starting at the usual origin
+SMALL_PCR = (0.0, -25.6, -2.0, 3.2, -22.4, -0.4)
+
+
+def tiny_scene(index: int) -> dict:
+    """A deterministic toy record (module level: picklable for grain workers)."""
+    rng = np.random.default_rng(1000 + index)
+    labels = rng.choice(np.array([0, 0, 1, 9, 255], np.uint8), size=SMALL)
+    lo, hi = np.array(SMALL_PCR[:3]), np.array(SMALL_PCR[3:])
+    n = 40 + 7 * index
+    xyz = lo - 0.5 + rng.random((n, 3)) * (hi - lo + 1.0)  # some outside the range
+    pts = np.concatenate([xyz, rng.random((n, 1))], axis=1).astype(np.float32)
+    return {"labels": labels, "points": pts}
+
+
+def small_config(**kw):
+    base = dict(batch_size=2, max_points=64, point_cloud_range=SMALL_PCR, occ_size=SMALL, seed=5, read_threads=1,
+                prefetch_buffer_size=2)  # fmt: skip
+    base.update(kw)
+    return P.PipelineConfig(**base)
+
+
+def take(pipe, n):
+    return [next(pipe) for _ in range(n)]
+
+
+def assert_batches_equal(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert x.keys() == y.keys()
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+
+# ---------------------------------------------------------------------------------------------------- VoxNT
+
+
+def loop_run_lengths(lab):
+    """Direct transcription of the official loop (positive run, flip for negative), channel-last."""
+    out = np.zeros((*lab.shape, 6), np.int32)
+    for c, ax in enumerate((0, 1, 2)):
+        for sign in (0, 1):
+            a = np.moveaxis(lab, ax, 0)
+            a = a[::-1] if sign else a
+            r = np.ones(a.shape, np.int32)
+            for i in range(a.shape[0] - 2, -1, -1):
+                r[i] = np.where(a[i] == a[i + 1], r[i + 1] + 1, 1)
+            r = r[::-1] if sign else r
+            out[..., 2 * c + sign] = np.moveaxis(r, 0, ax)
+    return out
+
+
+def test_voxnt_numpy_matches_official_fixture(official):
+    fx = official("voxnt")
+    for case in ("a", "b"):
+        lab = fx[f"in/{case}_label"]
+        got = P.voxnt_run_lengths_numpy(lab.astype(np.uint8))
+        np.testing.assert_array_equal(got, np.moveaxis(fx[f"out/{case}_dist"], 1, -1))
+    b = fx["in/b_label"].astype(np.uint8)
+    refined = P.refine_labels(b, P.voxnt_run_lengths_numpy(b), car_class=1, car_scale_filter_max=30)
+    np.testing.assert_array_equal(refined, fx["out/b_refined_label"])
+    assert (refined != b).any()  # the fixture exercises the filter
+
+
+def test_voxnt_numpy_matches_loop_on_edge_shapes():
+    rng = np.random.default_rng(0)
+    for shape in [(5, 1, 3), (1, 1, 1), (7, 6, 4)]:
+        lab = rng.choice(np.array([0, 1, 255], np.uint8), size=shape)
+        np.testing.assert_array_equal(P.voxnt_run_lengths_numpy(lab), loop_run_lengths(lab))
+    batch = rng.integers(0, 3, size=(2, 4, 5, 3)).astype(np.uint8)
+    got = P.voxnt_run_lengths_numpy(batch)
+    assert got.shape == (2, 4, 5, 3, 6) and got.dtype == np.int32
+    np.testing.assert_array_equal(got[1], loop_run_lengths(batch[1]))
+
+
+def test_voxnt_numpy_matches_jax_op_if_present():
+    voxnt = pytest.importorskip("voxdet_jax.ops.voxnt")
+    lab = np.random.default_rng(3).choice(np.array([0, 1, 255], np.uint8), size=(2, 8, 6, 4))
+    got = np.asarray(voxnt.run_lengths(lab))
+    np.testing.assert_array_equal(got, P.voxnt_run_lengths_numpy(lab))
+
+
+# ---------------------------------------------------------------------------------------------------- batches
+
+
+def test_batch_keys_shapes_and_values():
+    src = P.GeneratorSource(tiny_scene, 6, name="tiny")
+    pipe = P.InputPipeline(src, small_config(shuffle=False, num_epochs=1))
+    batches = list(pipe)
+    assert len(batches) == 3
+    b = batches[0]
+    assert set(b) == set(P.BATCH_KEYS)
+    assert b["points"].shape == (2, 64, 6) and b["points"].dtype == np.float32
+    assert b["grid_ind"].shape == (2, 64, 3) and b["grid_ind"].dtype == np.int32
+    assert b["point_mask"].shape == (2, 64) and b["point_mask"].dtype == bool
+    assert b["labels"].shape == (2, *SMALL) and b["labels"].dtype == np.uint8
+    np.testing.assert_array_equal(b["index"], [0, 1])
+    np.testing.assert_array_equal(b["sequence"], [-1, -1])
+    # record 0 has fewer than 64 in-range points: identical to preprocess_points (no sampling involved)
+    ref = preprocess_points(tiny_scene(0)["points"], max_points=64, point_cloud_range=SMALL_PCR, occ_size=SMALL)
+    assert ref["point_mask"].sum() < 64
+    for k in ("points", "grid_ind", "point_mask"):
+        np.testing.assert_array_equal(b[k][0], ref[k])
+    np.testing.assert_array_equal(b["labels"][1], tiny_scene(1)["labels"])
+    assert b["grid_ind"].max() < 8  # coarse grid 8x8x4
+
+
+def test_same_seed_same_batches_and_seed_changes_order():
+    src = P.GeneratorSource(tiny_scene, 10, name="tiny")
+    a = take(P.InputPipeline(src, small_config(max_points=16)), 6)
+    b = take(P.InputPipeline(src, small_config(max_points=16)), 6)
+    assert_batches_equal(a, b)
+    c = take(P.InputPipeline(src, small_config(max_points=16, seed=6)), 6)
+    assert not all(np.array_equal(x["index"], y["index"]) for x, y in zip(a, c, strict=True))
+    # points are sampled (records hold more than 16 in-range points) and the sampling is seeded
+    assert a[0]["point_mask"].all()
+    # every epoch visits each record once
+    idx = np.concatenate([x["index"] for x in a[:5]])
+    assert sorted(idx.tolist()) == list(range(10))
+
+
+def test_resume_from_saved_state_equals_uninterrupted(tmp_path):
+    src = P.GeneratorSource(tiny_scene, 7, name="tiny")
+    cfg = small_config(max_points=16)
+    uninterrupted = take(P.InputPipeline(src, cfg), 9)
+    pipe = P.InputPipeline(src, cfg)
+    first = take(pipe, 4)
+    state = pipe.iterator_state()
+    pipe.save_state(tmp_path / "state.json")
+    resumed = P.InputPipeline(src, cfg)
+    resumed.restore(state)
+    assert_batches_equal(first + take(resumed, 5), uninterrupted)
+    from_file = P.InputPipeline(src, cfg)
+    from_file.load_state(tmp_path / "state.json")
+    assert_batches_equal(take(from_file, 5), uninterrupted[4:])
+    with pytest.raises(ValueError, match="config"):
+        P.InputPipeline(src, small_config(max_points=17)).restore(state)
+
+
+def test_worker_processes_give_the_same_records():
+    """With worker processes each worker batches its own records, so compare record by record."""
+    src = P.GeneratorSource(tiny_scene, 8, name="tiny")
+    ref = list(P.InputPipeline(src, small_config(max_points=16, num_epochs=1)))
+    par = list(P.InputPipeline(src, small_config(max_points=16, num_epochs=1, worker_count=2)))
+    assert len(ref) == len(par) == 4
+
+    def by_index(batches):
+        out = {}
+        for b in batches:
+            for r, i in enumerate(b["index"].tolist()):
+                out[i] = {k: np.asarray(v[r]) for k, v in b.items()}
+        return out
+
+    a, b = by_index(ref), by_index(par)
+    assert sorted(a) == sorted(b) == list(range(8))  # one epoch, every record once
+    for i in a:
+        for k in a[i]:
+            np.testing.assert_array_equal(a[i][k], b[i][k], err_msg=f"record {i} {k}")
+
+
+def test_downsample_voxnt_and_refine_on_host():
+    src = P.GeneratorSource(tiny_scene, 2, name="tiny")
+    small = (8, 8, 4)
+    cfg = small_config(occ_size=small, label_downsample=2, voxnt="host", gt_refine=True, car_scale_filter_max=3,
+                       shuffle=False)  # fmt: skip
+    b = next(P.InputPipeline(src, cfg))
+    lab = downsample_labels(tiny_scene(0)["labels"], 2)
+    off = P.voxnt_run_lengths_numpy(lab)
+    np.testing.assert_array_equal(b["offsets"][0], off)  # from the UNrefined labels
+    refined = P.refine_labels(lab, off, car_scale_filter_max=3)
+    np.testing.assert_array_equal(b["labels"][0], refined)
+    assert (refined != lab).any() and b["offsets"].shape == (2, *small, 6)
+    with pytest.raises(ValueError, match=r"expected occ_size \(8, 8, 4\)"):
+        next(P.InputPipeline(src, small_config(occ_size=small, shuffle=False)))
+
+
+def test_config_errors():
+    with pytest.raises(ValueError, match="voxnt"):
+        P.PipelineConfig(voxnt="device")
+    with pytest.raises(ValueError, match="coarse_ratio"):
+        P.PipelineConfig(occ_size=(15, 16, 8))
+
+
+# ---------------------------------------------------------------------------------------------------- on disk
+
+
+def _write_tree(root, frames=(0, 5, 10)):
+    layout = sk.SemanticKittiLayout(root, grid_shape=SMALL)
+    for f in frames:
+        rec = tiny_scene(f)
+        raw = np.asarray(sk._labels.SEMANTIC_KITTI.learning_map_inv)[np.where(rec["labels"] == 255, 0, rec["labels"])]
+        layout.write_frame("08", f, raw_label=raw.astype(np.uint16), invalid=rec["labels"] == 255,
+                           occupancy=rec["labels"] > 0, points=rec["points"])  # fmt: skip
+    return layout
+
+
+def test_semantickitti_source_with_and_without_cache(tmp_path):
+    layout = _write_tree(tmp_path / "ds")
+    src = P.SemanticKittiSource(tmp_path / "ds", "val", grid_shape=SMALL)
+    cached = P.SemanticKittiSource(tmp_path / "ds", "val", grid_shape=SMALL, cache_dir=tmp_path / "cache")
+    assert len(src) == 3 and (tmp_path / "cache" / "index.json").is_file()
+    rec = src[1]
+    np.testing.assert_array_equal(rec["labels"], layout.load_target("08", 5))
+    np.testing.assert_array_equal(rec["labels"], tiny_scene(5)["labels"])  # round trip through the files
+    np.testing.assert_array_equal(rec["points"], tiny_scene(5)["points"])
+    assert int(rec["sequence"]) == 8 and int(rec["frame_id"]) == 5
+    cfg = small_config(shuffle=False, num_epochs=1, batch_size=1)
+    assert_batches_equal(list(P.InputPipeline(src, cfg)), list(P.InputPipeline(cached, cfg)))
+
+
+def test_corrupted_inputs_raise_naming_the_file(tmp_path):
+    layout = _write_tree(tmp_path / "ds")
+    cfg = small_config(shuffle=False, num_epochs=1, batch_size=1)
+    # truncated velodyne .bin
+    vp = layout.velodyne_path("08", 5)
+    vp.write_bytes(vp.read_bytes()[:-3])
+    src = P.SemanticKittiSource(tmp_path / "ds", "val", grid_shape=SMALL)
+    with pytest.raises(ValueError, match=r"000005\.bin.*multiple of 16"):
+        list(P.InputPipeline(src, cfg))
+    # wrong-size .label
+    lp = layout.voxel_path("08", 10, "label")
+    lp.write_bytes(lp.read_bytes() + b"\0\0")
+    with pytest.raises(ValueError, match=r"000010\.label.*expected 4096 bytes, found 4098"):
+        src[2]
+    # missing folder
+    with pytest.raises(FileNotFoundError, match="sequences"):
+        P.SemanticKittiSource(tmp_path / "nope", "val")
+    with pytest.raises(FileNotFoundError, match=r"09.*voxels"):
+        P.SemanticKittiSource(tmp_path / "ds", ["09"])

@@ -1,0 +1,462 @@
+"""The input pipeline: grain data sources, per-sample NumPy transforms, batching, checkpointable iterators.
+
+Batch (what :class:`InputPipeline` yields) - a dict of NumPy arrays, leading dim ``B = config.batch_size``:
+
+==============  ========================  =============================================================
+key             shape / dtype             meaning
+==============  ========================  =============================================================
+``points``      ``(B, P, 6)`` float32     VoxDet-L point features ``[x-cx, y-cy, z-cz, x, y, remission]``
+``grid_ind``    ``(B, P, 3)`` int32       (x, y, z) cell of each point in the feature grid
+                                          ``occ_size // coarse_ratio`` (128x128x16 official)
+``point_mask``  ``(B, P)`` bool           False on padding rows (which hold zeros)
+``labels``      ``(B, X, Y, Z)`` uint8    target, learning ids with 255 = ignore, ``(X, Y, Z) = occ_size``;
+                                          **refined** (long cars -> 255) when ``gt_refine=True``
+``offsets``     ``(B, X, Y, Z, 6)`` int32 only with ``voxnt="host"``: VoxNT run lengths
+                                          (x+, x-, y+, y-, z+, z-) of the **unrefined** labels
+``index``       ``(B,)`` int64            record index in the source
+``sequence``    ``(B,)`` int32            sequence number (-1 for generated records)
+``frame_id``    ``(B,)`` int32            frame number (the record index for generated records)
+==============  ========================  =============================================================
+
+``P = config.max_points`` (always fixed in batches). A record without points gives all-zero ``points`` /
+``grid_ind`` and an all-False ``point_mask``.
+
+Sources (grain ``RandomAccessDataSource`` protocol: ``__len__``, ``__getitem__``, ``__repr__``; picklable for
+workers):
+
+* :class:`SemanticKittiSource` - a SemanticKITTI-layout tree (real, or synthetic from ``voxdet-jax synth``):
+  targets from ``voxels/*.label|.invalid`` (or a :mod:`voxdet_jax.data.cache` label cache), points from
+  ``velodyne/*.bin``.
+* :class:`GeneratorSource` - any picklable callable ``index -> dict(labels=(X,Y,Z) uint8, points=(N,4) float32)``
+  (or an object with ``.labels`` / ``.points``, e.g. ``voxdet_jax.data.synthetic.generate_scene``'s result);
+  :func:`synthetic_source` wraps ``generate_scene(seed + index, ...)``.
+
+Transforms (pure NumPy, in workers): label downsampling (LMSCNet rule, small presets), LiDAR preprocessing to a
+fixed P (grain ``RandomMap``: the sampling rng is derived by grain from the seed and the record, so results are
+deterministic and independent of worker count), optional host-side VoxNT + GT refinement (``official_voxdet.md``
+§6: regression targets from the unrefined labels, cars with a run > ``car_scale_filter_max`` on any axis set to
+255 in the classification target). The NumPy VoxNT here is a vectorised closed form (segment ends via running
+min/max), tested against the official fixture.
+
+Resumption: ``state = pipe.iterator_state()`` (a JSON-able dict holding grain's iterator state) and
+``pipe.restore(state)`` continue exactly where the saved iterator was. Grain refuses a state saved with a
+different sampler or source ``repr``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import grain
+import numpy as np
+
+from voxdet_jax.data import labels as _labels
+from voxdet_jax.data.lidar import downsample_labels, grid_geometry, preprocess_points
+from voxdet_jax.data.semantickitti import GRID_SHAPE, POINT_CLOUD_RANGE, SemanticKittiLayout
+
+BATCH_KEYS: tuple[str, ...] = ("points", "grid_ind", "point_mask", "labels", "index", "sequence", "frame_id")
+"""Keys of every batch; ``offsets`` is added with ``voxnt="host"``."""
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# NumPy VoxNT (host side)
+
+
+def voxnt_run_lengths_numpy(labels: np.ndarray) -> np.ndarray:
+    """VoxNT run lengths on the host, channel-last: ``(..., X, Y, Z)`` -> int32 ``(..., X, Y, Z, 6)``.
+
+    Channel order (x+, x-, y+, y-, z+, z-). ``R+[i]`` = number of consecutive voxels with the same label from
+    ``i`` to the end of its run along +axis, counting ``i`` itself (so >= 1; the volume border ends a run);
+    ``R-`` likewise towards -axis. Every value is a class, 0 and 255 included.
+
+    Official counterpart: ``compute_all_direction_distances`` (a reverse loop; channel-first ``(B, 6, X, Y, Z)``
+    there). JAX op: ``voxdet_jax.ops.voxnt.run_lengths``. Hand-written closed form: run ends/starts found with
+    ``np.minimum.accumulate`` / ``np.maximum.accumulate`` over change positions.
+    """
+    labels = np.asarray(labels)
+    if labels.ndim < 3:
+        raise ValueError(f"labels: expected shape (..., X, Y, Z), got {labels.shape}")
+    nd = labels.ndim
+    out = np.empty((*labels.shape, 6), np.int32)
+    for c, ax in enumerate((nd - 3, nd - 2, nd - 1)):
+        n = labels.shape[ax]
+        idx_shape = [1] * nd
+        idx_shape[ax] = n
+        idx = np.arange(n, dtype=np.int32).reshape(idx_shape)
+        diff = np.diff(labels, axis=ax) != 0  # change between j and j+1 (size n-1 along ax)
+        pad_true = np.ones(tuple(1 if a == ax else s for a, s in enumerate(labels.shape)), bool)
+        is_end = np.concatenate([diff, pad_true], axis=ax)  # j is the last voxel of its run
+        is_start = np.concatenate([pad_true, diff], axis=ax)  # j is the first voxel of its run
+        end = np.flip(np.minimum.accumulate(np.flip(np.where(is_end, idx, n), ax), axis=ax), ax)
+        start = np.maximum.accumulate(np.where(is_start, idx, -1), axis=ax)
+        out[..., 2 * c] = end - idx + 1
+        out[..., 2 * c + 1] = idx - start + 1
+    return out
+
+
+def refine_labels(
+    labels: np.ndarray,
+    offsets: np.ndarray,
+    *,
+    car_class: int = 1,
+    car_scale_filter_max: int | Sequence[int] = 30,
+) -> np.ndarray:
+    """GT refinement (``use_gt_refine``): car voxels with ``len_a = a+ + a- > max_a`` on any axis -> 255.
+
+    Args:
+      labels: uint8 ``(..., X, Y, Z)``; offsets: int ``(..., X, Y, Z, 6)`` from :func:`voxnt_run_lengths_numpy`
+        of the same (unrefined) labels.
+      car_class: the class filtered (1 = car in SemanticKITTI).
+      car_scale_filter_max: per-axis thresholds (x, y, z) or one int; strict ``>`` as in the official code
+        (``len = run + 1``).
+
+    Returns a refined copy (uint8). Official counterpart: the ``use_gt_refine`` block of ``VoxDetLiDAR``.
+    """
+    labels = np.asarray(labels)
+    if offsets.shape != (*labels.shape, 6):
+        raise ValueError(f"offsets: expected shape {(*labels.shape, 6)}, got {offsets.shape}")
+    mx = np.broadcast_to(np.asarray(car_scale_filter_max), (3,))
+    lens = offsets[..., 0::2] + offsets[..., 1::2]
+    too_long = (lens > mx).any(-1)
+    out = labels.astype(np.uint8, copy=True)
+    out[(labels == car_class) & too_long] = _labels.IGNORE
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Sources
+
+
+def _record(labels: np.ndarray, points: np.ndarray | None, *, index: int, sequence: int, frame_id: int) -> dict:
+    rec = {
+        "labels": np.asarray(labels),
+        "index": np.int64(index),
+        "sequence": np.int32(sequence),
+        "frame_id": np.int32(frame_id),
+    }
+    if points is not None:
+        rec["points"] = np.asarray(points, np.float32)
+    return rec
+
+
+class SemanticKittiSource:
+    """Random-access source over a SemanticKITTI-layout tree (grain ``RandomAccessDataSource``).
+
+    Args:
+      root: folder holding ``sequences/``.
+      split: ``"train"`` / ``"val"`` / ``"test"`` or a list of sequences (e.g. ``["00", "01"]``).
+      grid_shape: voxel grid of the files.
+      labelset: class table (SemanticKITTI).
+      cache_dir: optional label cache folder (:func:`voxdet_jax.data.cache.open_or_build_label_cache`; built
+        on first use, validated against the frame list after).
+      with_points: read ``velodyne/*.bin`` (False for label-only uses).
+      with_labels: read targets (False for the test split, which has no ``.label``).
+
+    Records: ``labels`` uint8 ``grid_shape`` (remap + invalid -> 255), ``points`` float32 ``(N, 4)``,
+    ``index``, ``sequence``, ``frame_id``.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str | Sequence[str],
+        *,
+        grid_shape: Sequence[int] = GRID_SHAPE,
+        labelset: _labels.LabelSet | str = _labels.SEMANTIC_KITTI,
+        cache_dir: str | os.PathLike | None = None,
+        with_points: bool = True,
+        with_labels: bool = True,
+    ) -> None:
+        self.layout = SemanticKittiLayout(root, grid_shape=grid_shape, labelset=labelset)
+        self.split = split if isinstance(split, str) else tuple(split)
+        self.frames = self.layout.frame_list(self.split)
+        if not self.frames:
+            raise FileNotFoundError(f"no frames (voxels/*.bin) for split {self.split!r} under {str(root)!r}")
+        self.with_points = with_points
+        self.with_labels = with_labels
+        self.cache = None
+        if cache_dir is not None and with_labels:
+            from voxdet_jax.data.cache import open_or_build_label_cache
+
+            self.cache = open_or_build_label_cache(self.layout, cache_dir, self.frames)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __repr__(self) -> str:
+        return (
+            f"SemanticKittiSource(root={str(self.layout.root)!r}, split={self.split!r}, frames={len(self)}, "
+            f"grid_shape={self.layout.grid_shape}, cache={self.cache is not None})"
+        )
+
+    def __getitem__(self, index: int) -> dict:
+        seq, frame = self.frames[int(index)]
+        if not self.with_labels:
+            labels = np.zeros(self.layout.grid_shape, np.uint8)
+        elif self.cache is not None:
+            labels = self.cache[int(index)]
+        else:
+            labels = self.layout.load_target(seq, frame)
+        points = self.layout.load_points(seq, frame) if self.with_points else None
+        return _record(labels, points, index=int(index), sequence=int(seq), frame_id=int(frame))
+
+
+class GeneratorSource:
+    """Source over a callable ``index -> record`` (in-memory generation, e.g. synthetic scenes).
+
+    Args:
+      fn: picklable callable (module-level function or ``functools.partial``) returning a dict with
+        ``labels`` (X, Y, Z) uint8 and ``points`` (N, 4) float32, or an object with those attributes.
+      num_records: dataset length.
+      name: used in ``repr`` (grain checks the repr when restoring a state), default ``repr(fn)``.
+    """
+
+    def __init__(self, fn: Callable[[int], Any], num_records: int, *, name: str | None = None) -> None:
+        if int(num_records) <= 0:
+            raise ValueError(f"num_records: expected a positive int, got {num_records}")
+        self.fn = fn
+        self.num_records = int(num_records)
+        self.name = name if name is not None else repr(fn)
+
+    def __len__(self) -> int:
+        return self.num_records
+
+    def __repr__(self) -> str:
+        return f"GeneratorSource({self.name}, num_records={self.num_records})"
+
+    def __getitem__(self, index: int) -> dict:
+        index = int(index)
+        out = self.fn(index)
+        get = out.get if isinstance(out, dict) else lambda k, d=None: getattr(out, k, d)
+        labels = get("labels")
+        if labels is None:
+            raise ValueError(f"{self!r}: record {index} has no 'labels'")
+        return _record(labels, get("points"), index=index, sequence=-1, frame_id=index)
+
+
+def _synthetic_record(index: int, *, seed: int, kwargs: tuple) -> dict:
+    from voxdet_jax.data.synthetic import generate_scene
+
+    scene = generate_scene(seed + index, **dict(kwargs))
+    return {"labels": scene.labels, "points": scene.points}
+
+
+def synthetic_source(num_records: int, *, seed: int = 0, **generate_kwargs: Any) -> GeneratorSource:
+    """:class:`GeneratorSource` of ``voxdet_jax.data.synthetic.generate_scene(seed + index, **generate_kwargs)``."""
+    kw = tuple(sorted(generate_kwargs.items()))
+    fn = functools.partial(_synthetic_record, seed=int(seed), kwargs=kw)
+    return GeneratorSource(fn, num_records, name=f"synthetic(seed={seed}, {dict(kw)})")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Config and transforms
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """Input pipeline settings.
+
+    Attributes:
+      batch_size: per-process batch size B.
+      max_points: fixed P per sample (sampling without replacement above, padding below).
+      point_cloud_range: metric range of the grid ``(x_min, y_min, z_min, x_max, y_max, z_max)``.
+      occ_size: label grid (X, Y, Z) the model sees (after ``label_downsample``).
+      coarse_ratio: label voxels per feature voxel (feature grid = ``occ_size // coarse_ratio``).
+      label_downsample: LMSCNet downsampling factor applied to source labels (1 = none; 2 for a
+        128x128x16 preset read from 256x256x32 files).
+      voxnt: ``"off"`` (compute on device from ``labels``) or ``"host"`` (add ``offsets`` here).
+      gt_refine: set long cars to 255 in ``labels`` (training only; needs no ``voxnt="host"``).
+      car_class, car_scale_filter_max: GT refinement parameters (official: 1, 30; in label voxels).
+      shuffle, seed, num_epochs: sampler (``num_epochs=None`` = repeat forever).
+      drop_remainder: drop the last incomplete batch (keeps shapes static).
+      worker_count, worker_buffer_size: grain multiprocessing (0 = in the main process). With workers, each
+        worker batches its own share of the sampled records, so batch composition depends on
+        ``worker_count`` (each record's content does not); a state restores only at the same worker count.
+      read_threads, prefetch_buffer_size: grain ``ReadOptions`` per process (grain's defaults, 16 threads and
+        500 records read ahead, would hold ~1 GB of full-size labels; these are small on purpose).
+      shard_by_jax_process: give each JAX process its own shard (multi-host).
+    """
+
+    batch_size: int = 1
+    max_points: int = 65536
+    point_cloud_range: tuple[float, ...] = POINT_CLOUD_RANGE
+    occ_size: tuple[int, int, int] = GRID_SHAPE
+    coarse_ratio: int = 2
+    label_downsample: int = 1
+    voxnt: str = "off"
+    gt_refine: bool = False
+    car_class: int = 1
+    car_scale_filter_max: int = 30
+    shuffle: bool = True
+    seed: int = 0
+    num_epochs: int | None = None
+    drop_remainder: bool = True
+    worker_count: int = 0
+    worker_buffer_size: int = 1
+    read_threads: int = 2
+    prefetch_buffer_size: int = 8
+    shard_by_jax_process: bool = False
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size: expected >= 1, got {self.batch_size}")
+        if self.max_points is None or self.max_points < 1:
+            raise ValueError(f"max_points: expected a positive int, got {self.max_points}")
+        if self.voxnt not in ("off", "host"):
+            raise ValueError(f"voxnt: expected 'off' or 'host', got {self.voxnt!r}")
+        if self.label_downsample < 1:
+            raise ValueError(f"label_downsample: expected >= 1, got {self.label_downsample}")
+        grid_geometry(self.point_cloud_range, self.occ_size, self.coarse_ratio)  # validates
+
+
+class _PrepareLabels(grain.transforms.Map):
+    """Downsample (optional), check the shape, VoxNT + refinement (optional)."""
+
+    def __init__(self, config: PipelineConfig) -> None:
+        self.config = config
+
+    def map(self, element: dict) -> dict:
+        cfg = self.config
+        el = dict(element)
+        labels = np.asarray(el["labels"])
+        if labels.dtype != np.uint8:
+            if not np.issubdtype(labels.dtype, np.integer) or labels.min() < 0 or labels.max() > 255:
+                raise ValueError(f"record {int(el['index'])}: labels must be integers in 0..255, got {labels.dtype}")
+            labels = labels.astype(np.uint8)
+        if cfg.label_downsample > 1:
+            labels = downsample_labels(labels, cfg.label_downsample)
+        if labels.shape != tuple(cfg.occ_size):
+            raise ValueError(
+                f"record {int(el['index'])}: labels have shape {labels.shape} after downsampling by "
+                f"{cfg.label_downsample}, expected occ_size {tuple(cfg.occ_size)}"
+            )
+        if cfg.voxnt == "host" or cfg.gt_refine:
+            offsets = voxnt_run_lengths_numpy(labels)
+            if cfg.voxnt == "host":
+                el["offsets"] = offsets
+            if cfg.gt_refine:
+                labels = refine_labels(
+                    labels, offsets, car_class=cfg.car_class, car_scale_filter_max=cfg.car_scale_filter_max
+                )
+        el["labels"] = labels
+        return el
+
+
+class _PreprocessPoints(grain.transforms.RandomMap):
+    """VoxDet-L point preprocessing to ``max_points`` (rng from grain, per record)."""
+
+    def __init__(self, config: PipelineConfig) -> None:
+        self.config = config
+
+    def random_map(self, element: dict, rng: np.random.Generator) -> dict:
+        cfg = self.config
+        el = dict(element)
+        pts = el.pop("points", None)
+        if pts is None:
+            pts = np.zeros((0, 4), np.float32)
+        out = preprocess_points(
+            pts,
+            max_points=cfg.max_points,
+            rng=rng,
+            point_cloud_range=cfg.point_cloud_range,
+            occ_size=cfg.occ_size,
+            coarse_ratio=cfg.coarse_ratio,
+        )
+        el.update(out)
+        return el
+
+
+def make_operations(config: PipelineConfig) -> list:
+    """The grain operations of the pipeline: labels, points, then ``Batch``."""
+    return [
+        _PrepareLabels(config),
+        _PreprocessPoints(config),
+        grain.transforms.Batch(config.batch_size, drop_remainder=config.drop_remainder),
+    ]
+
+
+def make_data_loader(source: Any, config: PipelineConfig) -> grain.DataLoader:
+    """A ``grain.DataLoader`` over ``source`` with the pipeline's sampler and operations."""
+    shard = (
+        grain.sharding.ShardByJaxProcess(drop_remainder=True)
+        if config.shard_by_jax_process
+        else grain.sharding.NoSharding()
+    )
+    sampler = grain.samplers.IndexSampler(
+        num_records=len(source),
+        shard_options=shard,
+        shuffle=config.shuffle,
+        num_epochs=config.num_epochs,
+        seed=config.seed,
+    )
+    return grain.DataLoader(
+        data_source=source,
+        sampler=sampler,
+        operations=make_operations(config),
+        worker_count=config.worker_count,
+        worker_buffer_size=config.worker_buffer_size,
+        read_options=grain.ReadOptions(
+            num_threads=config.read_threads, prefetch_buffer_size=config.prefetch_buffer_size
+        ),
+    )
+
+
+class InputPipeline:
+    """Iterable of batches (see the module docstring for the keys) with checkpointable state.
+
+    ``for batch in pipe`` / ``next(pipe)``; ``pipe.iterator_state()`` -> JSON-able dict;
+    ``pipe.restore(state)`` continues from it (a fresh pipeline built with the same source and config).
+    """
+
+    def __init__(self, source: Any, config: PipelineConfig = PipelineConfig()) -> None:
+        self.source = source
+        self.config = config
+        self.loader = make_data_loader(source, config)
+        self._it: Any = None
+
+    def __iter__(self) -> InputPipeline:
+        if self._it is None:
+            self._it = iter(self.loader)
+        return self
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        if self._it is None:
+            self._it = iter(self.loader)
+        return next(self._it)
+
+    def iterator_state(self) -> dict[str, Any]:
+        """``{"grain": <grain iterator state, str>, "config": <asdict(config)>}`` (JSON-serialisable)."""
+        if self._it is None:
+            self._it = iter(self.loader)
+        raw = self._it.get_state()
+        return {"grain": raw.decode() if isinstance(raw, bytes) else raw, "config": _config_json(self.config)}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Continue from a state returned by :meth:`iterator_state` (raises ``ValueError`` on a config mismatch)."""
+        if state.get("config") is not None and state["config"] != _config_json(self.config):
+            raise ValueError(
+                f"state: saved with pipeline config {state['config']}, this pipeline has {_config_json(self.config)}"
+            )
+        self._it = iter(self.loader)
+        raw = state["grain"]
+        self._it.set_state(raw.encode() if isinstance(raw, str) else raw)
+
+    def save_state(self, path: str | os.PathLike) -> Path:
+        """Write :meth:`iterator_state` as JSON (atomic)."""
+        from voxdet_jax.io_utils import atomic_write_text
+
+        return atomic_write_text(path, json.dumps(self.iterator_state()))
+
+    def load_state(self, path: str | os.PathLike) -> None:
+        """:meth:`restore` from a JSON file written by :meth:`save_state`."""
+        self.restore(json.loads(Path(path).read_text()))
+
+
+def _config_json(config: PipelineConfig) -> dict[str, Any]:
+    return json.loads(json.dumps(dataclasses.asdict(config)))
