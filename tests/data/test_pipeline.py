@@ -240,3 +240,24 @@ def test_corrupted_inputs_raise_naming_the_file(tmp_path):
         P.SemanticKittiSource(tmp_path / "nope", "val")
     with pytest.raises(FileNotFoundError, match=r"09.*voxels"):
         P.SemanticKittiSource(tmp_path / "ds", ["09"])
+
+
+def test_synthetic_tree_and_generator_agree(tmp_path):
+    """A tree written by the synthetic writer reads back (through the official-format readers) to the same
+    targets the in-memory generator yields."""
+    from voxdet_jax.data.synthetic import frame_seed, generate_scene, write_sequences
+
+    grid = (64, 64, 16)
+    write_sequences(tmp_path / "tree", "08:2", seed=0, progress=False, grid_shape=grid, num_scan_positions=2)
+    src = P.SemanticKittiSource(tmp_path / "tree", "val", grid_shape=grid)
+    assert [f for _, f in src.frames] == ["000000", "000005"]
+    scene = generate_scene(frame_seed(0, "08", 1), grid_shape=grid, num_scan_positions=2)
+    np.testing.assert_array_equal(src[1]["labels"], scene.labels)
+    np.testing.assert_array_equal(src[1]["points"], scene.points)
+    gen = P.synthetic_source(2, seed=frame_seed(0, "08", 1), grid_shape=grid, num_scan_positions=2)
+    np.testing.assert_array_equal(gen[0]["labels"], scene.labels)
+    pcr = (0.0, -6.4, -2.0, 12.8, 6.4, 1.2)  # the 64x64x16 crop of the 0.2 m grid, sensor at (0, 32, 10)
+    cfg = P.PipelineConfig(batch_size=2, max_points=2048, point_cloud_range=pcr, occ_size=grid, shuffle=False,
+                           num_epochs=1, read_threads=1, prefetch_buffer_size=2)  # fmt: skip
+    b = next(P.InputPipeline(src, cfg))
+    assert b["point_mask"].all() and b["grid_ind"].max(axis=(0, 1)).tolist() <= [31, 31, 7]
