@@ -261,3 +261,30 @@ def test_synthetic_tree_and_generator_agree(tmp_path):
                            num_epochs=1, read_threads=1, prefetch_buffer_size=2)  # fmt: skip
     b = next(P.InputPipeline(src, cfg))
     assert b["point_mask"].all() and b["grid_ind"].max(axis=(0, 1)).tolist() <= [31, 31, 7]
+
+
+def test_kitti360_source(tmp_path):
+    from voxdet_jax.data import kitti360 as k3
+
+    grid = (8, 8, 4)
+    layout = k3.Kitti360Layout(tmp_path, label_root=tmp_path / "labels", grid_shape=grid)
+    drive = k3.drive_name(9)
+    raw = np.zeros(grid, np.uint16)
+    raw[0] = 52  # other-structure, kept by KITTI-360
+    inv = np.zeros(grid, np.uint8)
+    inv[0, 0, 0] = inv[7, 7, 3] = 1
+    sk.write_label(layout.voxel_path(drive, 0, "label"), raw)
+    layout.voxel_path(drive, 0, "invalid").write_bytes(inv.tobytes())
+    sk.write_bitfile(layout.voxel_path(drive, 0, "bin"), raw > 0)
+    sk.write_points(layout.velodyne_path(drive, 0), np.zeros((3, 4), np.float32))
+    src = P.Kitti360Source(tmp_path, "test", grid_shape=grid, with_points=True)
+    rec = src[0]
+    np.testing.assert_array_equal(rec["labels"], k3.make_target(raw, inv))
+    assert rec["labels"][0, 0, 0] == 17 and rec["labels"][7, 7, 3] == 255
+    assert int(rec["sequence"]) == 9 and rec["points"].shape == (3, 4)
+    (tmp_path / "labels" / drive).mkdir(parents=True)
+    np.save(layout.preprocessed_path(drive, 0), np.full(grid, 7, np.float32))
+    pre = P.Kitti360Source(tmp_path, "test", grid_shape=grid, label_root=tmp_path / "labels")
+    assert (pre[0]["labels"] == 7).all() and "points" not in pre[0]
+    with pytest.raises(ValueError, match="cache_dir"):
+        P.Kitti360Source(tmp_path, "test", grid_shape=grid, label_root=tmp_path / "labels", cache_dir=tmp_path / "c")

@@ -27,6 +27,7 @@ workers):
 * :class:`SemanticKittiSource` - a SemanticKITTI-layout tree (real, or synthetic from ``voxdet-jax synth``):
   targets from ``voxels/*.label|.invalid`` (or a :mod:`voxdet_jax.data.cache` label cache), points from
   ``velodyne/*.bin``.
+* :class:`Kitti360Source` - an SSCBench-KITTI-360 tree (raw voxel files or the preprocessed ``_1_1.npy``).
 * :class:`GeneratorSource` - any picklable callable ``index -> dict(labels=(X,Y,Z) uint8, points=(N,4) float32)``
   (or an object with ``.labels`` / ``.points``, e.g. ``voxdet_jax.data.synthetic.generate_scene``'s result);
   :func:`synthetic_source` wraps ``generate_scene(seed + index, ...)``.
@@ -205,6 +206,70 @@ class SemanticKittiSource:
             labels = self.layout.load_target(seq, frame)
         points = self.layout.load_points(seq, frame) if self.with_points else None
         return _record(labels, points, index=int(index), sequence=int(seq), frame_id=int(frame))
+
+
+class Kitti360Source(SemanticKittiSource):
+    """Random-access source over an SSCBench-KITTI-360 tree (same record format as :class:`SemanticKittiSource`).
+
+    Args:
+      root: dataset root holding ``data_2d_raw/`` (and ``data_3d_raw/`` for points).
+      split: ``"train"`` / ``"val"`` / ``"test"`` (SSCBench drives) or a list of drives.
+      label_root: folder of preprocessed ``<drive>/NNNNNN_1_1.npy``; when given, targets are read from there
+        (what VoxDet trains on), else built from the raw voxel files with SSCBench's rule
+        (:func:`voxdet_jax.data.kitti360.make_target`).
+      with_points: read ``data_3d_raw/<drive>/velodyne_points/data/*.bin`` (off by default: VoxDet's KITTI-360
+        model is camera-only).
+
+    ``sequence`` in the records is the drive number (9 for ``2013_05_28_drive_0009_sync``).
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str | Sequence[str],
+        *,
+        label_root: str | os.PathLike | None = None,
+        grid_shape: Sequence[int] = GRID_SHAPE,
+        cache_dir: str | os.PathLike | None = None,
+        with_points: bool = False,
+        with_labels: bool = True,
+    ) -> None:
+        from voxdet_jax.data.kitti360 import Kitti360Layout
+
+        if label_root is not None and cache_dir is not None:
+            raise ValueError("cache_dir: not used with label_root (the preprocessed _1_1.npy already are a cache)")
+        self.layout = Kitti360Layout(root, label_root=label_root, grid_shape=grid_shape)  # type: ignore[assignment]
+        self.split = split if isinstance(split, str) else tuple(split)
+        self.frames = self.layout.frame_list(self.split)
+        if not self.frames:
+            raise FileNotFoundError(f"no frames (voxels/*.bin) for split {self.split!r} under {str(root)!r}")
+        self.with_points = with_points
+        self.with_labels = with_labels
+        self.cache = None
+        if cache_dir is not None and with_labels:
+            from voxdet_jax.data.cache import open_or_build_label_cache
+
+            self.cache = open_or_build_label_cache(self.layout, cache_dir, self.frames)
+
+    def __repr__(self) -> str:
+        return (
+            f"Kitti360Source(root={str(self.layout.root)!r}, split={self.split!r}, frames={len(self)}, "
+            f"label_root={self.layout.label_root!r}, cache={self.cache is not None})"
+        )
+
+    def __getitem__(self, index: int) -> dict:
+        drive, frame = self.frames[int(index)]
+        if not self.with_labels:
+            labels = np.zeros(self.layout.grid_shape, np.uint8)
+        elif self.cache is not None:
+            labels = self.cache[int(index)]
+        elif self.layout.label_root is not None:
+            labels = self.layout.load_preprocessed(drive, frame)
+        else:
+            labels = self.layout.load_target(drive, frame)
+        points = self.layout.load_points(drive, frame) if self.with_points else None
+        seq = int(drive.split("_drive_")[1][:4])
+        return _record(labels, points, index=int(index), sequence=seq, frame_id=int(frame))
 
 
 class GeneratorSource:
