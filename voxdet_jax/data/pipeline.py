@@ -33,8 +33,8 @@ workers):
   :func:`synthetic_source` wraps ``generate_scene(seed + index, ...)``.
 
 Transforms (pure NumPy, in workers): label downsampling (LMSCNet rule, small presets), LiDAR preprocessing to a
-fixed P (grain ``RandomMap``: the sampling rng is derived by grain from the seed and the record, so results are
-deterministic and independent of worker count), optional host-side VoxNT + GT refinement (``official_voxdet.md``
+fixed P (grain ``RandomMap``: the sampling rng is derived by grain from the seed and the record, so each record's
+content is deterministic and independent of worker count; batch composition does depend on ``worker_count``), optional host-side VoxNT + GT refinement (``official_voxdet.md``
 §6: regression targets from the unrefined labels, cars with a run > ``car_scale_filter_max`` on any axis set to
 255 in the classification target). The NumPy VoxNT here is a vectorised closed form (segment ends via running
 min/max), tested against the official fixture.
