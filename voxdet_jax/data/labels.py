@@ -287,9 +287,7 @@ class LabelSet:
         )
 
 
-SEMANTIC_KITTI: LabelSet = LabelSet.from_rows(
-    "semantickitti", _SEMANTIC_KITTI_ROWS, _SEMANTIC_KITTI_FREQUENCIES
-)
+SEMANTIC_KITTI: LabelSet = LabelSet.from_rows("semantickitti", _SEMANTIC_KITTI_ROWS, _SEMANTIC_KITTI_FREQUENCIES)
 KITTI360: LabelSet = LabelSet.from_rows("kitti360", _KITTI360_ROWS, _KITTI360_FREQUENCIES)
 
 SEMANTIC_KITTI_CLASSES: tuple[str, ...] = SEMANTIC_KITTI.class_names
