@@ -134,7 +134,9 @@ def weighted_cross_entropy(
     logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
     valid = target != ignore_index
     safe_t = jnp.where(valid, target, 0).astype(jnp.int32)
-    nll = -jnp.take_along_axis(logp, safe_t[..., None], axis=-1)[..., 0]
+    # one-hot contraction instead of take_along_axis: fuses with the log-softmax (no gather, no index constant)
+    onehot = safe_t[..., None] == jnp.arange(num_classes, dtype=safe_t.dtype)
+    nll = -jnp.sum(jnp.where(onehot, logp, 0.0), axis=-1)
     w = jnp.where(valid, class_weights.astype(jnp.float32)[safe_t], 0.0)
     return _safe_div(jnp.sum(w * nll), jnp.sum(w))
 
@@ -166,15 +168,15 @@ def sem_scal_loss(logits: jax.Array, target: jax.Array, ignore_index: int = IGNO
     num_classes = logits.shape[-1]
     probs = _class_probs(logits).reshape(-1, num_classes)  # (N, C)
     y = target.reshape(-1)
-    valid = (y != ignore_index).astype(jnp.float32)  # (N,)
-    onehot = (y[:, None] == jnp.arange(num_classes, dtype=y.dtype)[None, :]).astype(jnp.float32)  # (N, C)
-    t = onehot * valid[:, None]  # masked one-hot
-    not_t = (1.0 - onehot) * valid[:, None]  # masked (1 - t)
-    sum_t = jnp.sum(t, axis=0)  # (C,)
-    sum_not_t = jnp.sum(not_t, axis=0)
-    nominator = jnp.sum(probs * t, axis=0)
-    sum_p = jnp.sum(probs * valid[:, None], axis=0)
-    spec_num = jnp.sum((1.0 - probs) * not_t, axis=0)
+    valid = y != ignore_index  # (N,)
+    classes = jnp.arange(num_classes, dtype=y.dtype)
+    t = (y[:, None] == classes[None, :]) & valid[:, None]  # masked one-hot, (N, C) bool (fused, never stored)
+    sum_t = jnp.sum(t, axis=0, dtype=jnp.int32).astype(jnp.float32)  # (C,) exact counts
+    sum_not_t = jnp.sum(valid, dtype=jnp.int32).astype(jnp.float32) - sum_t
+    nominator = jnp.sum(jnp.where(t, probs, 0.0), axis=0)
+    sum_p = jnp.sum(jnp.where(valid[:, None], probs, 0.0), axis=0)
+    # sum (1 - P)(1 - t) over valid voxels = sum (1 - t) - (sum P - sum P t): one fewer pass over (N, C)
+    spec_num = sum_not_t - (sum_p - nominator)
 
     present = sum_t > 0
     loss_prec = jnp.where(sum_p > 0, bce_target_one(_safe_div(nominator, sum_p)), 0.0)
