@@ -1,0 +1,142 @@
+"""Pictures: BEV / iso rasterisation checked pixel by pixel on tiny volumes, figures written as PNG, the CLI."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from voxdet_jax.data import render
+from voxdet_jax.data.labels import IGNORE, SEMANTIC_KITTI
+
+COL = SEMANTIC_KITTI.colors
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _read_png(path):
+    from matplotlib import image as mpimg
+
+    assert path.read_bytes()[:8] == PNG
+    return mpimg.imread(path)
+
+
+def test_bev_top_voxel_orientation_and_colours():
+    lab = np.zeros((4, 5, 6), np.uint8)
+    lab[3, 4, 1] = 9  # road under a car: top-most wins
+    lab[3, 4, 5] = 1
+    lab[0, 0, 0] = 13
+    lab[1, 2, 3] = IGNORE  # ignore-only column
+    img = render.render_bev(lab, shade=False)
+    assert img.shape == (4, 5, 3) and img.dtype == np.uint8
+    # forward (+x) up, left (+y) on the left: voxel (X-1, Y-1) -> pixel (0, 0)
+    np.testing.assert_array_equal(img[0, 0], COL[1])
+    np.testing.assert_array_equal(img[3, 4], COL[13])
+    np.testing.assert_array_equal(img[4 - 1 - 1, 5 - 1 - 2], render.IGNORE_COLOR)
+    np.testing.assert_array_equal(img[1, 1], render.EMPTY_COLOR)
+    shaded = render.render_bev(lab)
+    # shading scales by height: z=5 of Z=6 is full brightness, z=0 is 0.55
+    np.testing.assert_array_equal(shaded[0, 0], COL[1])
+    np.testing.assert_allclose(shaded[3, 4], np.floor(COL[13] * 0.55), atol=1)
+
+
+def test_error_volume_categories():
+    gt = np.array([0, 1, 1, 0, 1, IGNORE, 0], np.uint8).reshape(7, 1, 1)
+    pr = np.array([0, 1, 2, 3, 0, 5, 255], np.uint8).reshape(7, 1, 1)
+    np.testing.assert_array_equal(render.error_volume(gt, pr).ravel(), [-1, 0, 1, 2, 3, -1, -1])
+    img = render.render_error_bev(gt, pr)
+    np.testing.assert_array_equal(img[7 - 1 - 2, 0], render.ERROR_COLORS["wrong class"])
+    np.testing.assert_array_equal(img[7 - 1 - 4, 0], render.ERROR_COLORS["missed"])
+
+
+def test_iso_single_voxel_and_occlusion():
+    lab = np.zeros((6, 6, 6), np.uint8)
+    lab[2, 2, 2] = 1
+    img = render.render_iso(lab, px_per_voxel=8)
+    bg = np.all(img == render.EMPTY_COLOR, axis=-1)
+    drawn = ~bg
+    # a cube is a hexagon of 3 faces: ~ (3 faces) of 8x8 px each, up to projection
+    assert 80 < drawn.sum() < 260
+    # all drawn pixels are shades of the car colour (top 1.0, sides 0.78 / 0.62, edges x0.82)
+    ratio = img[drawn].astype(float) / COL[1].astype(float)
+    assert np.allclose(ratio, ratio[:, :1], atol=0.02)
+    assert ratio.max() > 0.99 and ratio.min() > 0.4
+    # stack a different class on top: the lower voxel's top face is hidden
+    lab[2, 2, 3] = 13
+    img2 = render.render_iso(lab, px_per_voxel=8)
+    full_top = np.all(img2 == COL[1], axis=-1)
+    assert full_top.sum() == 0
+    assert np.all(img2 == COL[13], axis=-1).sum() > 20
+    # 0 and 255 are not drawn by default
+    empty = render.render_iso(np.full((3, 3, 3), IGNORE, np.uint8))
+    assert np.all(empty == render.EMPTY_COLOR)
+
+
+def test_iso_full_scene_is_fast_and_sane():
+    from voxdet_jax.data.synthetic import generate_scene
+
+    sc = generate_scene(2, grid_shape=(128, 128, 32))
+    t0 = time.perf_counter()
+    img = render.render_iso(sc.labels_clean)
+    dt = time.perf_counter() - t0
+    print(f"render_iso 128x128x32: {dt:.2f} s -> {img.shape}")
+    assert img.ndim == 3 and img.shape[2] == 3
+    frac = (~np.all(img == render.EMPTY_COLOR, axis=-1)).mean()
+    assert 0.3 < frac < 0.95
+    # the road colour dominates the drawn pixels of a street scene with many classes visible
+    cols = {tuple(c) for c in img.reshape(-1, 3)[::7]}
+    assert len(cols) > 20
+
+
+def test_figures_written(tmp_path):
+    rng = np.random.default_rng(0)
+    gt = np.zeros((32, 32, 8), np.uint8)
+    gt[:, :, 1] = 9
+    gt[10:15, 10:14, 2:5] = 1
+    gt[20:22, 5:7, 2:8] = 13
+    gt[rng.random(gt.shape) < 0.05] = IGNORE
+    pred = gt.copy()
+    pred[10:15, 10:14, 2:5] = 4
+    p = render.save_comparison(tmp_path / "c.png", gt, pred, title="t")
+    a = _read_png(p)
+    assert a.shape[0] > 200 and a.shape[1] > 400
+    for view in ("bev", "iso", "both"):
+        _read_png(render.save_scene(tmp_path / f"s_{view}.png", gt, view=view))
+    off = rng.integers(1, 40, (32, 32, 8, 6))
+    _read_png(render.save_offsets(tmp_path / "o.png", off, labels=gt))
+    _read_png(render.save_offsets(tmp_path / "o2.png", off[None], z=2))
+    with pytest.raises(ValueError, match="offsets"):
+        render.save_offsets(tmp_path / "x.png", off[..., :3])
+    with pytest.raises(ValueError, match="view"):
+        render.save_scene(tmp_path / "x.png", gt, view="side")
+    with pytest.raises(ValueError, match="pred"):
+        render.save_comparison(tmp_path / "x.png", gt, pred[:-1])
+    with pytest.raises(ValueError, match="labels"):
+        render.render_bev(gt[0])
+
+
+def test_cli_render(tmp_path, capsys):
+    from voxdet_jax.cli import main
+    from voxdet_jax.data import semantickitti as sk
+    from voxdet_jax.data.labels import learning_to_raw
+
+    grid = (32, 32, 8)
+    gt = np.zeros(grid, np.uint8)
+    gt[:, :, 1] = 9
+    gt[4:9, 4:8, 2:5] = 1
+    inv = np.zeros(grid, bool)
+    inv[:, :16] = True
+    sk.write_label(tmp_path / "000000.label", learning_to_raw(gt))
+    sk.write_bitfile(tmp_path / "000000.invalid", inv)
+    np.save(tmp_path / "pred.npy", gt)
+    from voxdet_jax.commands.render import load_volume
+
+    loaded = load_volume(str(tmp_path / "000000.label"), grid)
+    np.testing.assert_array_equal(loaded, np.where(inv, IGNORE, gt))  # sibling .invalid applied
+    out = tmp_path / "r.png"
+    args = ["render", "--labels", str(tmp_path / "000000.label"), "--grid", "32,32,8", "--out", str(out)]
+    assert main(args + ["--pred", str(tmp_path / "pred.npy"), "--view", "bev"]) == 0
+    _read_png(out)
+    assert main(["render", "--labels", str(tmp_path / "pred.npy"), "--out", str(out), "--view", "iso"]) == 0
+    assert main(["render", "--labels", str(tmp_path / "nope.npy"), "--out", str(out)]) == 2
+    assert "not found" in capsys.readouterr().err

@@ -1,0 +1,82 @@
+"""``voxdet-jax render``: PNG pictures of semantic occupancy (see :mod:`voxdet_jax.data.render`)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+NAME = "render"
+HELP = "render labels (and a prediction) as bird's-eye / isometric PNGs with the official colours"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--labels", required=True,
+                   help="ground truth: .npy (X, Y, Z) learning ids, or a SemanticKITTI voxel .label (raw ids)")  # fmt: skip
+    p.add_argument("--pred", help="optional prediction (.npy learning ids or .label raw ids), same grid")
+    p.add_argument("--invalid", help="optional .invalid for --labels (default: the sibling NNNNNN.invalid of a .label)")
+    p.add_argument("--no-invalid", action="store_true", help="do not apply a sibling .invalid")
+    p.add_argument("--out", required=True, help="output PNG")
+    p.add_argument("--view", choices=("bev", "iso", "both"), default="both", help="which views (default both)")
+    p.add_argument("--title", help="figure title (default: the labels file name)")
+    p.add_argument("--grid", default="256,256,32", help="grid X,Y,Z of .label files (default 256,256,32)")
+
+
+def _grid(text: str) -> tuple[int, int, int]:
+    try:
+        g = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        g = ()
+    if len(g) != 3 or min(g) <= 0:
+        raise ValueError(f"--grid: expected X,Y,Z like 256,256,32, got {text!r}")
+    return g
+
+
+def load_volume(path: str, grid, invalid: str | None = None, use_sibling_invalid: bool = True):
+    """Learning-id volume from a ``.npy`` (returned as is, must be (X, Y, Z) integers) or a ``.label`` (raw ids
+    through the completion LUT, then ``.invalid`` -> 255 when given or found next to it)."""
+    import numpy as np
+
+    from voxdet_jax.data import semantickitti as sk
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"labels file {str(p)!r} not found")
+    if p.suffix == ".npy":
+        arr = np.load(p, allow_pickle=False)
+        if arr.ndim == 4 and arr.shape[0] == 1:
+            arr = arr[0]
+        if arr.ndim != 3:
+            raise ValueError(f"{p}: expected an (X, Y, Z) array, got shape {arr.shape}")
+        if np.issubdtype(arr.dtype, np.floating):  # VoxDet's _1_1.npy targets are float32
+            arr = arr.astype(np.int64)
+        if not np.issubdtype(arr.dtype, np.integer):
+            raise ValueError(f"{p}: expected integer learning ids, got dtype {arr.dtype}")
+        return np.clip(arr, 0, 255).astype(np.uint8)
+    if p.suffix == ".label":
+        raw = sk.read_label(p, grid)
+        inv_path = Path(invalid) if invalid else (p.with_suffix(".invalid") if use_sibling_invalid else None)
+        if invalid and not inv_path.is_file():
+            raise FileNotFoundError(f"invalid file {str(inv_path)!r} not found")
+        inv = sk.read_bitfile(inv_path, grid) if inv_path is not None and inv_path.is_file() else None
+        return sk.make_target(raw, inv)
+    raise ValueError(f"{p}: expected a .npy or .label file")
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from voxdet_jax.data import render
+
+    grid = _grid(args.grid)
+    t0 = time.perf_counter()
+    gt = load_volume(args.labels, grid, args.invalid, not args.no_invalid)
+    title = args.title or Path(args.labels).name
+    if args.pred:
+        pred = load_volume(args.pred, grid, None, False)
+        if pred.shape != gt.shape:
+            raise ValueError(f"--pred: expected shape {gt.shape} (like --labels), got {pred.shape}")
+        out = render.save_comparison(args.out, gt, pred, title=title, view=args.view)
+    else:
+        out = render.save_scene(args.out, gt, title=title, view=args.view)
+    print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
+    return 0
