@@ -145,6 +145,32 @@ def test_losses_fixture_values_and_grads(official, case, name):
     np.testing.assert_allclose(np.asarray(grad), gref, rtol=1e-5, atol=1e-5 * np.abs(gref).max())
 
 
+@pytest.mark.parametrize("case", ["t1", "t2"])
+def test_voxdet_loss_gradient_is_the_weighted_fixture_gradients(official, case):
+    """d(total)/d(logits) of voxdet_loss (no regression branch, LiDAR weights) vs 3 ce + 1 sem + 5 geo of torch."""
+    fx = official("losses")
+    target = jnp.asarray(fx[f"in/target_{case}"])
+    w = jnp.asarray(fx["in/class_weights"])
+    wt = L.LIDAR_SEMANTICKITTI
+
+    def total(lg):
+        return L.voxdet_loss({"logits": lg}, target, None, w, wt)[0]
+
+    val, grad = jax.jit(jax.value_and_grad(total))(jnp.asarray(_cl(fx["in/logits"])))
+    ref_v = (
+        wt.ce * fx[f"out/ce_{case}"]
+        + wt.sem_scal * fx[f"out/sem_scal_{case}"]
+        + wt.geo_scal * fx[f"out/geo_scal_{case}"]
+    )
+    gref = _cl(
+        wt.ce * fx[f"grad/ce_{case}"]
+        + wt.sem_scal * fx[f"grad/sem_scal_{case}"]
+        + wt.geo_scal * fx[f"grad/geo_scal_{case}"]
+    )
+    np.testing.assert_allclose(float(val), float(ref_v), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(grad), gref, rtol=1e-5, atol=1e-5 * np.abs(gref).max())
+
+
 def test_fixture_class_weights_are_the_spec_weights(official):
     w = official("losses")["in/class_weights"]
     np.testing.assert_allclose(w, SPEC_WEIGHTS_SEMANTICKITTI, atol=6e-7)
