@@ -35,9 +35,9 @@ def test_bev_top_voxel_orientation_and_colours():
     np.testing.assert_array_equal(img[4 - 1 - 1, 5 - 1 - 2], render.IGNORE_COLOR)
     np.testing.assert_array_equal(img[1, 1], render.EMPTY_COLOR)
     shaded = render.render_bev(lab)
-    # shading scales by height: z=5 of Z=6 is full brightness, z=0 is 0.55
+    # shading scales by height: z=5 of Z=6 is full brightness, z=0 is 0.8
     np.testing.assert_array_equal(shaded[0, 0], COL[1])
-    np.testing.assert_allclose(shaded[3, 4], np.floor(COL[13] * 0.55), atol=1)
+    np.testing.assert_allclose(shaded[3, 4], np.floor(COL[13] * 0.8), atol=1)
 
 
 def test_error_volume_categories():

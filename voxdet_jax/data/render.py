@@ -73,7 +73,7 @@ def render_bev(
     Args:
       labels: ``(X, Y, Z)`` integer learning ids (255 = ignore).
       labelset: class table for the colours.
-      shade: darken lower voxels (brightness 0.55..1 over z) so heights read.
+      shade: darken lower voxels (brightness 0.8..1 over z) so heights read.
       show_ignore: columns with only empty/255 voxels and at least one 255 get ``ignore_color``.
 
     Returns:
@@ -87,7 +87,7 @@ def render_bev(
     cls = np.take_along_axis(labels, np.clip(top, 0, None)[..., None], axis=2)[..., 0]
     img = _palette(ls)[np.clip(cls, 0, 255).astype(np.intp)].astype(np.float32)
     if shade:
-        img *= (0.55 + 0.45 * (np.clip(top, 0, None) / max(1, Z - 1)))[..., None]
+        img *= (0.8 + 0.2 * (np.clip(top, 0, None) / max(1, Z - 1)))[..., None]
     out = np.empty((X, Y, 3), np.uint8)
     out[:] = np.asarray(empty_color, np.uint8)
     has = top >= 0

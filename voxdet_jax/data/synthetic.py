@@ -882,7 +882,7 @@ def generate_scene(
     num_scan_positions: int = 16,
     scan_span: float = 50.0,
     azimuth_step_deg: float = 0.18,
-    aux_azimuth_step_deg: float = 1.0,
+    aux_azimuth_step_deg: float = 0.6,
     aux_max_range: float = 35.0,
     dropout: float = 0.03,
     range_noise: float = 0.02,
