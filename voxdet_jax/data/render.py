@@ -344,7 +344,6 @@ def save_comparison(
         raise ValueError(f"pred: expected shape {gt.shape} (like gt), got {pred.shape}")
     ls = get_labelset(labelset)
     views = _views(view)
-    pred_eval = np.where(gt == IGNORE, np.uint8(IGNORE), pred).astype(gt.dtype)
     err = error_volume(gt, pred)
     rows = []
     if "bev" in views:
@@ -353,11 +352,11 @@ def save_comparison(
     if "iso" in views:
         pal = np.array([ERROR_COLORS[k] for k in ERROR_COLORS], np.uint8)
         err_lab = np.where(err >= 0, err + 1, 0).astype(np.uint8)  # 1..4 -> error colours via a tiny labelset
-        rows.append([("ground truth", render_iso(gt, labelset=ls)), ("prediction", render_iso(pred_eval, labelset=ls)),
+        rows.append([("ground truth", render_iso(gt, labelset=ls)), ("prediction", render_iso(pred, labelset=ls)),
                      ("error", _iso_with_palette(err_lab, pal))])  # fmt: skip
-    aspect = rows[0][0][1].shape[1] / rows[0][0][1].shape[0]
-    fig, axes = _new_figure(len(rows), 3, (3 * 4.0 * aspect + 0.5, 4.2 * len(rows)))
-    fig.subplots_adjust(wspace=0.03, hspace=0.08)
+    aspect = max(row[0][1].shape[1] / row[0][1].shape[0] for row in rows)
+    fig, axes = _new_figure(len(rows), 3, (3 * 3.4 * aspect + 0.5, 3.6 * len(rows)))
+    fig.subplots_adjust(wspace=0.03, hspace=0.08, right=0.9)
     for r, row in enumerate(rows):
         for cidx, (name, img) in enumerate(row):
             ax = axes[r, cidx]
@@ -370,7 +369,7 @@ def save_comparison(
     handles = _legend_handles(ls, _present([gt, pred], ls))
     handles += [Patch(facecolor=np.array(v) / 255.0, edgecolor="k", linewidth=0.3, label=f"error: {k}")
                 for k, v in ERROR_COLORS.items()]  # fmt: skip
-    fig.legend(handles=handles, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, frameon=False)
+    fig.legend(handles=handles, loc="center left", bbox_to_anchor=(0.9, 0.5), fontsize=8, frameon=False)
     if title:
         fig.suptitle(title, fontsize=11)
     return _save(fig, path)
