@@ -138,5 +138,9 @@ def test_cli_render(tmp_path, capsys):
     assert main(args + ["--pred", str(tmp_path / "pred.npy"), "--view", "bev"]) == 0
     _read_png(out)
     assert main(["render", "--labels", str(tmp_path / "pred.npy"), "--out", str(out), "--view", "iso"]) == 0
+    np.save(tmp_path / "off.npy", np.ones(grid + (6,), np.int32))
+    assert main(["render", "--labels", str(tmp_path / "pred.npy"), "--offsets", str(tmp_path / "off.npy"),
+                 "--out", str(out)]) == 0  # fmt: skip
+    _read_png(out)
     assert main(["render", "--labels", str(tmp_path / "nope.npy"), "--out", str(out)]) == 2
     assert "not found" in capsys.readouterr().err

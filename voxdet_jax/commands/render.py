@@ -15,6 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pred", help="optional prediction (.npy learning ids or .label raw ids), same grid")
     p.add_argument("--invalid", help="optional .invalid for --labels (default: the sibling NNNNNN.invalid of a .label)")
     p.add_argument("--no-invalid", action="store_true", help="do not apply a sibling .invalid")
+    p.add_argument("--offsets", help="optional .npy (X, Y, Z, 6) offset / run-length field: draw its 6 channels "
+                   "(BEV at the top-most labelled voxel) instead of the class views")  # fmt: skip
     p.add_argument("--out", required=True, help="output PNG")
     p.add_argument("--view", choices=("bev", "iso", "both"), default="both", help="which views (default both)")
     p.add_argument("--title", help="figure title (default: the labels file name)")
@@ -71,7 +73,14 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     gt = load_volume(args.labels, grid, args.invalid, not args.no_invalid)
     title = args.title or Path(args.labels).name
-    if args.pred:
+    if args.offsets:
+        import numpy as np
+
+        if not Path(args.offsets).is_file():
+            raise FileNotFoundError(f"offsets file {args.offsets!r} not found")
+        off = np.load(args.offsets, allow_pickle=False)
+        out = render.save_offsets(args.out, off, labels=gt, title=args.title)
+    elif args.pred:
         pred = load_volume(args.pred, grid, None, False)
         if pred.shape != gt.shape:
             raise ValueError(f"--pred: expected shape {gt.shape} (like --labels), got {pred.shape}")

@@ -452,8 +452,12 @@ def save_offsets(
     vmax = float(vals.max()) if vals.size else 1.0
     positive = vals[vals > 0]
     use_log = log and positive.size > 0
-    norm = LogNorm(vmin=max(1e-3, float(positive.min())), vmax=max(vmax, 1e-3 * 1.01)) if use_log else (
-        Normalize(vmin=float(vals.min()) if vals.size else 0.0, vmax=vmax))  # fmt: skip
+    if use_log:
+        vmin = max(1e-3, float(positive.min()))
+        norm = LogNorm(vmin=vmin, vmax=max(vmax, vmin * 1.01))
+    else:
+        lo = float(vals.min()) if vals.size else 0.0
+        norm = Normalize(vmin=lo, vmax=max(vmax, lo + 1e-6))
     import matplotlib
 
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad=(0.85, 0.85, 0.85))
