@@ -45,7 +45,7 @@ def _isolated_ref(lab, num_classes=20):
     return out
 
 
-SHAPE = (40, 9, 6)  # one small shape for the unit tests: run_lengths compiles once per shape
+SHAPE = (128, 128, 32)  # the tiny tree's grid: run_lengths (JAX) compiles once per shape, so use only this one
 
 
 def test_instance_scales_match_official_loop():
@@ -60,12 +60,19 @@ def test_instance_scales_match_official_loop():
 
 def test_isolated_mask_matches_brute_force():
     rng = np.random.default_rng(1)
-    lab = np.where(rng.random(SHAPE) < 0.15, rng.integers(1, 5, SHAPE), 0).astype(np.uint8)
+    small = (10, 9, 6)
+    lab = np.where(rng.random(small) < 0.15, rng.integers(1, 5, small), 0).astype(np.uint8)
     lab[rng.random(lab.shape) < 0.05] = IGNORE
     ref = _isolated_ref(lab)
     assert ref.sum() > 5
     np.testing.assert_array_equal(audit.isolated_mask(lab), ref)
-    np.testing.assert_array_equal(audit.isolated_mask(lab, audit.instance_scales(lab)), ref)
+    # pruning candidates by VoxNT scale 2 on all axes gives the same answer
+    big = np.zeros(SHAPE, np.uint8)
+    big[:10, :9, :6] = lab
+    big[50:60, 50:59, 10:16] = lab
+    want = audit.isolated_mask(big)
+    np.testing.assert_array_equal(want[:10, :9, :6], ref)
+    np.testing.assert_array_equal(audit.isolated_mask(big, audit.instance_scales(big)), want)
     # diagonal neighbours count (26-connectivity), 6-neighbour criterion is weaker
     d = np.zeros(SHAPE, np.uint8)
     d[1, 1, 1] = d[2, 2, 2] = 3
