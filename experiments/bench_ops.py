@@ -22,8 +22,10 @@ framework can exploit an all-ones cotangent), w.r.t. every differentiable input 
 
 Each (case, implementation) runs in its own subprocess so that peak memory is clean: ``peak_rss_mb`` is the
 peak resident set size sampled every 1 ms during the timed runs minus the RSS just before them (inputs allocated,
-warm-up/compile done); ``maxrss_mb`` is the process's lifetime peak RSS. Times: median (and min) of ``--repeats``
-(>= 5) runs after ``--warmup`` runs. ``ratio`` = this time / the reference's time in the same run.
+warm-up/compile done); ``maxrss_mb`` is the process's lifetime peak RSS. Times: median (and min) wall-clock of
+``--repeats`` (>= 5) runs after ``--warmup`` runs; ``cpu_s`` is the median process CPU time (all threads) of a run,
+which is far less sensitive than wall time to other processes sharing the CPUs. ``ratio_vs_live_ref`` = wall
+median / the live reference's wall median in the same run, ``cpu_ratio_vs_live_ref`` the same for CPU time.
 
 Usage: ``python experiments/bench_ops.py [--cases deform_fwd,deform_fwdbwd,grid_sample,tpv] [--repeats 7]``.
 """
@@ -81,15 +83,17 @@ def measure(fn, warmup: int, repeats: int) -> dict:
     """Run ``fn`` (which must block until its result is ready) ``warmup`` then ``repeats`` times."""
     for _ in range(warmup):
         fn()
-    times = []
+    times, cpu = [], []
     with RssSampler() as rss:
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
     return {
         "median_s": float(np.median(times)),
         "min_s": float(np.min(times)),
+        "cpu_s": float(np.median(cpu)),
         "runs": repeats,
         "peak_rss_mb": round((rss.peak - rss.base) / 2**20, 1),
         "maxrss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
@@ -157,7 +161,7 @@ def torch_deform_conv2d_im2col(x, offset, weight, bias=None, mask=None, stride=1
         wgt = (ly if cy else 1 - ly) * (lx if cx else 1 - lx) * ok.to(dt)
         if m is not None:
             wgt = wgt * m
-        cols = cols + wgt[..., None] * xf[rows.reshape(-1)].reshape(N, Ho, Wo, K, C)
+        cols = cols + wgt[..., None] * torch.index_select(xf, 0, rows.reshape(-1)).reshape(N, Ho, Wo, K, C)
     wmat = weight.permute(2, 3, 1, 0).reshape(K * C, Cout)
     out = cols.reshape(N * Ho * Wo, K * C) @ wmat
     out = out.reshape(N, Ho, Wo, Cout).permute(0, 3, 1, 2)
@@ -472,6 +476,8 @@ def main(argv=None) -> int:
         if "median_s" in res:
             live_ref = ref.setdefault(case + "/live", res["median_s"])
             line["ratio_vs_live_ref"] = round(res["median_s"] / live_ref, 3)
+            live_cpu = ref.setdefault(case + "/live_cpu", res["cpu_s"])
+            line["cpu_ratio_vs_live_ref"] = round(res["cpu_s"] / live_cpu, 3)
             if case in STATED_TORCHVISION:
                 line["ratio_vs_torchvision_stated"] = round(res["median_s"] / STATED_TORCHVISION[case], 3)
         print(json.dumps(line), flush=True)

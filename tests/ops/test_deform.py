@@ -111,13 +111,13 @@ def test_fixture_parity(official, case, impl):
     def f(x, off, w, b, mask):
         return deform_conv2d(x, off, w, b, mask, **kwargs)
 
-    y = f(x, off, w, b, mask)
+    argnums = [0, 1, 2] + ([3] if b is not None else []) + ([4] if mask is not None else [])
+    (_, y), grads = jax.value_and_grad(lambda *a: (jnp.sum(f(*a)), f(*a)), argnums=tuple(argnums), has_aux=True)(
+        x, off, w, b, mask
+    )
     ref = np.transpose(get("out/y"), (0, 2, 3, 1))
     assert y.shape == ref.shape == tuple(np.array(meta["out_shape"])[[0, 2, 3, 1]])
     np.testing.assert_allclose(np.asarray(y), ref, rtol=1e-4, atol=1e-5)
-
-    argnums = [0, 1, 2] + ([3] if b is not None else []) + ([4] if mask is not None else [])
-    grads = jax.grad(lambda *a: jnp.sum(f(*a)), argnums=tuple(argnums))(x, off, w, b, mask)
     names = {0: "input", 1: "offset", 2: "weight", 3: "bias", 4: "mask"}
     for n, g in zip(argnums, grads):
         r = get(f"grad/{names[n]}")
@@ -303,7 +303,7 @@ def test_vjp_equals_autodiff_and_blocking_invariant():
     def loss(impl, block):
         return lambda *a: jnp.sum(deform_conv2d(*a, impl=impl, block_pixels=block, **kw) * ct)
 
-    ref = jax.value_and_grad(loss("autodiff", 1024), argnums=(0, 1, 2, 3, 4))(x, off, w, b, mask)
+    ref = jax.jit(jax.value_and_grad(loss("autodiff", 1024), argnums=(0, 1, 2, 3, 4)))(x, off, w, b, mask)
     for block in (5, 4096):
         got = jax.jit(jax.value_and_grad(loss("vjp", block), argnums=(0, 1, 2, 3, 4)))(x, off, w, b, mask)
         for a, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):

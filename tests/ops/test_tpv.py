@@ -38,7 +38,7 @@ def test_fixture_parity(official):
     np.testing.assert_allclose(np.asarray(xy), np.transpose(fx["out/xy"], (0, 2, 3, 1)), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(yz), np.transpose(fx["out/yz"], (0, 2, 3, 1)), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(zx), np.transpose(fx["out/zx"], (0, 2, 3, 1)), rtol=1e-5, atol=1e-5)
-    gx, gw = jax.grad(lambda x, w: sum(jnp.sum(p) for p in tpv_project(x, w)), argnums=(0, 1))(x, w)
+    gx, gw = jax.jit(jax.grad(lambda x, w: sum(jnp.sum(p) for p in tpv_project(x, w)), argnums=(0, 1)))(x, w)
     np.testing.assert_allclose(np.asarray(gx), np.transpose(fx["grad/x"], (0, 2, 3, 4, 1)), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(gw), np.transpose(fx["grad/weights"], (0, 2, 3, 4, 1)), rtol=1e-4, atol=1e-5)
 
@@ -93,7 +93,7 @@ def test_live_torch_dense_pooling():
     outs = tpv_project(x, w)
     for got, ref in zip(outs, (t_xy, t_yz, t_zx)):
         np.testing.assert_allclose(np.asarray(got), np.transpose(ref.detach().numpy(), (0, 2, 3, 1)), atol=1e-5)
-    gx, gw = jax.grad(loss, argnums=(0, 1))(x, w)
+    gx, gw = jax.jit(jax.grad(loss, argnums=(0, 1)))(x, w)
     np.testing.assert_allclose(np.asarray(gx), np.transpose(xt.grad.numpy(), (0, 2, 3, 4, 1)), atol=1e-5)
     np.testing.assert_allclose(np.asarray(gw), np.transpose(wt.grad.numpy(), (0, 2, 3, 4, 1)), atol=1e-5)
 
@@ -108,7 +108,7 @@ def test_vjp_matches_autodiff_and_jit_vmap():
         return lambda x, w: sum(jnp.sum(p * q) for p, q in zip(fn(x, w), r))
 
     got = jax.jit(jax.value_and_grad(loss(tpv_project), argnums=(0, 1)))(x, w)
-    ref = jax.value_and_grad(loss(_naive_jax), argnums=(0, 1))(x, w)
+    ref = jax.jit(jax.value_and_grad(loss(_naive_jax), argnums=(0, 1)))(x, w)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
     vm = jax.vmap(tpv_project)(x[:, None], w[:, None])

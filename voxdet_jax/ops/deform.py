@@ -17,14 +17,21 @@ Sampling rule (torchvision's): tap ``(i, j)`` of output pixel ``(ho, wo)`` sampl
 ``(ho * sh - ph + i * dh + dy, wo * sw - pw + j * dw + dx)`` bilinearly; a corner outside the image contributes 0
 and the other corner weights are NOT renormalised (so a sample with ``h <= -1`` or ``h >= H`` is exactly 0).
 
-Implementation (hand-written for speed, see ``experiments/bench_ops.py``): the four bilinear corners of every tap
-are gathered as rows of ``Cin // offset_groups`` contiguous channels from the image flattened to
-``(B * H * W * offset_groups, Cin // offset_groups)``, combined with their weights into an im2col tensor
-``(B * Ho * Wo, kh * kw * Cin)`` and contracted with the weight in one matmul. The default backward is a
-``jax.custom_vjp``: ``d_cols = g @ W^T`` once, ``d_x`` as a single scatter-add of the weighted ``d_cols`` rows,
-``d_offset``/``d_mask`` from per-corner dot products ``<d_cols, x[corner]>`` (the corner rows are re-gathered,
-not stored), ``d_weight = cols^T @ g`` with the im2col tensor kept from the forward pass. ``impl="autodiff"``
-differentiates the same forward with plain JAX autodiff (tested to agree; slower on CPU).
+Implementation (hand-written for speed; numbers in ``experiments/bench_ops.py``): the four bilinear corners of
+every tap are gathered as rows of ``Cin // offset_groups`` contiguous channels from the image flattened to
+``(B * H * W * offset_groups, Cin // offset_groups)``, combined with their weights into an im2col tile
+``(pixels, kh * kw * Cin)`` and contracted with the weight reshaped to ``(kh * kw * Cin, Cout)`` in one matmul.
+The default ``impl="vjp"`` runs this as a ``lax.scan`` over blocks of ``block_pixels`` output pixels with a
+``jax.custom_vjp`` whose backward, per block, re-gathers the corners, forms ``d_cols = g @ W^T`` once, accumulates
+``d_weight += cols^T @ g``, scatter-adds the 4 weighted copies of ``d_cols`` into ``d_x`` (``.at[].add``) and
+takes ``d_offset`` / ``d_mask`` from the per-corner row dots ``<d_cols, x[corner]>``. Nothing image-sized beyond
+``x``, ``d_x`` and per-sample scalars is ever materialised: on the 2-core benchmark VM each fresh 75 MB buffer
+cost ~0.1 s of page faults, and XLA:CPU's reductions over 6-D views were >10x slower than the 2-D row form used
+here. ``impl="autodiff"`` differentiates the unblocked forward with plain JAX autodiff (tested to agree; it keeps
+the 4 gathered corner tensors as residuals, so it is slower and uses ~10x the memory on CPU).
+
+GPU note (not measured here, no device was available): jaxlib 0.10.2-0.11.0 lowers f32 scatter-add on GPU to a
+CAS loop, and ``d_x`` is a scatter-add, so the backward may be slow on GPU; off CPU the default is one block.
 """
 
 from __future__ import annotations
@@ -41,6 +48,10 @@ from jax import lax
 __all__ = ["deform_conv2d", "deform_conv2d_output_size"]
 
 IntOrPair = int | Sequence[int]
+
+# output pixels per block of the scan on CPU: keeps the (block * kh * kw, Cin) im2col tile and its 4 corner
+# gathers cache-sized (measured on the 2-core benchmark VM: 256..2048 are all within noise of each other)
+_DEFAULT_BLOCK_CPU = 1024
 
 
 def _pair(v: IntOrPair, name: str, minimum: int) -> tuple[int, int]:
@@ -303,7 +314,7 @@ def deform_conv2d(
     offset_groups: int = 1,
     precision: lax.Precision | str | None = None,
     impl: str = "vjp",
-    block_pixels: int = 1024,
+    block_pixels: int | None = None,
 ) -> jax.Array:
     """Deformable convolution with torchvision ``deform_conv2d`` semantics, channel-last.
 
@@ -321,6 +332,9 @@ def deform_conv2d(
       precision: matmul precision of the two contractions (``None`` = JAX default, which follows
         ``jax.default_matmul_precision``).
       impl: ``"vjp"`` (hand-written backward, default) or ``"autodiff"`` (JAX differentiates the gather forward).
+      block_pixels: output pixels per block of the blocked ``"vjp"`` path (a ``lax.scan`` over blocks); ``None``
+        = 1024 on CPU, one block (no scan) on GPU/TPU, where a sequential scan of small blocks would idle the
+        device. Results do not depend on it (up to float summation order of the weight gradient).
 
     Returns:
       ``(B, Ho, Wo, Cout)`` with ``Ho = (H + 2 ph - dh (kh - 1) - 1) // sh + 1`` (same for W), dtype of ``x``.
@@ -340,6 +354,8 @@ def deform_conv2d(
             raise ValueError(f"deform_conv2d: {name} must be floating point, got dtype {a.dtype}")
     if impl not in ("vjp", "autodiff"):
         raise ValueError(f"deform_conv2d: impl must be 'vjp' or 'autodiff', got {impl!r}")
+    if block_pixels is None:
+        block_pixels = _DEFAULT_BLOCK_CPU if jax.default_backend() == "cpu" else 1 << 30
     if not isinstance(block_pixels, (int, np.integer)) or block_pixels < 1:
         raise ValueError(f"deform_conv2d: block_pixels must be a positive int, got {block_pixels!r}")
     B, H, W, Cin = x.shape
