@@ -1,0 +1,167 @@
+"""Reading and writing torch-layout state dicts: Lightning ``.ckpt`` / ``.pt`` (torch), ``.safetensors``, ``.npz``.
+
+The official VoxDet code trains with PyTorch Lightning: its ``.ckpt`` is a pickled dict whose ``"state_dict"``
+entry maps ``"model.<module path>"`` to tensors (the Lightning module holds the detector as ``self.model``).
+:func:`read_state_dict` accepts that nesting, a bare ``{key: tensor}`` dict, and the torch-free formats
+``.safetensors`` and ``.npz`` (flat ``{key: array}``), and returns plain NumPy arrays. ``.ckpt``/``.pt`` files are
+read with ``torch.load(..., weights_only=True)`` (no arbitrary unpickling) and need torch installed; the other
+two formats never import torch.
+
+Every read problem (missing file, unknown suffix, truncated or corrupt archive, non-array entries) is raised as
+``ValueError`` / ``FileNotFoundError`` naming the file, never as a deep library traceback.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from voxdet_jax.io_utils import atomic_write_bytes
+
+__all__ = [
+    "MODEL_PREFIX",
+    "TORCH_SUFFIXES",
+    "SUFFIXES",
+    "normalize_state_dict",
+    "read_state_dict",
+    "write_state_dict",
+]
+
+MODEL_PREFIX = "model."
+TORCH_SUFFIXES = (".ckpt", ".pt", ".pth", ".bin")
+SUFFIXES = TORCH_SUFFIXES + (".safetensors", ".npz")
+
+
+def _to_numpy(value: Any, key: str, path: str) -> np.ndarray:
+    if hasattr(value, "detach"):  # torch.Tensor
+        t = value.detach().cpu()
+        if str(t.dtype) == "torch.bfloat16":
+            t = t.float()  # NumPy has no bfloat16; float32 holds every bfloat16 value exactly
+        return t.numpy()
+    if isinstance(value, np.ndarray):
+        return value
+    if isinstance(value, (int, float, np.generic)):
+        return np.asarray(value)
+    raise ValueError(f"{path}: entry {key!r} is a {type(value).__name__}, not a tensor/array")
+
+
+def normalize_state_dict(obj: Mapping[str, Any], *, source: str = "state_dict") -> dict[str, np.ndarray]:
+    """A flat ``{torch key without 'model.': np.ndarray}`` from a loaded checkpoint object.
+
+    Accepts the Lightning nesting ``{"state_dict": {...}, "epoch": ..., ...}`` and a bare state dict. The
+    ``"model."`` prefix of the Lightning module is stripped when *every* key has it (a mix is an error naming
+    the keys without it). Tensors become NumPy arrays (bfloat16 -> float32, exact).
+
+    torch counterpart: ``torch.load(ckpt)["state_dict"]`` then removing ``"model."`` as the official
+    ``tools/test.py`` does when loading into the detector.
+    """
+    if not isinstance(obj, Mapping):
+        raise ValueError(f"{source}: expected a dict of tensors (or a Lightning checkpoint), got {type(obj).__name__}")
+    if "state_dict" in obj and isinstance(obj["state_dict"], Mapping):
+        obj = obj["state_dict"]
+    bad = [k for k in obj if not isinstance(k, str)]
+    if bad:
+        raise ValueError(f"{source}: state_dict keys must be strings, got {bad[:5]}")
+    if not obj:
+        raise ValueError(f"{source}: the state_dict is empty")
+    sd = {k: _to_numpy(v, k, source) for k, v in obj.items()}
+    with_prefix = [k for k in sd if k.startswith(MODEL_PREFIX)]
+    if with_prefix and len(with_prefix) != len(sd):
+        without = sorted(k for k in sd if not k.startswith(MODEL_PREFIX))
+        raise ValueError(
+            f"{source}: {len(with_prefix)} keys start with {MODEL_PREFIX!r} but {len(without)} do not: "
+            + ", ".join(without[:20])
+            + (" ..." if len(without) > 20 else "")
+        )
+    if with_prefix:
+        sd = {k[len(MODEL_PREFIX) :]: v for k, v in sd.items()}
+    return sd
+
+
+def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a torch-layout state dict from ``path`` -> ``{key without 'model.': np.ndarray}``.
+
+    Formats by suffix: ``.ckpt``/``.pt``/``.pth``/``.bin`` via ``torch.load(path, map_location="cpu",
+    weights_only=True)`` (needs torch), ``.safetensors`` via ``safetensors.numpy.load_file``, ``.npz`` via
+    ``np.load(allow_pickle=False)``. Lightning nesting and the ``model.`` prefix are handled by
+    :func:`normalize_state_dict`. Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for an
+    unknown suffix or an unreadable (truncated, corrupt, pickled-object) file.
+    """
+    path = Path(path)
+    src = str(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {src!r} not found")
+    suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise ValueError(f"checkpoint {src!r}: unknown format {suffix!r}; expected one of {', '.join(SUFFIXES)}")
+    if suffix in TORCH_SUFFIXES:
+        try:
+            import torch
+        except ImportError:
+            raise ValueError(
+                f"checkpoint {src!r}: reading {suffix} files needs torch (pip install torch); or convert it to "
+                ".safetensors/.npz where torch is available"
+            ) from None
+        try:
+            obj = torch.load(src, map_location="cpu", weights_only=True)
+        except Exception as err:  # noqa: BLE001 - torch raises RuntimeError/UnpicklingError/EOFError/...
+            raise ValueError(
+                f"checkpoint {src!r} cannot be read by torch.load (truncated or corrupt?): {err}"
+            ) from None
+    elif suffix == ".safetensors":
+        from safetensors.numpy import load_file
+
+        try:
+            obj = load_file(src)
+        except Exception as err:  # noqa: BLE001 - SafetensorError is not importable in every version
+            raise ValueError(
+                f"checkpoint {src!r} is not a readable safetensors file (truncated or corrupt?): {err}"
+            ) from None
+    else:
+        try:
+            with np.load(src, allow_pickle=False) as f:
+                obj = {k: f[k] for k in f.files}
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError) as err:
+            raise ValueError(f"checkpoint {src!r} is not a readable .npz (truncated or corrupt?): {err}") from None
+    return normalize_state_dict(obj, source=src)
+
+
+def write_state_dict(
+    state_dict: Mapping[str, np.ndarray], path: str | os.PathLike, *, prefix: str = MODEL_PREFIX
+) -> Path:
+    """Write ``state_dict`` (keys without ``prefix``) atomically; the format follows the suffix of ``path``.
+
+    * ``.ckpt``/``.pt``/``.pth``/``.bin``: ``torch.save({"state_dict": {prefix + k: tensor}})`` -- the Lightning
+      layout the official code loads (``torch.load(f)["state_dict"]``); needs torch.
+    * ``.safetensors``: ``{prefix + k: array}`` (``safetensors.numpy.save``).
+    * ``.npz``: ``{prefix + k: array}`` (``np.savez``, no pickle).
+
+    Integer arrays keep their dtype (BatchNorm ``num_batches_tracked`` is int64 as in torch).
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise ValueError(f"--out {str(path)!r}: unknown format {suffix!r}; expected one of {', '.join(SUFFIXES)}")
+    flat = {prefix + k: np.array(v, order="C") for k, v in state_dict.items()}  # keeps 0-d arrays 0-d
+    buf = io.BytesIO()
+    if suffix in TORCH_SUFFIXES:
+        try:
+            import torch
+        except ImportError:
+            raise ValueError(f"writing {suffix} needs torch; use a .safetensors or .npz output instead") from None
+        torch.save({"state_dict": {k: torch.from_numpy(np.array(v)) for k, v in flat.items()}}, buf)
+        data = buf.getvalue()
+    elif suffix == ".safetensors":
+        from safetensors.numpy import save
+
+        data = save(flat)
+    else:
+        np.savez(buf, **flat)
+        data = buf.getvalue()
+    return atomic_write_bytes(path, data)
