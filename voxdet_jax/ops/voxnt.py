@@ -27,8 +27,9 @@ precedes ``b`` in scan order), identity ``(0, 0)``. Scanning ``(1, [voxel starts
   (uint8 for axes < 128, int16 below 16384, int32 otherwise);
 * both directions of an axis are one scan over ``concat([forward, reverse(backward)])`` along the axis (the
   border flag of the reversed half restarts the count, so the halves never mix);
-* the Y and Z scans run on transposed copies of the packed flags (``(B, Y, X, Z)``, ``(B, X, Z, Y)``), because
-  XLA:CPU vectorises slices along an outer axis far better than along the minor axis.
+* every scan runs on a 3-D view ``(outer, L, inner)`` with a long minor dim: x on ``(B, X, Y*Z)``, y on the
+  transposed flags ``(B, Y, X*Z)``, z on ``(B*X, Z, Y)``, because XLA:CPU vectorises slices along an outer
+  axis far better than along a short minor axis.
 """
 
 from __future__ import annotations
@@ -162,7 +163,9 @@ def _start_end_flags(labels: jax.Array, axis: int) -> tuple[jax.Array, jax.Array
     return jnp.concatenate([border, change], axis=axis), jnp.concatenate([change, border], axis=axis)
 
 
-# scan layout per spatial axis: (permutation of (B, X, Y, Z) to scan in, scan axis in that layout)
+# scan layout per spatial axis: (permutation of (B, X, Y, Z) to scan in, scan axis in that layout). "transposed"
+# (the default) then scans the 3-D view (outer, L, inner) of that layout: x on (B, X, Y*Z), y on (B, Y, X*Z),
+# z on (B*X, Z, Y); "native" scans every axis in place (z along the minor axis), kept for the benchmark.
 _LAYOUTS = {
     "transposed": {1: ((0, 1, 2, 3), 1), 2: ((0, 2, 1, 3), 1), 3: ((0, 1, 3, 2), 2)},
     "native": {1: ((0, 1, 2, 3), 1), 2: ((0, 1, 2, 3), 2), 3: ((0, 1, 2, 3), 3)},
@@ -178,7 +181,14 @@ def _run_lengths_impl(labels: jax.Array, layout: str = "transposed") -> jax.Arra
         start, end = _start_end_flags(labels, axis)
         if perm != (0, 1, 2, 3):
             start, end = jnp.transpose(start, perm), jnp.transpose(end, perm)
+        shape = start.shape
+        if layout == "transposed":
+            # scan a 3-D view (outer, L, inner): XLA:CPU emits much tighter loops than for the 4-D array whose
+            # minor dim is short (measured ~2x on the u8/int16 scans at 256x256x32)
+            view = (int(np.prod(shape[:scan_axis])), shape[scan_axis], int(np.prod(shape[scan_axis + 1 :])))
+            start, end, scan_axis = start.reshape(view), end.reshape(view), 1
         plus, minus = _both_directions(start, end, scan_axis)
+        plus, minus = plus.reshape(shape), minus.reshape(shape)
         inv = tuple(int(i) for i in np.argsort(perm))
         outs += [jnp.transpose(plus, inv), jnp.transpose(minus, inv)]
     out = jnp.stack([o.astype(jnp.int32) for o in outs], axis=-1)
