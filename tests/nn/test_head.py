@@ -40,12 +40,19 @@ def _close(name, got, want, rtol, atol):
 
 
 def _check_param_grads(module, grads, fx, rtol=1e-4, rel_atol=1e-4):
-    """``gsd/*`` against ``grads_to_torch``; atol relative to each gradient's largest entry (sums over voxels)."""
+    """``gsd/*`` against ``grads_to_torch``; atol ``rel_atol * max(max|g|, 1e-3 * largest max|g| of the fixture)``.
+
+    The floor is for gradients that are zero in exact arithmetic, where torch stores roundoff: the ``key_norm.bias``
+    gradients (a bias shared by all 6 keys shifts every attention logit equally, and the softmax ignores it).
+    """
     gsd = grads_to_torch(module, grads)
     want = {k[4:]: v for k, v in fx.items() if k.startswith("gsd/")}
     assert want and set(gsd) == set(want)
+    floor = 1e-3 * max(float(np.max(np.abs(v))) for v in want.values())
     for k, v in want.items():
-        _close(f"gsd/{k}", gsd[k], v, rtol, rel_atol * max(1.0, float(np.max(np.abs(v)))))
+        _close(f"gsd/{k}", gsd[k], v, rtol, rel_atol * max(float(np.max(np.abs(v))), floor))
+        if k.endswith("key_norm.bias"):
+            assert float(np.max(np.abs(gsd[k]))) < 1e-5 * max(floor, 1.0), k
 
 
 def _head_from_fixture(fx):
@@ -218,9 +225,10 @@ def test_head_parity_official(official, name):
     for k, v in terms.items():
         _close(f"out/{k}", v, fx[f"out/{k}"], 1e-5, 1e-6)
     _close("out/loss_total", sum(terms.values()), fx["out/loss_total"], 1e-5, 1e-6)
-    _close("grad/reg_feat", _c2t(gr), fx["grad/reg_feat"], 1e-4, 1e-5)
+    # input gradients of a mean-type loss are small (max ~1e-2): atol relative to their scale
+    _close("grad/reg_feat", _c2t(gr), fx["grad/reg_feat"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/reg_feat"]))))
     if "grad/cls_feat" in fx:
-        _close("grad/cls_feat", _c2t(gc), fx["grad/cls_feat"], 1e-4, 1e-5)
+        _close("grad/cls_feat", _c2t(gc), fx["grad/cls_feat"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/cls_feat"]))))
         _check_param_grads(m, grads, fx)
 
 
@@ -249,7 +257,7 @@ def test_occ_head_parity_official(official):
     _close("out/output_voxels", _c2t(logits), fx["out/output_voxels"], 1e-4, 1e-4)
     for k, v in terms.items():
         _close(f"out/{k}", v, fx[f"out/{k}"], 1e-5, 1e-6)
-    _close("grad/x", _c2t(gx), fx["grad/x"], 1e-4, 1e-5)
+    _close("grad/x", _c2t(gx), fx["grad/x"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/x"]))))
     _check_param_grads(m, grads, fx)
 
 
