@@ -1,0 +1,113 @@
+"""The training loop end to end on a very small model: resume, best checkpoint, bf16, errors, CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from voxdet_jax.cli import main
+from voxdet_jax.train.config import apply_overrides, get_experiment
+from voxdet_jax.train.loop import train
+
+# 32x32x16 labels (64x64x32 synthetic files downsampled 2x), 8 channels: compiles and runs in seconds.
+TINY = [
+    "model.label_shape=(32,32,16)",
+    "model.point_cloud_range=(0,-6.4,-2,12.8,6.4,4.4)",
+    "model.channels=8",
+    "model.num_groups=2",
+    "model.head_channels=8",
+    "model.num_inst_layer=1",
+    "data.num_train_scenes=2",
+    "data.num_val_scenes=1",
+    "data.max_points=1024",
+    "train.log_every=1",
+]
+
+
+def tiny_cfg(*extra):
+    return apply_overrides(get_experiment("tiny_synthetic"), TINY + list(extra))
+
+
+def _log(workdir: Path, kind: str) -> list[dict]:
+    lines = (workdir / "log.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["kind"] == kind]
+
+
+def _params(workdir: Path):
+    from voxdet_jax.train import checkpoint as ckpt_lib
+    from voxdet_jax.train.config import ExperimentConfig
+    from voxdet_jax.train.loop import build_run
+
+    cfg = ExperimentConfig.from_dict(ckpt_lib.read_config(workdir))
+    run = build_run(cfg)
+    ck = ckpt_lib.Checkpointer(workdir, read_only=True)
+    state, _, meta = ck.restore(ckpt_lib.abstract_like(run.state))
+    import jax
+
+    return meta["step"], [np.asarray(x) for x in jax.tree.leaves(state.params)]
+
+
+def test_resume_equals_uninterrupted_and_best_checkpoint(tmp_path):
+    cfg = tiny_cfg("train.steps=4", "train.eval_every=1", "train.checkpoint_every=1", "train.keep_checkpoints=2")
+    full = tmp_path / "full"
+    report = train(cfg, full, progress=False, render=False)
+    split = tmp_path / "split"
+    train(cfg, split, progress=False, render=False, stop_at=2)
+    assert [r["step"] for r in _log(split, "train")] == [1, 2]
+    train(cfg, split, progress=False, render=False)
+
+    full_losses = [(r["step"], r["loss"]) for r in _log(full, "train")]
+    split_losses = [(r["step"], r["loss"]) for r in _log(split, "train")]
+    assert [s for s, _ in split_losses] == [1, 2, 3, 4]
+    np.testing.assert_allclose([v for _, v in split_losses], [v for _, v in full_losses], rtol=1e-5)
+    step_a, pa = _params(full)
+    step_b, pb = _params(split)
+    assert step_a == step_b == 4
+    for a, b in zip(pa, pb, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+    # keep_checkpoints=2 latest, and the best by validation mIoU
+    latest = sorted(int(p.name) for p in (full / "checkpoints" / "latest").iterdir() if p.name.isdigit())
+    assert latest == [3, 4]
+    vals = {r["step"]: r["miou"] for r in _log(full, "val") if r["step"] > 0}
+    best = max(vals, key=lambda s: (vals[s], -s))
+    best_dirs = [int(p.name) for p in (full / "checkpoints" / "best").iterdir() if p.name.isdigit()]
+    assert vals[best_dirs[0]] == pytest.approx(vals[best]) and report["best_step"] == best_dirs[0]
+    metrics = json.loads((full / "metrics.json").read_text())
+    assert {"start", "end", "baseline_lidar_majority"} <= set(metrics)
+
+
+def test_bfloat16_training_runs(tmp_path):
+    cfg = tiny_cfg("train.steps=2", "train.eval_every=2", "train.checkpoint_every=2", "model.dtype=bfloat16")
+    train(cfg, tmp_path / "bf16", progress=False, render=False)
+    losses = [r["loss"] for r in _log(tmp_path / "bf16", "train")]
+    assert len(losses) == 2 and all(np.isfinite(losses)) and losses[0] > 0
+
+
+def test_incompatible_workdir_is_refused_without_writing(tmp_path, capsys):
+    cfg = tiny_cfg("train.steps=1", "train.eval_every=1", "train.checkpoint_every=1")
+    work = tmp_path / "w"
+    train(cfg, work, progress=False, render=False)
+    before = sorted(str(p.relative_to(work)) for p in work.rglob("*"))
+    other = apply_overrides(cfg, ["model.channels=16", "model.head_channels=16"])
+    with pytest.raises(ValueError, match="incompatible model config"):
+        train(other, work, progress=False, render=False)
+    assert sorted(str(p.relative_to(work)) for p in work.rglob("*")) == before
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert main(["train", "--workdir", str(tmp_path / "a"), "--set", "train.nope=3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown key" in err[0]
+    empty = tmp_path / "not_a_dataset"
+    empty.mkdir()
+    args = ["train", "--workdir", str(tmp_path / "b"), "--data", str(empty)] + sum((["--set", s] for s in TINY), [])
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sequences" in err[0]
+    assert not (tmp_path / "b" / "checkpoints").exists()
+    assert main(["evaluate", "--ckpt", str(tmp_path / "nothing")]) == 2
+    assert "not a voxdet-jax work directory" in capsys.readouterr().err

@@ -1,0 +1,46 @@
+"""Shared CLI pieces: multi-host flags and ``jax.distributed`` initialisation."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
+    """``--coordinator``, ``--num-processes``, ``--process-id`` (or ``VOXDET_COORDINATOR`` etc.)."""
+    g = p.add_argument_group("multi-host (jax.distributed)")
+    g.add_argument(
+        "--coordinator",
+        default=os.environ.get("VOXDET_COORDINATOR"),
+        help="coordinator address host:port (env VOXDET_COORDINATOR); enables jax.distributed",
+    )
+    g.add_argument(
+        "--num-processes",
+        type=int,
+        default=_env_int("VOXDET_NUM_PROCESSES"),
+        help="number of processes (env VOXDET_NUM_PROCESSES)",
+    )
+    g.add_argument(
+        "--process-id",
+        type=int,
+        default=_env_int("VOXDET_PROCESS_ID"),
+        help="this process's id (env VOXDET_PROCESS_ID)",
+    )
+
+
+def _env_int(name: str) -> int | None:
+    v = os.environ.get(name)
+    return int(v) if v not in (None, "") else None
+
+
+def init_distributed(args: argparse.Namespace) -> None:
+    """Call ``jax.distributed.initialize`` when a coordinator is given (a no-op otherwise)."""
+    if not getattr(args, "coordinator", None):
+        return
+    if args.num_processes is None or args.process_id is None:
+        raise ValueError("--coordinator needs --num-processes and --process-id (or VOXDET_NUM_PROCESSES/_PROCESS_ID)")
+    import jax
+
+    jax.distributed.initialize(
+        coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
+    )

@@ -1,0 +1,34 @@
+"""``voxdet-jax evaluate``: SSC metrics of a checkpoint on the validation split."""
+
+from __future__ import annotations
+
+import argparse
+
+from voxdet_jax.commands._common import add_distributed_arguments, init_distributed
+
+NAME = "evaluate"
+HELP = "evaluate a training work directory's best (or latest) checkpoint: completion IoU, per-class IoU, mIoU"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ckpt", required=True, help="work directory written by `voxdet-jax train`")
+    p.add_argument("--data", default=None, help="SemanticKITTI-layout directory (default: the run's data)")
+    p.add_argument("--which", choices=("best", "latest"), default="best")
+    p.add_argument("--json", action="store_true", help="print all scores as JSON")
+    add_distributed_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    init_distributed(args)
+    from voxdet_jax.train.loop import evaluate
+
+    scores = evaluate(args.ckpt, data_root=args.data, which=args.which)
+    if args.json:
+        print(json.dumps(scores, indent=2, sort_keys=True))
+    else:
+        for k, v in scores.items():
+            if k.startswith("iou_"):
+                print(f"  {k[4:]:>14s}  {100 * v:6.2f}")
+    return 0

@@ -1,0 +1,28 @@
+"""``voxdet-jax predict``: write SemanticKITTI prediction files (and a CodaLab submission zip)."""
+
+from __future__ import annotations
+
+import argparse
+
+from voxdet_jax.commands._common import add_distributed_arguments, init_distributed
+
+NAME = "predict"
+HELP = "predict a split with a trained checkpoint: sequences/SS/predictions/*.label (raw ids) [+ submission zip]"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ckpt", required=True, help="work directory written by `voxdet-jax train`")
+    p.add_argument("--out", required=True, help="output folder (gets sequences/SS/predictions/)")
+    p.add_argument("--data", default=None, help="SemanticKITTI-layout directory (default: the run's data)")
+    p.add_argument("--split", default=None, help="split or sequences to predict (default: the run's val split)")
+    p.add_argument("--which", choices=("best", "latest"), default="best")
+    p.add_argument("--submission", action="store_true", help="also write OUT/submission.zip (CodaLab format)")
+    add_distributed_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    init_distributed(args)
+    from voxdet_jax.train.loop import predict
+
+    predict(args.ckpt, args.out, data_root=args.data, split=args.split, which=args.which, submission=args.submission)
+    return 0

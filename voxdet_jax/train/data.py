@@ -1,0 +1,188 @@
+"""Data for the training loop: the input pipeline configured from an :class:`ExperimentConfig`.
+
+With ``data.root`` set, batches come from a SemanticKITTI-layout directory (real, or written by
+``voxdet-jax synth``) through :class:`voxdet_jax.data.pipeline.SemanticKittiSource`. Without it, from the
+built-in synthetic benchmark: ``num_train_scenes`` / ``num_val_scenes`` scenes generated once per process
+(seeds ``data.seed + i`` and ``data.seed + 100000 + i``, about a second each) and kept in memory, so epochs do
+not regenerate them. Labels are downsampled to the model's label grid with the LMSCNet rule when
+``data.label_downsample > 1``. GT refinement and VoxNT targets are computed on device by the train step.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import numpy as np
+from tqdm.auto import tqdm
+
+from voxdet_jax.data import pipeline as pl
+from voxdet_jax.data.lidar import grid_geometry
+
+VAL_SEED_OFFSET = 100_000
+
+
+def labelset_name(cfg) -> str:
+    return "semantickitti"
+
+
+def _coarse_ratio(cfg) -> int:
+    label, feat = cfg.model.label_shape, cfg.model.feature_shape
+    ratios = {a // b for a, b in zip(label, feat, strict=True)}
+    if len(ratios) != 1:
+        raise ValueError(f"model label_shape {label} must be a uniform multiple of feature_shape {feat}")
+    return ratios.pop()
+
+
+def pipeline_config(cfg, *, train: bool) -> pl.PipelineConfig:
+    """The :class:`~voxdet_jax.data.pipeline.PipelineConfig` for the train or validation stream."""
+    nproc = jax.process_count()
+    if cfg.data.batch_size % nproc:
+        raise ValueError(f"data.batch_size {cfg.data.batch_size} must be divisible by the {nproc} processes")
+    return pl.PipelineConfig(
+        batch_size=cfg.data.batch_size // nproc if train else 1,
+        max_points=cfg.data.max_points,
+        point_cloud_range=tuple(cfg.model.point_cloud_range),
+        occ_size=tuple(cfg.model.label_shape),
+        coarse_ratio=_coarse_ratio(cfg),
+        label_downsample=cfg.data.label_downsample,
+        voxnt="off",
+        gt_refine=False,
+        shuffle=train,
+        seed=cfg.data.seed,
+        num_epochs=None if train else 1,
+        drop_remainder=train,
+        worker_count=cfg.data.worker_count if train else 0,
+        shard_by_jax_process=nproc > 1 and train,
+    )
+
+
+def file_grid(cfg) -> tuple[int, int, int]:
+    """The label grid of the data files: the model's label grid times ``data.label_downsample``."""
+    return tuple(s * cfg.data.label_downsample for s in cfg.model.label_shape)
+
+
+def synthetic_point_cloud_range(grid: tuple[int, int, int]) -> tuple[float, ...]:
+    """The metric range the synthetic generator covers with a ``grid`` of 0.2 m voxels (sensor at y = 0)."""
+    x, y, z = grid
+    return (0.0, -0.1 * y, -2.0, 0.2 * x, 0.1 * y, -2.0 + 0.2 * z)
+
+
+@functools.lru_cache(maxsize=4)
+def _synthetic_scenes(seed: int, count: int, grid: tuple[int, int, int], desc: str) -> tuple:
+    from voxdet_jax.data.synthetic import generate_scene
+
+    out = []
+    for i in tqdm(range(count), desc=f"generating {desc} scenes", leave=False):
+        s = generate_scene(seed + i, grid_shape=grid)
+        out.append((s.labels, s.points))
+    return tuple(out)
+
+
+class _SceneList:
+    """Picklable ``index -> record`` over pre-generated synthetic scenes (generated once per process)."""
+
+    def __init__(self, seed: int, count: int, grid: tuple[int, int, int], desc: str):
+        self.seed, self.count, self.grid, self.desc = seed, count, tuple(grid), desc
+
+    def __call__(self, index: int) -> dict:
+        labels, points = _synthetic_scenes(self.seed, self.count, self.grid, self.desc)[index]
+        return {"labels": labels, "points": points}
+
+    def __repr__(self) -> str:
+        return f"synthetic_scenes(seed={self.seed}, count={self.count}, grid={self.grid})"
+
+
+def _source(cfg, *, train: bool):
+    if cfg.data.root is None:
+        grid = file_grid(cfg)
+        expected = synthetic_point_cloud_range(grid)
+        if not np.allclose(cfg.model.point_cloud_range, expected, atol=1e-4):
+            raise ValueError(
+                f"model.point_cloud_range {cfg.model.point_cloud_range} does not match the synthetic scenes of a "
+                f"{grid} grid, which cover {expected}"
+            )
+        seed = cfg.data.seed + (0 if train else VAL_SEED_OFFSET)
+        count = cfg.data.num_train_scenes if train else cfg.data.num_val_scenes
+        fn = _SceneList(seed, count, grid, "train" if train else "val")
+        return pl.GeneratorSource(fn, count, name=repr(fn))
+    split = cfg.data.train_split if train else cfg.data.val_split
+    if "," in split:
+        split = [s.strip() for s in split.split(",")]
+    return pl.SemanticKittiSource(cfg.data.root, split, grid_shape=file_grid(cfg))
+
+
+class TrainData:
+    """Endless training batches with ``state()`` / ``restore(state)`` for exact resumption."""
+
+    def __init__(self, cfg):
+        self.pipe = pl.InputPipeline(_source(cfg, train=True), pipeline_config(cfg, train=True))
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        return next(self.pipe)
+
+    def state(self) -> dict[str, Any]:
+        return self.pipe.iterator_state()
+
+    def restore(self, state: dict[str, Any]) -> None:
+        if state:
+            self.pipe.restore(state)
+
+
+def train_iterator(cfg) -> TrainData:
+    return TrainData(cfg)
+
+
+def val_batches(cfg) -> list[dict[str, np.ndarray]]:
+    """All validation batches (batch 1, no shuffle), materialised once."""
+    pipe = pl.InputPipeline(_source(cfg, train=False), pipeline_config(cfg, train=False))
+    return list(pipe)
+
+
+def train_class_counts(cfg) -> np.ndarray:
+    """Voxel counts per class over the training labels (on the model's label grid, 255 excluded)."""
+    c = cfg.model.num_classes
+    counts = np.zeros(c, np.int64)
+    pcfg = pipeline_config(cfg, train=False)
+    pipe = pl.InputPipeline(_source(cfg, train=True), pcfg)
+    for batch in pipe:
+        lab = batch["labels"]
+        counts += np.bincount(lab[lab != 255].ravel(), minlength=c)[:c]
+    return counts
+
+
+def points_occupancy(batch: dict, label_shape, cfg) -> np.ndarray:
+    """``(B, X, Y, Z) bool``: label voxels that contain at least one valid LiDAR point of the batch.
+
+    Recovers absolute coordinates from the point features ``[x-cx, y-cy, z-cz, x, y, remission]`` and the
+    coarse cell index (``cz = (gz + 0.5) * grid_len + z_min``).
+    """
+    pcr = np.asarray(cfg.model.point_cloud_range, np.float32)
+    min_bound, grid_len, _ = grid_geometry(pcr, tuple(label_shape), _coarse_ratio(cfg))
+    feats, ind, mask = batch["points"], batch["grid_ind"], batch["point_mask"]
+    centre = (ind.astype(np.float32) + 0.5) * grid_len + min_bound
+    xyz = feats[..., :3] + centre
+    voxel = (pcr[3:] - pcr[:3]) / np.asarray(label_shape, np.float32)
+    idx = np.floor((xyz - min_bound) / voxel).astype(np.int64)
+    idx = np.clip(idx, 0, np.asarray(label_shape) - 1)
+    out = np.zeros((feats.shape[0], *label_shape), bool)
+    for b in range(feats.shape[0]):
+        v = idx[b][mask[b]]
+        out[b, v[:, 0], v[:, 1], v[:, 2]] = True
+    return out
+
+
+def prediction_batches(cfg):
+    """Batches (batch 1, in order) of the ``val_split`` to predict; labels are not required (test split)."""
+    if cfg.data.root is None:
+        return val_batches(cfg)
+    split = cfg.data.val_split
+    if "," in split:
+        split = [s.strip() for s in split.split(",")]
+    has_labels = split != "test"
+    src = pl.SemanticKittiSource(cfg.data.root, split, grid_shape=file_grid(cfg), with_labels=has_labels)
+    return pl.InputPipeline(src, pipeline_config(cfg, train=False))

@@ -1,0 +1,186 @@
+"""Pure ``train_step`` / ``eval_step`` and their sharded ``jax.jit`` over a device ``Mesh``.
+
+``train_step(state, batch) -> (state, metrics)`` is a pure function of pytrees; :func:`jit_train_step` compiles
+it with explicit ``in_shardings`` / ``out_shardings`` (``pjit`` in today's JAX is ``jax.jit``) and donates the
+state. The mesh has a ``data`` axis for the batch and a ``spatial`` axis that shards the X axis of the label
+volumes and of the output logits (for samples too large for one device). Parameters and optimiser state are
+replicated. Under ``jit`` every reduction is global, so BatchNorm statistics are SyncBatchNorm's and the
+confusion matrix of ``eval_step`` sums exactly over devices.
+
+Batch keys (see :mod:`voxdet_jax.data.pipeline`): ``points (B, P, 6) float32``, ``grid_ind (B, P, 3) int32``,
+``point_mask (B, P) bool``, ``labels (B, X, Y, Z) uint8`` (255 = ignore).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from voxdet_jax import losses, metrics
+from voxdet_jax.ops import voxnt
+from voxdet_jax.train.state import ModelDefs, TrainState, merge_model
+
+BATCH_KEYS = ("points", "grid_ind", "point_mask", "labels")
+
+
+@dataclass(frozen=True)
+class StepConfig:
+    """Static settings of the steps (hashable, closed over by ``jit``)."""
+
+    num_classes: int
+    class_weights: tuple[float, ...]
+    loss_weights: losses.LossWeights
+    loss_fidelity: str = "official"
+    gt_refine: bool = True
+
+
+def make_mesh(data: int = -1, spatial: int = 1, devices=None) -> Mesh:
+    """A ``(data, spatial)`` mesh over ``devices`` (default: all). ``data=-1`` uses every device left."""
+    devices = list(jax.devices() if devices is None else devices)
+    n = len(devices)
+    if spatial < 1 or n % spatial:
+        raise ValueError(f"mesh spatial size must divide the {n} available devices, got {spatial}")
+    if data == -1:
+        data = n // spatial
+    if data * spatial != n:
+        raise ValueError(f"mesh data x spatial = {data} x {spatial} must equal the {n} available devices")
+    return Mesh(np.asarray(devices).reshape(data, spatial), ("data", "spatial"))
+
+
+def batch_shardings(mesh: Mesh) -> dict[str, NamedSharding]:
+    """Shardings of the batch entries: batch over ``data``; label X over ``spatial``."""
+    return {
+        "points": NamedSharding(mesh, P("data")),
+        "grid_ind": NamedSharding(mesh, P("data")),
+        "point_mask": NamedSharding(mesh, P("data")),
+        "labels": NamedSharding(mesh, P("data", "spatial")),
+    }
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())
+
+
+def _targets(labels: jax.Array, gt_refine: bool) -> tuple[jax.Array, jax.Array]:
+    """(refined target, official-normalised VoxNT offsets of the unrefined labels), as the released code."""
+    rl = voxnt.run_lengths(labels)
+    offsets = voxnt.official_offsets(rl)
+    target = voxnt.refine_labels_official(labels, rl) if gt_refine else labels
+    return target.astype(jnp.int32), offsets
+
+
+def _forward(model, batch):
+    return model(batch["points"], batch["grid_ind"], batch["point_mask"])
+
+
+def train_step(
+    defs: ModelDefs,
+    tx: optax.GradientTransformation,
+    cfg: StepConfig,
+    state: TrainState,
+    batch: dict[str, jax.Array],
+    logits_sharding: NamedSharding | None = None,
+) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One optimiser update. Pure: returns the new state and scalar metrics (loss terms, total, lr, grad norm)."""
+    target, gt_offsets = _targets(batch["labels"], cfg.gt_refine)
+    class_weights = jnp.asarray(cfg.class_weights, jnp.float32)
+
+    def loss_fn(params):
+        # Fresh copies of the mutable state, created at this trace level so BatchNorm / RNG updates are allowed.
+        batch_stats, other = jax.tree.map(lambda x: x, (state.batch_stats, state.other))
+        model = nnx.merge(defs.train, params, batch_stats, other)
+        outputs = _forward(model, batch)
+        if logits_sharding is not None:
+            outputs = dict(outputs)
+            outputs["logits"] = jax.lax.with_sharding_constraint(outputs["logits"], logits_sharding)
+        outputs = {k: v.astype(jnp.float32) for k, v in outputs.items()}
+        total, terms = losses.voxdet_loss(
+            outputs, target, gt_offsets, class_weights, cfg.loss_weights, cfg.loss_fidelity
+        )
+        _, _, new_bs, new_other = nnx.split(model, nnx.Param, nnx.BatchStat, ...)
+        return total, (terms, new_bs, new_other)
+
+    (total, (terms, new_bs, new_other)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state, batch_stats=new_bs, other=new_other)
+    out = dict(terms)
+    out["loss"] = total
+    out["grad_norm"] = optax.tree.norm(grads)
+    return new_state, out
+
+
+def eval_step(
+    defs: ModelDefs, cfg: StepConfig, state: TrainState, batch: dict[str, jax.Array]
+) -> tuple[jax.Array, jax.Array]:
+    """Forward in eval mode; returns ``(confusion matrix (C, C) int32, predictions (B, X, Y, Z) uint8)``.
+
+    Evaluated against the raw labels (no refinement), as the released validation.
+    """
+    model = merge_model(defs, state, train=False)
+    outputs = _forward(model, batch)
+    pred = jnp.argmax(outputs["logits"], axis=-1).astype(jnp.uint8)
+    cm = metrics.confusion_matrix(pred, batch["labels"], cfg.num_classes)
+    return cm, pred
+
+
+def state_shardings(state: TrainState, mesh: Mesh):
+    """Every leaf of the state replicated over the mesh."""
+    rep = replicated(mesh)
+    return jax.tree.map(lambda _: rep, state)
+
+
+def jit_train_step(
+    defs: ModelDefs, tx, cfg: StepConfig, mesh: Mesh, state: TrainState, donate: bool = True
+) -> Callable:
+    """``jax.jit(train_step)`` with explicit shardings over ``mesh`` (state replicated, batch data-parallel)."""
+    s_sh = state_shardings(state, mesh)
+    b_sh = batch_shardings(mesh)
+    logits_sh = NamedSharding(mesh, P("data", "spatial")) if mesh.shape["spatial"] > 1 else None
+
+    def step(state, batch):
+        return train_step(defs, tx, cfg, state, batch, logits_sh)
+
+    return jax.jit(
+        step,
+        in_shardings=(s_sh, b_sh),
+        out_shardings=(s_sh, replicated(mesh)),
+        donate_argnums=(0,) if donate else (),
+    )
+
+
+def jit_eval_step(defs: ModelDefs, cfg: StepConfig, mesh: Mesh, state: TrainState) -> Callable:
+    """``jax.jit(eval_step)`` with explicit shardings; the confusion matrix comes back replicated."""
+    s_sh = state_shardings(state, mesh)
+    b_sh = batch_shardings(mesh)
+
+    def step(state, batch):
+        return eval_step(defs, cfg, state, batch)
+
+    return jax.jit(
+        step,
+        in_shardings=(s_sh, b_sh),
+        out_shardings=(replicated(mesh), NamedSharding(mesh, P("data", "spatial"))),
+    )
+
+
+def put_batch(batch: dict[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Array]:
+    """Place a host batch (global arrays on every process) onto the mesh with the batch shardings."""
+    missing = [k for k in BATCH_KEYS if k not in batch]
+    if missing:
+        raise ValueError(f"batch is missing keys {missing}; expected {list(BATCH_KEYS)}")
+    sh = batch_shardings(mesh)
+    if jax.process_count() == 1:
+        return {k: jax.device_put(np.asarray(batch[k]), sh[k]) for k in BATCH_KEYS}
+    return {
+        k: jax.make_array_from_callback(np.shape(batch[k]), sh[k], lambda idx, a=np.asarray(batch[k]): a[idx])
+        for k in BATCH_KEYS
+    }
