@@ -266,6 +266,18 @@ def test_paper_sampler_size_one_axis():
         np.testing.assert_allclose(np.asarray(s), np_paper_sampler(f, off), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("sampler,impl", [("official", None), ("paper", "gather"), ("paper", "matrix")])
+def test_bfloat16_features_keep_float32_positions(sampler, impl):
+    rng = np.random.default_rng(6)
+    f = rng.standard_normal((1, 6, 5, 4, 8)).astype(np.float32)
+    off = rng.uniform(0, 1, (1, 6, 5, 4, 6)).astype(np.float32)
+    s32 = sample_jit(f, off, sampler=sampler, impl=impl)
+    s16 = sample_jit(jnp.asarray(f, jnp.bfloat16), off, sampler=sampler, impl=impl)
+    assert s16.dtype == jnp.bfloat16
+    # only the bfloat16 rounding of features/weights, not a quarter-voxel position error
+    np.testing.assert_allclose(np.asarray(s16, np.float32), np.asarray(s32), rtol=0.05, atol=0.05)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # direction attention
 # --------------------------------------------------------------------------------------------------------------

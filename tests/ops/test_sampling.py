@@ -322,6 +322,47 @@ def test_gather_combine_gradients_match_autodiff():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
 
 
+def np_resize_linear(x, out, scales):
+    """torch's align_corners=False linear map, per axis, in float64 (scale = 1/s if given, else in/out)."""
+    y = np.asarray(x, np.float64)
+    for a, (n_out, s) in enumerate(zip(out, scales, strict=True)):
+        n_in = y.shape[a + 1]
+        scale = 1.0 / s if s else n_in / n_out
+        m = np.zeros((n_out, n_in))
+        for d in range(n_out):
+            src = max(scale * (d + 0.5) - 0.5, 0.0)
+            i0 = min(int(np.floor(src)), n_in - 1)
+            i1 = min(i0 + 1, n_in - 1)
+            lam = src - i0
+            m[d, i0] += 1 - lam
+            m[d, i1] += lam
+        y = np.moveaxis(np.tensordot(m, y, axes=[[1], [a + 1]]), 0, a + 1)
+    return y
+
+
+@pytest.mark.parametrize(
+    "shape,kw",
+    [
+        ((1, 4, 5, 3, 2), {"size": (8, 10, 6)}),  # x2 (shifted-slice path)
+        ((2, 1, 3, 2), {"scale_factor": 2.0}),  # x2 with a size-1 axis (matrix path there)
+        ((1, 6, 2), {"size": 4}),  # general banded matrix
+        ((1, 5, 7, 2), {"scale_factor": (0.5, 1.5)}),
+    ],
+)
+def test_resize_linear_numpy_reference(shape, kw):
+    x = np.random.default_rng(8).standard_normal(shape).astype(np.float32)
+    nd = x.ndim - 2
+    if "size" in kw:
+        out = (kw["size"],) * nd if isinstance(kw["size"], int) else kw["size"]
+        scales = (None,) * nd
+    else:
+        sf = kw["scale_factor"]
+        scales = (sf,) * nd if isinstance(sf, float) else sf
+        out = tuple(int(np.floor(n * s)) for n, s in zip(x.shape[1:-1], scales, strict=True))
+    y = jax.jit(lambda a: resize(a, **kw))(x)
+    np.testing.assert_allclose(np.asarray(y), np_resize_linear(x, out, scales), rtol=1e-6, atol=1e-6)
+
+
 def test_resize_identity_and_scale_one():
     x = np.random.default_rng(5).standard_normal((1, 3, 4, 5, 2)).astype(np.float32)
     np.testing.assert_array_equal(np.asarray(resize(x, size=(3, 4, 5))), x)

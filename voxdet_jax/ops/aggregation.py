@@ -182,9 +182,10 @@ def sample_directions(
           ``[0, N_a - 1]`` (no clamping, no renormalisation).
       impl: only for ``paper``: ``"gather"`` (2-tap row gather; its VJP is a scatter-add) or ``"matrix"`` (a
         banded ``N_a × N_a`` interpolation matrix per line, applied with einsum; its VJP is matmuls -- no scatter,
-        which matters on GPU with jaxlib < 0.11.1 whose f32 scatter-add is a CAS loop). ``None`` picks
-        ``DEFAULT_PAPER_IMPL`` (``"gather"``: measured faster on CPU forward+backward at (1,64,64,8,128); see the
-        report in ``tests/ops/test_aggregation.py``'s module docstring).
+        which should matter on GPU with jaxlib < 0.11.1, whose f32 scatter-add is a CAS loop; not measured on a
+        GPU here). ``None`` picks ``DEFAULT_PAPER_IMPL = "gather"``, chosen by CPU numbers at features
+        (1,64,64,8,128), medians of 7 on a loaded 2-core CPU: forward 0.26 s (gather) vs 0.63 s (matrix),
+        forward+backward 0.93 s vs 0.93 s. Both are tested to agree, gradients included.
       precision: matmul precision of the ``matrix`` impl (HIGHEST keeps the f32 weights exact).
 
     Returns:
@@ -207,7 +208,9 @@ def sample_directions(
         raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
     if impl is not None and sampler != "paper":
         raise ValueError(f"impl is only used by sampler='paper', got impl={impl!r} with sampler={sampler!r}")
-    offsets = offsets.astype(features.dtype)
+    # Sampling positions are computed in at least float32 whatever the feature dtype (a bfloat16 coordinate on a
+    # 64-voxel axis would be off by up to a quarter voxel); the sampled values come back in features.dtype.
+    offsets = offsets.astype(jnp.promote_types(offsets.dtype, jnp.float32))
     b, nx, ny, nz, c = features.shape
     if sampler == "official":
         grids = official_sampling_grids(offsets)  # (6, B, X, Y, Z, 3)

@@ -285,6 +285,31 @@ def _nearest_plan(n_in: int, n_out: int, scale: float | None) -> np.ndarray:
     return np.minimum(src, n_in - 1)
 
 
+def _is_double_plan(plan, n_in: int) -> bool:
+    """True if ``plan`` is torch's exact x2 map: out[2i] = .25 x[i-1] + .75 x[i], out[2i+1] = .75 x[i] + .25 x[i+1]."""
+    i0, i1, w0, w1 = plan
+    i = np.arange(n_in)
+    want_i0 = np.stack([np.maximum(i - 1, 0), i], 1).ravel()
+    want_w1 = np.stack([np.where(i == 0, 0.0, 0.75), np.full(n_in, 0.25)], 1).ravel().astype(np.float32)
+    return bool(np.array_equal(i0, want_i0) and np.array_equal(w1, want_w1))
+
+
+def _upsample2_axis(x: jax.Array, axis: int) -> jax.Array:
+    """torch's x2 linear upsampling along ``axis`` by shifted slices (edge-clamped), interleaved: no gather, no
+    matmul; the gradient is slices and pads. Border outputs equal torch's ``1 * x[0]`` / ``.75 x + .25 x``."""
+    n = x.shape[axis]
+    prev = jnp.concatenate(
+        [jax.lax.slice_in_dim(x, 0, 1, axis=axis), jax.lax.slice_in_dim(x, 0, n - 1, axis=axis)], axis
+    )
+    nxt = jnp.concatenate(
+        [jax.lax.slice_in_dim(x, 1, n, axis=axis), jax.lax.slice_in_dim(x, n - 1, n, axis=axis)], axis
+    )
+    even = 0.25 * prev + 0.75 * x
+    odd = 0.75 * x + 0.25 * nxt
+    y = jnp.stack([even, odd], axis=axis + 1)
+    return y.reshape(x.shape[:axis] + (2 * n,) + x.shape[axis + 1 :]).astype(x.dtype)
+
+
 def _linear_axis(x: jax.Array, axis: int, plan) -> jax.Array:
     """Apply one axis' 2-tap plan: identity, exact pair-average, or a banded interpolation-matrix matmul."""
     i0, i1, w0, w1 = plan
@@ -297,6 +322,8 @@ def _linear_axis(x: jax.Array, axis: int, plan) -> jax.Array:
         xs = jax.lax.slice_in_dim(x, 0, 2 * n_out, axis=axis)
         shape = x.shape[:axis] + (n_out, 2) + x.shape[axis + 1 :]
         return (jnp.sum(xs.reshape(shape), axis=axis + 1) * 0.5).astype(x.dtype)
+    if n_out == 2 * n_in and n_in >= 2 and _is_double_plan(plan, n_in):
+        return _upsample2_axis(x, axis)
     m = np.zeros((n_out, n_in), np.float32)
     np.add.at(m, (ar, i0), w0)
     np.add.at(m, (ar, i1), w1)
@@ -329,8 +356,9 @@ def resize(
       ``(B, *out_spatial, C)`` in ``x.dtype``.
 
     Implementation: separable, one axis at a time. Each axis is an identity, an exact pair mean (the ×0.5 on even
-    sizes, i.e. 2×2×2 average pooling, the head's downsampling), or a banded interpolation-matrix matmul with
-    torch's float32 weights (gradient: a matmul). Nearest is a static gather per axis.
+    sizes, i.e. 2×2×2 average pooling, the head's downsampling), torch's x2 map by shifted slices (the head's
+    upsampling), or otherwise a banded interpolation-matrix matmul with torch's float32 weights (gradient: a
+    matmul, no scatter). Nearest is a static gather per axis.
     """
     x = jnp.asarray(x)
     if x.ndim not in (3, 4, 5):
