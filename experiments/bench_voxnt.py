@@ -14,7 +14,8 @@ Prints JSON lines, one per (shape, implementation), all measured in the same run
   ``+`` direction, and the same on ``flip``-ped labels for ``-``.
 
 Fields: ``compile_s`` (first call, JAX only), ``median_ms`` / ``min_ms`` / ``max_ms`` over ``--repeats`` (>= 7)
-steady-state runs (``block_until_ready``), ``gbps`` = effective bandwidth of the median (bytes = uint8 labels read
+steady-state runs (``block_until_ready``), ``cpu_median_ms`` (process CPU time, all threads: less sensitive to
+other processes competing for the cores than wall time), ``gbps`` = effective bandwidth of the median (bytes = uint8 labels read
 once + six int32 outputs written), ``vs_torch`` = torch median / this median, and ``matches`` (output equal to
 the NumPy reference, checked once before timing). The JAX runs are interleaved round-robin so that CPU contention
 from other processes hits them alike; the last line (``"summary"``) lists the best medians.
@@ -74,21 +75,25 @@ def torch_released_loop(torch):
     return fn
 
 
-def _time(fn, repeats: int) -> list[float]:
-    ts = []
+def _time(fn, repeats: int) -> tuple[list[float], list[float]]:
+    """Wall and process-CPU seconds of ``repeats`` calls."""
+    ts, cs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         ts.append(time.perf_counter() - t0)
-    return ts
+        cs.append(time.process_time() - c0)
+    return ts, cs
 
 
-def _stats(ts: list[float], nbytes: int) -> dict:
+def _stats(timed: tuple[list[float], list[float]], nbytes: int) -> dict:
+    ts, cs = timed
     med = float(np.median(ts))
     return {
         "median_ms": round(med * 1e3, 3),
         "min_ms": round(min(ts) * 1e3, 3),
         "max_ms": round(max(ts) * 1e3, 3),
+        "cpu_median_ms": round(float(np.median(cs)) * 1e3, 3),
         "runs": len(ts),
         "gbps": round(nbytes / med / 1e9, 2),
     }
@@ -117,12 +122,13 @@ def bench_shape(shape, repeats: int, use_torch: bool, hugetlb: bool) -> list[dic
         t0 = time.perf_counter()
         out = jax.block_until_ready(fn(dev_labels))
         compiled[name] = (time.perf_counter() - t0, bool(np.array_equal(np.asarray(out), ref)))
-        times[name] = []
+        times[name] = ([], [])
     for _ in range(repeats):  # round-robin: contention from other processes hits every variant alike
         for name, fn in jax_impls.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             jax.block_until_ready(fn(dev_labels))
-            times[name].append(time.perf_counter() - t0)
+            times[name][0].append(time.perf_counter() - t0)
+            times[name][1].append(time.process_time() - c0)
     for name in jax_impls:
         comp, ok = compiled[name]
         rows.append({"impl": name, **common, "compile_s": round(comp, 3), **_stats(times[name], nbytes), "matches": ok})

@@ -30,6 +30,12 @@ precedes ``b`` in scan order), identity ``(0, 0)``. Scanning ``(1, [voxel starts
 * every scan runs on a 3-D view ``(outer, L, inner)`` with a long minor dim: x on ``(B, X, Y*Z)``, y on the
   transposed flags ``(B, Y, X*Z)``, z on ``(B*X, Z, Y)``, because XLA:CPU vectorises slices along an outer
   axis far better than along a short minor axis.
+
+Measured alternatives that lost (``experiments/bench_voxnt.py``, 2-core CPU): the unpacked ``(int32, bool)``
+pair monoid with one scan per direction, scanning z along the minor axis, and a two-level uint8 scan for axes
+>= 128 (blocks of 64 plus a carry scan; no faster than int16). Run with
+``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``: the 50 MB int32 output at 256x256x32 otherwise costs page faults on
+every call (~1.8x the CPU time measured).
 """
 
 from __future__ import annotations
