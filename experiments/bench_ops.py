@@ -420,6 +420,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--plot", default="runs/bench_ops.png", help="bar chart of the wall medians ('' = none)")
     ap.add_argument("--one", nargs=2, metavar=("CASE", "IMPL"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.repeats < 5:
@@ -440,6 +441,7 @@ def main(argv=None) -> int:
         flush=True,
     )
     ref: dict = {}
+    lines: list[dict] = []
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     for case in cases:
         if case in STATED_TORCHVISION:
@@ -481,7 +483,39 @@ def main(argv=None) -> int:
             if case in STATED_TORCHVISION:
                 line["ratio_vs_torchvision_stated"] = round(res["median_s"] / STATED_TORCHVISION[case], 3)
         print(json.dumps(line), flush=True)
+        lines.append(line)
+    if args.plot:
+        write_plot(args.plot, lines, ref)
     return 0
+
+
+def write_plot(path: str, lines: list[dict], ref: dict) -> None:
+    """Grouped bars (log scale) of the wall-clock medians per case; written atomically."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from voxdet_jax.io_utils import atomic_write_bytes
+
+    cases = list(dict.fromkeys(ln["case"] for ln in lines))
+    fig, axes = plt.subplots(1, len(cases), figsize=(3.2 * len(cases), 3.6), squeeze=False)
+    for ax, case in zip(axes[0], cases):
+        rows = [(ln["impl"], ln["median_s"]) for ln in lines if ln["case"] == case and "median_s" in ln]
+        if case in STATED_TORCHVISION:
+            rows.insert(0, ("torchvision\n(stated)", STATED_TORCHVISION[case]))
+        ax.bar(range(len(rows)), [r[1] for r in rows], color=["0.6" if "torch" in r[0] else "C0" for r in rows])
+        ax.set_xticks(range(len(rows)), [r[0].replace("_", "\n") for r in rows], fontsize=7)
+        ax.set_yscale("log")
+        ax.set_title(case, fontsize=9)
+        ax.set_ylabel("wall median [s]")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 if __name__ == "__main__":

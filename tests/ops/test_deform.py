@@ -359,3 +359,24 @@ def test_value_errors(mutate, match):
     mutate(args)
     with pytest.raises(ValueError, match=match):
         deform_conv2d(args.pop("x"), args.pop("offset"), args.pop("weight"), args.pop("bias"), args.pop("mask"), **args)
+
+
+def test_bfloat16_features_keep_float32_geometry():
+    """bf16 features/weights: the sampling coordinates stay float32 (a bf16 coordinate near 100 px would be off by
+    up to 0.25 px); the result matches the float32 op to bf16 accuracy and gradients keep the primal dtypes."""
+    rng = np.random.default_rng(9)
+    x = _rand(rng, (1, 12, 140, 4))
+    off = _rand(rng, (1, 12, 140, 18), 1.3)
+    w = _rand(rng, (3, 3, 4, 4), 0.3)
+    y32 = deform_conv2d(x, off, w, padding=1, precision=HI)
+    xb, wb = jnp.asarray(x, jnp.bfloat16), jnp.asarray(w, jnp.bfloat16)
+    yb = deform_conv2d(xb, off, wb, padding=1)
+    assert yb.dtype == jnp.bfloat16
+    ref = deform_conv2d(xb.astype(jnp.float32), off, wb.astype(jnp.float32), padding=1, precision=HI)
+    np.testing.assert_allclose(np.asarray(yb, np.float32), np.asarray(ref), rtol=0.05, atol=0.05)
+    assert float(jnp.abs(ref - y32).max()) < 0.1
+    gx, go, gw = jax.grad(
+        lambda x, o, w: jnp.sum(deform_conv2d(x, o, w, padding=1).astype(jnp.float32)), argnums=(0, 1, 2)
+    )(xb, off, wb)
+    assert (gx.dtype, go.dtype, gw.dtype) == (jnp.bfloat16, jnp.float32, jnp.bfloat16)
+    assert np.all(np.isfinite(np.asarray(go)))

@@ -97,7 +97,9 @@ def _corner_geometry(offset, mask, *, H, W, kh, kw, stride, padding, dilation, G
     """
     B, Ho, Wo, _ = offset.shape
     K = kh * kw
-    dt = offset.dtype
+    dt = jnp.promote_types(offset.dtype, jnp.float32)  # sampling geometry in >= float32 even for bf16 features
+    offset = offset.astype(dt)
+    mask = mask.astype(dt)
     off = offset.reshape(B, Ho, Wo, G, K, 2)
     dy = jnp.swapaxes(off[..., 0], 3, 4).reshape(-1)  # (B, Ho, Wo, K, G) flattened
     dx = jnp.swapaxes(off[..., 1], 3, 4).reshape(-1)
@@ -136,6 +138,7 @@ def _corner_geometry(offset, mask, *, H, W, kh, kw, stride, padding, dilation, G
 
 def _im2col(xf, idx, w):
     """sum_c w[c][:, None] * xf[idx[c]] -> (R, Cg)."""
+    w = [a.astype(xf.dtype) for a in w]
     cols = w[0][:, None] * xf[idx[0]]
     for c in range(1, 4):
         cols = cols + w[c][:, None] * xf[idx[c]]
@@ -202,6 +205,7 @@ def _blocked_geometry(cfg, offset, mask):
 def _block_cols(xf, idx, w):
     """Gather the 4 corners of one block: returns (corner rows list, im2col rows (rows, Cg))."""
     v = [xf[idx[c]] for c in range(4)]
+    w = w.astype(xf.dtype)
     cols = w[0][:, None] * v[0] + w[1][:, None] * v[1] + w[2][:, None] * v[2] + w[3][:, None] * v[3]
     return v, cols
 
@@ -265,12 +269,12 @@ def _deform_vjp_bwd(cfg, res, g):
             d_w = d_w + jnp.einsum("nkgc,ngo->kcgo", cg, gg, precision=precision)
             d_cols = jnp.einsum("ngo,kcgo->nkgc", gg, wmat, precision=precision)
         d_cols = d_cols.reshape(block * K * G, Cg)
-        s = jnp.stack([_rowdot(v[c], d_cols) for c in range(4)])
+        s = jnp.stack([_rowdot(v[c], d_cols) for c in range(4)]).astype(w.dtype)
         for c in range(4):
-            d_xf = d_xf.at[i[c]].add(w[c][:, None] * d_cols)
+            d_xf = d_xf.at[i[c]].add(w[c][:, None].astype(d_cols.dtype) * d_cols)
         return (d_xf, d_w), s
 
-    init = (jnp.zeros_like(xf), jnp.zeros_like(wmat))
+    init = (jnp.zeros_like(xf), jnp.zeros(wmat.shape, jnp.promote_types(wmat.dtype, jnp.float32)))
     (d_xf, d_w), s = lax.scan(body, init, (idx4, w4, gb))
     s = jnp.swapaxes(s, 0, 1).reshape(4, -1)[:, : N * K * G]
     s = [jnp.where(valid[c], s[c], 0.0) for c in range(4)]
@@ -282,7 +286,12 @@ def _deform_vjp_bwd(cfg, res, g):
         [jnp.swapaxes(d_ly.reshape(shape), 3, 4), jnp.swapaxes(d_lx.reshape(shape), 3, 4)], axis=-1
     ).reshape(offset.shape)
     d_mask = jnp.swapaxes(d_mask_t.reshape(shape), 3, 4).reshape(mask.shape)
-    return d_xf.reshape(x.shape), d_off, d_w.reshape(weight.shape), d_mask
+    return (
+        d_xf.reshape(x.shape),
+        d_off.astype(offset.dtype),
+        d_w.reshape(weight.shape).astype(weight.dtype),
+        d_mask.astype(mask.dtype),
+    )
 
 
 _deform_vjp.defvjp(_deform_vjp_fwd, _deform_vjp_bwd)
@@ -399,8 +408,9 @@ def deform_conv2d(
     dt = jnp.result_type(x.dtype, weight.dtype)
     x = x.astype(dt)
     weight = weight.astype(dt)
-    offset = offset.astype(dt)
-    mask_arr = mask_arr.astype(dt)
+    gdt = jnp.promote_types(dt, jnp.float32)  # offsets / mask stay >= float32 (coordinates up to H, W)
+    offset = offset.astype(gdt)
+    mask_arr = mask_arr.astype(gdt)
     cfg = (H, W, kh, kw, s, p, d, G, groups, precision, max(1, min(int(block_pixels), B * Ho * Wo)))
     fn = _deform_vjp_jit if impl == "vjp" else _deform_autodiff_jit
     out = fn(cfg, x, offset, weight, mask_arr)
