@@ -317,10 +317,15 @@ def test_vmap_matches_loop():
     w = _rand(rng, (3, 3, 2, 2))
     f = jax.jit(jax.vmap(lambda x, o: deform_conv2d(x, o, w, padding=1, precision=HI)))
     y = f(x, off)
+    gfn = jax.grad(lambda x, o: jnp.sum(deform_conv2d(x, o, w, padding=1, precision=HI) ** 2), argnums=(0, 1))
+    gx, go = jax.jit(jax.vmap(gfn))(x, off)
     for i in range(3):
         np.testing.assert_allclose(
             np.asarray(y[i]), np.asarray(deform_conv2d(x[i], off[i], w, padding=1, precision=HI)), atol=1e-6
         )
+        rx, ro = gfn(x[i], off[i])
+        np.testing.assert_allclose(np.asarray(gx[i]), np.asarray(rx), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(go[i]), np.asarray(ro), rtol=1e-5, atol=1e-5)
 
 
 # --------------------------------------------------------------------------------------------------------------------
