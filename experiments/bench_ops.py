@@ -509,6 +509,8 @@ def write_plot(path: str, lines: list[dict], ref: dict) -> None:
         ax.bar(range(len(rows)), [r[1] for r in rows], color=["0.6" if "torch" in r[0] else "C0" for r in rows])
         ax.set_xticks(range(len(rows)), [r[0].replace("_", "\n") for r in rows], fontsize=7)
         ax.set_yscale("log")
+        if rows:
+            ax.set_ylim(min(r[1] for r in rows) / 4, max(r[1] for r in rows) * 1.5)
         ax.set_title(case, fontsize=9)
         ax.set_ylabel("wall median [s]")
     fig.tight_layout()
