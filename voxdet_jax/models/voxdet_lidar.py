@@ -1,0 +1,210 @@
+"""VoxDet-L: the LiDAR VoxDet model (official ``VoxDetLiDAR``), assembled from the nn blocks.
+
+Spec: ``official_voxdet.md`` §1, §3.1, §4. Channel-last throughout. Module tree (torch attribute names, so a
+converted official checkpoint loads with :func:`voxdet_jax.porting.torch_state.load_torch_state_dict` under the
+prefix ``"model."``)::
+
+    lidar_tokenizer                         LidarEncoder            points -> (B, X/2, Y/2, Z/2, C)
+    voxel_backbone                          ResNet3D (BN downsample) -> 3 levels
+    voxel_neck                              GeneralizedLSSFPN       -> L0 = lidar_voxel_feats
+    occ_encoder_backbone.local_aggregator
+        .local_encoder_backbone             ResNet3D (GN downsample) -> e0, e1, e2
+        .local_encoder_neck                 SpatiallyDecoupledFPN   -> (cls [C0, C1], reg [R0, R1])
+    pts_bbox_head                           VoxDetHead(C0, R0)      -> logits (B, X, Y, Z, K), offsets (B, X/4, ..., 6)
+    pts_bbox_head_aux                       OccHead(L0)             -> aux_logits (training only)
+
+where ``(X, Y, Z)`` is the label grid (released 256x256x32). Unlike the released code (batch 1 per GPU, variable
+point count) the input is a padded static-shape batch with a point validity mask.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from voxdet_jax.models.presets import VoxDetLiDARConfig
+from voxdet_jax.nn.fpn import GeneralizedLSSFPN
+from voxdet_jax.nn.head import OccHead, VoxDetHead
+from voxdet_jax.nn.lidar_encoder import LidarEncoder
+from voxdet_jax.nn.resnet3d import ResNet3D
+from voxdet_jax.nn.sdfpn import SpatiallyDecoupledFPN
+
+__all__ = ["OccEncoder", "VoxDetLiDAR", "VoxelAggregatorDual", "build_model", "sdfpn_kwargs"]
+
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def sdfpn_kwargs(sve: str) -> dict:
+    """:class:`SpatiallyDecoupledFPN` switches for a config's ``sve`` mode (see :mod:`voxdet_jax.models.presets`)."""
+    table = {
+        "decoupled": dict(share_fpn=False, tpv_cls=True, tpv_reg=True),
+        "shared": dict(share_fpn=True, tpv_cls=True, tpv_reg=True),
+        "cls": dict(share_fpn=False, tpv_cls=True, tpv_reg=False),
+        "reg": dict(share_fpn=False, tpv_cls=False, tpv_reg=True),
+        "none": dict(share_fpn=True, tpv_cls=False, tpv_reg=False),
+    }
+    if sve not in table:
+        raise ValueError(f"sve must be one of {tuple(table)}, got {sve!r}")
+    return table[sve]
+
+
+class VoxelAggregatorDual(nnx.Module):
+    """Official ``VoxelAggregatorDual``: ``local_encoder_neck(local_encoder_backbone(x))`` -> ``(cls, reg)``."""
+
+    def __init__(self, cfg: VoxDetLiDARConfig, *, rngs: nnx.Rngs):
+        c = cfg.channels
+        self.local_encoder_backbone = ResNet3D(
+            c,
+            num_layers=cfg.occ_encoder_layers,
+            num_channels=(c, c, c),
+            strides=(1, 2, 2),
+            drop_path_rate=cfg.drop_path_rate,
+            norm="gn",
+            num_groups=cfg.num_groups,
+            conv_impl=cfg.conv_impl,
+            remat=cfg.remat,
+            rngs=rngs,
+        )
+        self.local_encoder_neck = SpatiallyDecoupledFPN(
+            (c, c, c), c, num_groups=cfg.num_groups, conv_impl=cfg.conv_impl, rngs=rngs, **sdfpn_kwargs(cfg.sve)
+        )
+
+    def __call__(self, x: jax.Array, mid: dict | None = None):
+        levels = self.local_encoder_backbone(x)
+        cls, reg = self.local_encoder_neck(levels)
+        if mid is not None:
+            for i, e in enumerate(levels):
+                mid[f"local_encoder_backbone:out{i}"] = e
+            mid["local_encoder_neck:cls0"] = cls[0]
+            mid["local_encoder_neck:reg0"] = reg[0]
+        return cls, reg
+
+
+class OccEncoder(nnx.Module):
+    """Official ``Ident`` wrapper (``occ_encoder_backbone``): calls ``local_aggregator``."""
+
+    def __init__(self, cfg: VoxDetLiDARConfig, *, rngs: nnx.Rngs):
+        self.local_aggregator = VoxelAggregatorDual(cfg, rngs=rngs)
+
+    def __call__(self, x: jax.Array, mid: dict | None = None):
+        return self.local_aggregator(x, mid)
+
+
+class VoxDetLiDAR(nnx.Module):
+    """VoxDet-L (official ``VoxDetLiDAR``), configured by a :class:`VoxDetLiDARConfig`.
+
+    ``__call__(points, grid_ind, point_mask=None, *, intermediates=False, offset_scale=1.0, sampler=None)``:
+
+    * ``points (B, P, point_in_channels)`` float: per-point features ``[x-cx, y-cy, z-cz, x, y, remission]``;
+    * ``grid_ind (B, P, 3)`` int32: each point's cell in the feature grid ``label_shape // 2`` (x, y, z);
+    * ``point_mask (B, P)`` bool: False for padding (``None``: all valid).
+
+    Returns ``{"logits": (B, *label_shape, num_classes), "offsets": (B, *label_shape // 4, 6)`` (absent without
+    the regression branch), ``"aux_logits": (B, *label_shape, num_classes)`` (only in training, i.e. when
+    ``self.deterministic`` is False -- ``model.eval()`` sets it True -- and the config has the aux head)``}``, plus
+    ``"mid": {name: array}`` with ``intermediates=True`` (names ``<module>:<what>``, channel-last).
+
+    Training mode uses BatchNorm batch statistics (over valid points / all voxels of the batch) and drop path
+    (``dropout`` RNG stream); eval mode running statistics, no drop path, no aux head.
+    """
+
+    def __init__(self, config: VoxDetLiDARConfig, *, rngs: nnx.Rngs):
+        if not isinstance(config, VoxDetLiDARConfig):
+            raise ValueError(f"config must be a VoxDetLiDARConfig, got {type(config).__name__}")
+        cfg = config
+        self.config = cfg
+        self.deterministic = False
+        c = cfg.channels
+        self.lidar_tokenizer = LidarEncoder(cfg.feature_shape, cfg.point_in_channels, c, rngs=rngs)
+        self.voxel_backbone = ResNet3D(
+            c,
+            num_layers=cfg.backbone_layers,
+            num_channels=(c, c, c),
+            strides=(1, 2, 2),
+            drop_path_rate=cfg.drop_path_rate,
+            norm="bn",
+            num_groups=cfg.num_groups,
+            conv_impl=cfg.conv_impl,
+            remat=cfg.remat,
+            rngs=rngs,
+        )
+        self.voxel_neck = GeneralizedLSSFPN((c, c, c), c, num_groups=cfg.num_groups, conv_impl=cfg.conv_impl, rngs=rngs)
+        self.occ_encoder_backbone = OccEncoder(cfg, rngs=rngs)
+        self.pts_bbox_head = VoxDetHead(
+            c,
+            cfg.num_classes,
+            head_channels=cfg.head_width,
+            num_inst_layer=cfg.num_inst_layer,
+            num_groups=cfg.num_groups,
+            sampler=cfg.sampler,
+            use_reg_branch=cfg.use_reg_branch,
+            use_cls_aggregation=cfg.use_cls_aggregation,
+            out_shape=cfg.label_shape,
+            conv_impl=cfg.conv_impl,
+            rngs=rngs,
+        )
+        if cfg.aux_head:
+            self.pts_bbox_head_aux = OccHead(
+                c,
+                cfg.num_classes,
+                head_channels=cfg.head_width,
+                num_groups=cfg.num_groups,
+                out_shape=cfg.label_shape,
+                conv_impl=cfg.conv_impl,
+                rngs=rngs,
+            )
+        else:
+            self.pts_bbox_head_aux = None
+
+    def _check_inputs(self, points, grid_ind, point_mask):
+        cfg = self.config
+        if points.ndim != 3 or points.shape[-1] != cfg.point_in_channels:
+            raise ValueError(f"points must be (B, P, {cfg.point_in_channels}) float, got shape {points.shape}")
+        if not jnp.issubdtype(points.dtype, jnp.floating):
+            raise ValueError(f"points must be floating point, got dtype {points.dtype}")
+        b, p = points.shape[:2]
+        if tuple(grid_ind.shape) != (b, p, 3) or not jnp.issubdtype(grid_ind.dtype, jnp.integer):
+            raise ValueError(f"grid_ind must be (B, P, 3) = {(b, p, 3)} int, got {grid_ind.shape} {grid_ind.dtype}")
+        if point_mask is not None and tuple(point_mask.shape) != (b, p):
+            raise ValueError(f"point_mask must be (B, P) = {(b, p)} bool, got shape {point_mask.shape}")
+
+    def __call__(
+        self,
+        points: jax.Array,
+        grid_ind: jax.Array,
+        point_mask: jax.Array | None = None,
+        *,
+        intermediates: bool = False,
+        offset_scale: float | jax.Array = 1.0,
+        sampler: str | None = None,
+    ) -> dict:
+        self._check_inputs(points, grid_ind, point_mask)
+        cfg = self.config
+        dtype = _DTYPES[cfg.dtype]
+        mid: dict | None = {} if intermediates else None
+        x = self.lidar_tokenizer(points.astype(dtype), grid_ind, point_mask)
+        levels = self.voxel_backbone(x)
+        lidar_voxel_feats = self.voxel_neck(levels)[0]
+        cls, reg = self.occ_encoder_backbone(lidar_voxel_feats, mid)
+        head_out = self.pts_bbox_head(
+            cls[0], reg[0] if cfg.use_reg_branch else None, offset_scale=offset_scale, sampler=sampler
+        )
+        out = dict(head_out)
+        if self.pts_bbox_head_aux is not None and not self.deterministic:
+            out["aux_logits"] = self.pts_bbox_head_aux(lidar_voxel_feats)
+        if mid is not None:
+            mid["lidar_tokenizer:out"] = x
+            for i, lv in enumerate(levels):
+                mid[f"voxel_backbone:out{i}"] = lv
+            mid["voxel_neck:out0"] = lidar_voxel_feats
+            out["mid"] = mid
+        return out
+
+
+def build_model(config: VoxDetLiDARConfig, *, seed: int = 0) -> VoxDetLiDAR:
+    """A freshly initialised :class:`VoxDetLiDAR` (``params`` RNG ``seed``, ``dropout`` RNG ``seed + 1``).
+
+    For a parameter count without materialising the weights: ``nnx.eval_shape(lambda: build_model(cfg))``.
+    """
+    return VoxDetLiDAR(config, rngs=nnx.Rngs(params=seed, dropout=seed + 1))
