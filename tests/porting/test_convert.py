@@ -1,0 +1,151 @@
+"""Official VoxDet-L state dicts -> NNX and back: the full-size key set, layouts value by value, strict errors.
+
+The synthetic state dict has exactly the keys and shapes of ``spec/official_state_dict_keys.txt`` (LiDAR section,
+parsed), random values; nothing runs the model forward (the e2e numbers are in test_parity_cli.py).
+"""
+
+import numpy as np
+import pytest
+from conftest import REPO_ROOT, in_ci
+from flax import nnx
+
+from voxdet_jax.nn.layers import count_params
+from voxdet_jax.porting import convert
+from voxdet_jax.porting.convert import config_from_official, from_torch, official_key_shapes, to_torch
+
+KEYS_FILE = REPO_ROOT.parent / "shared" / "spec" / "official_state_dict_keys.txt"
+PRESET = "voxdet_l_semantickitti"
+
+
+def _keys_or_skip(section="VoxDetLiDAR"):
+    if not KEYS_FILE.is_file():
+        if in_ci():
+            pytest.fail(f"{KEYS_FILE} not found")
+        pytest.skip(f"{KEYS_FILE} not found")
+    return official_key_shapes(KEYS_FILE, section)
+
+
+@pytest.fixture(scope="module")
+def official_sd():
+    """``{key without 'model.': array}`` with the official shapes; floats random, num_batches_tracked int64."""
+    rng = np.random.default_rng(0)
+    sd = {}
+    for key, (shape, _kind) in _keys_or_skip().items():
+        assert key.startswith("model.")
+        if key.endswith("num_batches_tracked"):
+            sd[key[6:]] = np.array(rng.integers(0, 10**6), np.int64)
+        else:
+            sd[key[6:]] = rng.standard_normal(shape, dtype=np.float32)
+    return sd
+
+
+@pytest.fixture(scope="module")
+def converted(official_sd):
+    return from_torch(official_sd, PRESET)
+
+
+def _torch_to_channel_last(w):
+    """Independent of TORCH_LAYOUT: Conv3d OIDHW->DHWIO, Conv2d/DeformConv2d OIHW->HWIO, Linear OI->IO."""
+    perms = {5: (2, 3, 4, 1, 0), 4: (2, 3, 1, 0), 2: (1, 0)}
+    return np.transpose(w, perms[w.ndim]) if w.ndim in perms else w
+
+
+def test_key_file_is_the_full_lidar_model(official_sd):
+    n = sum(v.size for k, v in official_sd.items() if not k.endswith(("running_mean", "running_var", "tracked")))
+    assert n == 22_084_900  # spec §4.8: the parsed key set is the whole released model
+
+
+def test_every_parameter_lands_in_place_and_layout(official_sd, converted):
+    assert count_params(converted) == 22_084_900
+    flat = {".".join(str(p) for p in path): v.get_value() for path, v in nnx.to_flat_state(nnx.state(converted))}
+    flat = {k: v for k, v in flat.items() if ".rngs." not in k}  # DropPath RNG state has no torch key
+    assert set(flat) == set(official_sd)  # NNX paths == torch module paths: nothing extra, nothing missing
+    for key, w in official_sd.items():
+        got = np.asarray(flat[key])
+        if key.endswith("num_batches_tracked"):
+            assert got.shape == () and int(got) == int(w), key
+        else:
+            assert got.dtype == np.float32, key
+            np.testing.assert_array_equal(got, _torch_to_channel_last(w), err_msg=key)
+
+
+def test_back_to_torch_bit_identical(official_sd, converted):
+    back = to_torch(converted)
+    assert sorted(back) == sorted(_keys_or_skip())  # exactly the official key set, with "model."
+    for key, w in official_sd.items():
+        b = back["model." + key]
+        assert b.dtype == w.dtype and b.shape == w.shape, key
+        assert b.tobytes() == w.tobytes(), key
+    # and from the nnx.State (what an orbax checkpoint holds)
+    again = to_torch(nnx.state(converted), PRESET, prefix="")
+    assert all(again[k].tobytes() == official_sd[k].tobytes() for k in official_sd)
+    with pytest.raises(ValueError, match=r"no value for 111 torch keys: .*running_mean"):
+        to_torch(nnx.state(converted, nnx.Param), PRESET)  # params only: the BN statistics are not there
+
+
+def test_renamed_key_and_changed_shape_are_listed_exactly(official_sd):
+    bad = dict(official_sd)
+    bad["pts_bbox_head.refine_conv.1.key_norm.weigth"] = bad.pop("pts_bbox_head.refine_conv.1.key_norm.weight")
+    bad["voxel_neck.fpn_convs.0.conv.weight"] = np.zeros((128, 128, 3, 3, 1), np.float32)
+    bad["lidar_tokenizer.point_mlp.2.num_batches_tracked"] = np.float32(3.0)
+    with pytest.raises(ValueError) as info:
+        from_torch(bad, PRESET)
+    msg = str(info.value)
+    assert "missing keys (1): pts_bbox_head.refine_conv.1.key_norm.weight\n" in msg
+    assert "unexpected keys (1): pts_bbox_head.refine_conv.1.key_norm.weigth\n" in msg
+    assert "shape/dtype mismatches (2): " in msg
+    assert (
+        "voxel_neck.fpn_convs.0.conv.weight: expected torch shape (128, 128, 3, 3, 3), got (128, 128, 3, 3, 1)" in msg
+    )
+    assert "lidar_tokenizer.point_mlp.2.num_batches_tracked: expected an integer array, got dtype float32" in msg
+
+
+def test_wrong_preset_reports_shapes(official_sd):
+    report = convert.check_state_dict(official_sd, "tiny_synthetic")
+    lateral = [m for m in report.mismatched if m.startswith("voxel_neck.lateral_convs.0.conv.weight:")]
+    assert lateral == [
+        "voxel_neck.lateral_convs.0.conv.weight: expected torch shape (32, 64, 1, 1, 1), got (128, 256, 1, 1, 1)"
+    ]
+    assert "... and " in report.message()  # long lists are shortened in the message, complete in the report
+    assert not report.ok and report.unexpected  # tiny has fewer blocks: the extra blocks' keys are unexpected
+    assert "voxel_backbone.layers.0.1.conv1.conv.weight" in report.unexpected
+
+
+def test_camera_checkpoint_is_refused_by_name():
+    cam = _keys_or_skip("VoxDet camera")
+    # zero-stride views: the 52.8M-parameter camera state dict without allocating it
+    sd = {k: np.broadcast_to(np.zeros((), np.float32), s) for k, (s, _) in cam.items()}
+    with pytest.raises(ValueError) as info:
+        from_torch(sd, PRESET)
+    msg = str(info.value)
+    assert "camera VoxDet checkpoint" in msg and "img_backbone" in msg and "only the LiDAR model" in msg
+    assert "missing keys" in msg and "lidar_tokenizer.point_mlp" in msg and "voxel_backbone.layers" in msg
+    assert "unexpected keys" in msg and "depth_net" in msg
+
+
+def test_not_a_voxdet_checkpoint():
+    with pytest.raises(ValueError, match="not a VoxDet checkpoint"):
+        from_torch({"backbone.conv.weight": np.zeros((1,), np.float32)}, "tiny_synthetic")
+
+
+def test_config_from_official_meta(official):
+    meta = official("voxdet_lidar_e2e")["meta"]
+    cfg = config_from_official(meta)
+    assert (cfg.channels, cfg.num_groups, cfg.label_shape, cfg.head_width) == (16, 4, (16, 16, 8), 8)
+    assert (cfg.backbone_layers, cfg.occ_encoder_layers, cfg.sampler) == ((2, 2, 2), (3, 3, 3), "official")
+    assert count_params(convert.abstract_model(cfg)) == meta["n_params"] == 421_076
+    with pytest.raises(ValueError, match="only the LiDAR model"):
+        config_from_official({"type": "VoxDet"})
+    with pytest.raises(ValueError, match="grid_size"):
+        broken = {
+            **meta["model_cfg"],
+            "lidar_tokenizer": {**meta["model_cfg"]["lidar_tokenizer"], "grid_size": [8, 8, 8]},
+        }
+        config_from_official(broken)
+
+
+def test_paper_fidelity_warns(capsys):
+    with pytest.warns(UserWarning, match="model.sampler='paper'"):
+        assert convert.warn_if_not_official("paper", "official")
+    assert "WARNING" in capsys.readouterr().out
+    assert not convert.warn_if_not_official("official", "official")

@@ -1,0 +1,447 @@
+"""Official VoxDet-L (torch) checkpoints <-> voxdet-jax models, both ways, with strict accounting.
+
+The one declarative table of renames and layout transforms is :func:`voxdet_jax.porting.torch_state.torch_key_table`
+of the model: the NNX attribute names follow the official torch module tree, and every parameter-owning layer
+declares its torch leaf names and layout transforms (``TORCH_LAYOUT`` in :mod:`voxdet_jax.nn.layers`):
+
+* Conv3d ``(O, I, kx, ky, kz)`` -> ``(kx, ky, kz, I, O)``; Conv2d and torchvision DeformConv2d ``(O, I, kh, kw)``
+  -> ``(kh, kw, I, O)``; Linear ``(O, I)`` -> ``(I, O)``;
+* GroupNorm / BatchNorm affine and BatchNorm ``running_mean``/``running_var`` unchanged; ``num_batches_tracked``
+  int64 in torch, int32 here (range-checked), int64 again on export.
+
+Only the LiDAR model (``VoxDetLiDAR``) exists in voxdet-jax: a camera ``VoxDet`` checkpoint (``img_backbone``,
+``depth_net``, ``VoxFormer_head``, ...) is recognised and refused with that reason. ConvTranspose (the camera
+model's SECONDFPN) is therefore not needed and not implemented.
+
+Converted checkpoints are ordinary voxdet-jax work directories (see :func:`save_converted`), so ``voxdet-jax
+evaluate/predict/parity/convert --to-torch`` read them like training runs. They run with the ``official``
+fidelity (the axis-scrambled aggregation sampler and the released losses the weights were trained with);
+:func:`warn_if_not_official` warns when a converted checkpoint is set to the ``paper`` fidelity.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import re
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from flax import nnx
+
+from voxdet_jax.models.presets import VoxDetLiDARConfig, get_preset
+from voxdet_jax.porting.checkpoints import MODEL_PREFIX, normalize_state_dict, read_state_dict
+from voxdet_jax.porting.torch_state import (
+    StateDictReport,
+    check_torch_state_dict,
+    export_torch_state_dict,
+    torch_key_table,
+)
+
+__all__ = [
+    "CAMERA_MODULES",
+    "LIDAR_MODULES",
+    "PORTING_FILE",
+    "abstract_model",
+    "check_state_dict",
+    "config_from_official",
+    "converted_experiment",
+    "detect_official_model",
+    "from_torch",
+    "from_torch_state",
+    "load_workdir_model",
+    "official_key_shapes",
+    "save_converted",
+    "to_torch",
+    "warn_if_converted_not_official",
+    "warn_if_not_official",
+]
+
+LIDAR_MODULES = (
+    "lidar_tokenizer",
+    "voxel_backbone",
+    "voxel_neck",
+    "occ_encoder_backbone",
+    "pts_bbox_head",
+    "pts_bbox_head_aux",
+)
+CAMERA_MODULES = ("img_backbone", "img_neck", "depth_net", "img_view_transformer", "proposal_layer", "VoxFormer_head")
+PORTING_FILE = "porting.json"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# configs
+
+
+def _as_config(preset: str | VoxDetLiDARConfig) -> VoxDetLiDARConfig:
+    if isinstance(preset, VoxDetLiDARConfig):
+        return preset
+    if isinstance(preset, str):
+        return get_preset(preset)
+    raise ValueError(f"preset must be a preset name or a VoxDetLiDARConfig, got {type(preset).__name__}")
+
+
+def config_from_official(model_cfg: Mapping[str, Any] | str, **overrides) -> VoxDetLiDARConfig:
+    """A :class:`VoxDetLiDARConfig` from an official mmdet-style ``model`` config dict.
+
+    ``model_cfg`` is the ``model = dict(type="VoxDetLiDAR", ...)`` of an official config as a dict, or a
+    fixture's ``meta_json`` (a JSON string or dict with a ``"model_cfg"`` entry). Read: ``lidar_tokenizer``
+    (``in_channels``, ``out_channels``, ``grid_size`` = feature grid), ``lidar_backbone.num_layer`` /
+    ``drop_path_rate``, ``occ_encoder_backbone.local_aggregator.local_encoder_backbone.num_layer``,
+    ``local_encoder_neck.share_fpn``, ``pts_bbox_head`` (``out_channel``, ``occ_size`` = label grid,
+    ``num_inst_layer``, ``num_groups``) and the presence of ``pts_bbox_head_aux``. The head width is the official
+    ``in_channels // 2``. ``overrides`` are applied last (``VoxDetLiDARConfig.replace``).
+    """
+    if isinstance(model_cfg, str):
+        try:
+            model_cfg = json.loads(model_cfg)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"model_cfg: not valid JSON: {err}") from None
+    if not isinstance(model_cfg, Mapping):
+        raise ValueError(f"model_cfg must be a dict, got {type(model_cfg).__name__}")
+    if "model_cfg" in model_cfg:
+        model_cfg = model_cfg["model_cfg"]
+    kind = model_cfg.get("type")
+    if kind != "VoxDetLiDAR":
+        raise ValueError(
+            f"model_cfg: type {kind!r} is not supported; voxdet-jax implements only the LiDAR model 'VoxDetLiDAR'"
+        )
+    try:
+        tok = model_cfg["lidar_tokenizer"]
+        bb = model_cfg["lidar_backbone"]
+        agg = model_cfg["occ_encoder_backbone"]["local_aggregator"]
+        head = model_cfg["pts_bbox_head"]
+        grid = tuple(int(v) for v in tok["grid_size"])
+        occ = tuple(int(v) for v in head["occ_size"])
+        if tuple(2 * g for g in grid) != occ:
+            raise ValueError(
+                f"model_cfg: lidar_tokenizer.grid_size {grid} must be half of pts_bbox_head.occ_size {occ}"
+            )
+        channels = int(tok["out_channels"])
+        share = bool(agg["local_encoder_neck"].get("share_fpn", False))
+        kwargs = dict(
+            num_classes=int(head["out_channel"]),
+            channels=channels,
+            label_shape=occ,
+            point_in_channels=int(tok["in_channels"]),
+            backbone_layers=tuple(bb["num_layer"]),
+            occ_encoder_layers=tuple(agg["local_encoder_backbone"]["num_layer"]),
+            drop_path_rate=float(bb.get("drop_path_rate", 0.0)),
+            num_groups=int(head.get("num_groups", head.get("norm_cfg", {}).get("num_groups", 32))),
+            head_channels=channels // 2,
+            num_inst_layer=int(head.get("num_inst_layer", 4)),
+            sve="shared" if share else "decoupled",
+            aux_head="pts_bbox_head_aux" in model_cfg and model_cfg["pts_bbox_head_aux"] is not None,
+            sampler="official",
+        )
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"model_cfg: missing or malformed entry {err}") from None
+    return VoxDetLiDARConfig(**kwargs).replace(**overrides)
+
+
+def official_key_shapes(
+    path: str | os.PathLike, section: str = "VoxDetLiDAR"
+) -> dict[str, tuple[tuple[int, ...], str]]:
+    """Parse ``official_state_dict_keys.txt``: ``{key: (shape, kind)}`` of one model section.
+
+    The file has ``# VoxDetLiDAR ...`` and ``# VoxDet camera ...`` section headers, then ``key<TAB>[d0, d1]<TAB>kind``
+    lines (kind ``param``/``buffer``/``frozen-param``). ``section`` is ``"VoxDetLiDAR"`` or ``"VoxDet camera"``.
+    """
+    out: dict[str, tuple[tuple[int, ...], str]] = {}
+    current = None
+    for line in Path(path).read_text().splitlines():
+        if line.startswith("#"):
+            m = re.match(r"#\s*(VoxDetLiDAR|VoxDet camera)\b", line)
+            if m:
+                current = m.group(1)
+            continue
+        if not line.strip() or current != section:
+            continue
+        key, shape, kind = line.split("\t")
+        dims = tuple(int(d) for d in shape.strip("[]").split(",") if d.strip())
+        out[key] = (dims, kind)
+    if not out:
+        raise ValueError(f"{str(path)!r}: no keys in section {section!r}")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# torch -> JAX
+
+
+def abstract_model(config: VoxDetLiDARConfig):
+    """The model's structure with ``jax.ShapeDtypeStruct`` leaves (``nnx.eval_shape``): no initialiser runs.
+
+    A fresh module every call (its variables are new objects), from a per-config cache of the traced structure.
+    """
+    graphdef, state = _abstract_parts(config)
+    return nnx.merge(graphdef, jax.tree.map(lambda x: x, state))  # tree.map: new Variable objects, shared SDS
+
+
+@functools.lru_cache(maxsize=8)
+def _abstract_parts(config: VoxDetLiDARConfig):
+    from voxdet_jax.models.voxdet_lidar import build_model
+
+    return nnx.split(nnx.eval_shape(lambda: build_model(config)))
+
+
+@functools.lru_cache(maxsize=8)
+def _fresh_other_state(config: VoxDetLiDARConfig, seed: int = 0) -> nnx.State:
+    """The non-parameter, non-statistic state of ``build_model(config, seed=seed)`` (DropPath RNG keys/counts).
+
+    Computed under ``jax.jit`` so XLA drops the (unused) parameter initialisers: cheap even at full size. Cached
+    per config (immutable arrays; :func:`from_torch` copies the tree before ``nnx.update``).
+    """
+    from voxdet_jax.models.voxdet_lidar import build_model
+
+    def other():
+        return nnx.split(build_model(config, seed=seed), nnx.Param, nnx.BatchStat, ...)[3]
+
+    return jax.jit(other)()
+
+
+def detect_official_model(state_dict: Mapping[str, Any]) -> str:
+    """``"lidar"``, ``"camera"`` or ``"unknown"`` from the top-level module names (keys without ``model.``)."""
+    tops = {k.split(".", 1)[0] for k in state_dict}
+    if tops & set(CAMERA_MODULES):
+        return "camera"
+    if tops & set(LIDAR_MODULES):
+        return "lidar"
+    return "unknown"
+
+
+def _load_sd(state_dict_or_path) -> tuple[dict[str, np.ndarray], str]:
+    if isinstance(state_dict_or_path, (str, os.PathLike)):
+        return read_state_dict(state_dict_or_path), str(state_dict_or_path)
+    return normalize_state_dict(state_dict_or_path, source="state_dict"), "state_dict"
+
+
+def from_torch(state_dict_or_path, preset: str | VoxDetLiDARConfig):
+    """An official VoxDet-L state dict -> a :class:`~voxdet_jax.models.voxdet_lidar.VoxDetLiDAR` holding it.
+
+    ``state_dict_or_path``: a ``{key: tensor/array}`` mapping (with or without the ``model.`` prefix, or a
+    Lightning checkpoint dict with ``"state_dict"``) or a ``.ckpt/.pt/.safetensors/.npz`` path
+    (:func:`voxdet_jax.porting.checkpoints.read_state_dict`). ``preset``: a preset name or a config.
+
+    Strict: every torch key consumed exactly once, every NNX parameter and BatchNorm statistic filled, and
+    anything missing, unexpected, mis-shaped or of the wrong dtype kind reported at once in one ``ValueError``
+    (a camera-model checkpoint is named as such). The model is built abstractly and filled from the state
+    dict, so no random initialisation runs. Returned in training mode like ``build_model``; call ``.eval()``
+    for inference. torch counterpart: ``model.load_state_dict(sd, strict=True)``.
+    """
+    cfg = _as_config(preset)
+    sd, source = _load_sd(state_dict_or_path)
+    model = abstract_model(cfg)
+    report, updates = check_torch_state_dict(model, sd)
+    if not report.ok:
+        kind = detect_official_model(sd)
+        head = f"{source}: does not fit the VoxDet-L model of this preset"
+        if kind == "camera":
+            head = (
+                f"{source}: this is a camera VoxDet checkpoint (keys under "
+                f"{', '.join(sorted({k.split('.', 1)[0] for k in sd} & set(CAMERA_MODULES)))}); voxdet-jax "
+                "implements only the LiDAR model VoxDetLiDAR"
+            )
+        elif kind == "unknown":
+            head = f"{source}: not a VoxDet checkpoint (no key under {', '.join(LIDAR_MODULES)})"
+        raise ValueError(head + "\n" + report.message())
+    table = torch_key_table(model)
+    for key, value in updates.items():
+        table[key].variable.set_value(value)
+    nnx.update(model, jax.tree.map(lambda x: x, _fresh_other_state(cfg)))
+    unfilled = [
+        ".".join(str(p) for p in path)
+        for path, v in nnx.to_flat_state(nnx.state(model))
+        if isinstance(v.get_value() if hasattr(v, "get_value") else v, jax.ShapeDtypeStruct)
+    ]
+    if unfilled:  # a model variable without a torch key (a layer missing TORCH_LAYOUT): a bug, never silent
+        raise ValueError(f"{source}: model variables without a torch key, left unfilled: {', '.join(unfilled)}")
+    return model
+
+
+def from_torch_state(state_dict_or_path, preset: str | VoxDetLiDARConfig) -> nnx.State:
+    """:func:`from_torch` as an ``nnx.State`` (params + batch stats): ``nnx.state(from_torch(...))``."""
+    return nnx.state(from_torch(state_dict_or_path, preset))
+
+
+def check_state_dict(state_dict_or_path, preset: str | VoxDetLiDARConfig) -> StateDictReport:
+    """The accounting :func:`from_torch` does, as a report (nothing is raised or built beyond shapes)."""
+    sd, _ = _load_sd(state_dict_or_path)
+    report, _ = check_torch_state_dict(abstract_model(_as_config(preset)), sd)
+    return report
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# JAX -> torch
+
+
+def to_torch(model_or_state, preset: str | VoxDetLiDARConfig | None = None, *, prefix: str = MODEL_PREFIX):
+    """A model (or its ``nnx.State`` + ``preset``) -> the official state dict ``{prefix + key: np.ndarray}``.
+
+    The key set is exactly the official ``VoxDetLiDAR`` one (with the default ``prefix="model."``, the keys of
+    the Lightning checkpoint's ``state_dict``); layouts are transposed back to torch's, float32 parameters and
+    statistics are exact copies and ``num_batches_tracked`` is an int64 0-d array. torch counterpart:
+    ``model.state_dict()``.
+    """
+    if isinstance(model_or_state, nnx.Module):
+        model = model_or_state
+    elif isinstance(model_or_state, nnx.State):
+        if preset is None:
+            raise ValueError("to_torch: an nnx.State needs the preset/config it belongs to")
+        abstract = abstract_model(_as_config(preset))
+        try:
+            nnx.update(abstract, model_or_state)
+        except Exception as err:  # noqa: BLE001 - nnx raises various errors for a foreign state tree
+            raise ValueError(f"to_torch: the state does not belong to this preset's model: {err}") from None
+        model = abstract
+        absent = [
+            k
+            for k, leaf in torch_key_table(model, prefix).items()
+            if isinstance(leaf.variable.get_value(), jax.ShapeDtypeStruct)
+        ]
+        if absent:
+            raise ValueError(f"to_torch: the state has no value for {len(absent)} torch keys: {', '.join(absent[:20])}")
+    else:
+        raise ValueError(f"to_torch: expected a VoxDetLiDAR or an nnx.State, got {type(model_or_state).__name__}")
+    return export_torch_state_dict(model, prefix)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# work directories of converted checkpoints
+
+
+def converted_experiment(config: VoxDetLiDARConfig, preset_name: str | None = None):
+    """The ``ExperimentConfig`` saved with converted weights: the experiment preset ``preset_name`` (data and
+    optimisation settings) when there is one, else defaults; model = ``config``; ``train.loss_fidelity`` official.
+    """
+    import dataclasses
+
+    from voxdet_jax.train.config import EXPERIMENTS, ExperimentConfig, TrainConfig, get_experiment
+
+    if preset_name in EXPERIMENTS:
+        exp = get_experiment(preset_name)
+        train = dataclasses.replace(exp.train, loss_fidelity="official")
+        return dataclasses.replace(exp, name=f"converted_{preset_name}", model=config, train=train)
+    name = f"converted_{preset_name or 'official_config'}"
+    return ExperimentConfig(name=name, model=config, train=TrainConfig(loss_fidelity="official"))
+
+
+def _optimizer(exp):
+    """The run's optimiser (only its state's *structure* matters here: a work directory's TrainState has one)."""
+    from voxdet_jax.train.optim import make_optimizer
+
+    t = exp.train
+    return make_optimizer(max_lr=t.max_lr, total_steps=t.total_steps, b1=t.b1, b2=t.b2, weight_decay=t.weight_decay,
+                          clip_norm=t.clip_norm, pct_start=t.pct_start)  # fmt: skip
+
+
+def save_converted(
+    model,
+    out: str | os.PathLike,
+    *,
+    preset_name: str | None = None,
+    experiment=None,
+    source: str | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write ``model`` as a voxdet-jax work directory, atomically (nothing is left on failure).
+
+    Layout (the one ``voxdet_jax.train`` writes, so ``voxdet-jax evaluate/predict`` read it)::
+
+        OUT/config.json                        ExperimentConfig (model = the converted config; loss fidelity official)
+        OUT/checkpoints/latest/0/{state,data,meta}   orbax: TrainState (params + batch stats; fresh optimiser state)
+        OUT/porting.json                       where the weights came from, the preset, the fidelity
+
+    ``experiment`` (an ``ExperimentConfig``) defaults to the experiment preset of ``preset_name`` with the model
+    replaced (or a default one). Returns ``OUT``.
+    """
+    from voxdet_jax.io_utils import atomic_directory, atomic_write_text
+    from voxdet_jax.train import checkpoint as ckpt_lib
+    from voxdet_jax.train.state import create_train_state
+
+    cfg = model.config
+    exp = experiment if experiment is not None else converted_experiment(cfg, preset_name)
+    if exp.model != cfg:
+        raise ValueError("experiment.model must be the converted model's config")
+    warn_if_not_official(cfg.sampler, exp.train.loss_fidelity, where="convert")
+    tx = _optimizer(exp)
+    _, state = create_train_state(model, tx)
+    porting = {
+        "converted_from_torch": source,
+        "preset": preset_name,
+        "fidelity": {"sampler": cfg.sampler, "loss": exp.train.loss_fidelity},
+        "note": "weights of the official torch VoxDet-L; run with the official sampler and losses",
+    }
+    with atomic_directory(out, overwrite=overwrite) as tmp:
+        ckpt_lib.write_config(tmp, exp.to_json())
+        ck = ckpt_lib.Checkpointer(tmp, keep=1)
+        try:
+            ck.save(0, state, {}, {"step": 0, "config": exp.name, "converted_from_torch": source})
+        finally:
+            ck.close()
+        atomic_write_text(Path(tmp) / PORTING_FILE, json.dumps(porting, indent=2, sort_keys=True))
+    return Path(out)
+
+
+def load_workdir_model(workdir: str | os.PathLike, *, which: str = "latest"):
+    """``(model in eval mode, ExperimentConfig, meta)`` from a converted or trained work directory.
+
+    The model is restored abstractly from ``checkpoints/<which>`` (``best`` falls back to ``latest`` when no
+    best checkpoint exists); warns (:func:`warn_if_not_official`) when a converted checkpoint is configured
+    with the ``paper`` fidelity.
+    """
+    import jax
+
+    from voxdet_jax.train import checkpoint as ckpt_lib
+    from voxdet_jax.train.config import ExperimentConfig
+    from voxdet_jax.train.state import create_train_state, merge_model
+
+    workdir = Path(workdir)
+    exp = ExperimentConfig.from_dict(ckpt_lib.read_config(workdir))
+    warn_if_converted_not_official(workdir, exp)
+    tx = _optimizer(exp)
+    model = abstract_model(exp.model)
+    defs, abstract_state = create_train_state(model, tx)
+    abstract_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract_state)
+    ck = ckpt_lib.Checkpointer(workdir, read_only=True)
+    try:
+        if which == "best" and ck.best_step() is None:
+            which = "latest"
+        state, _, meta = ck.restore(abstract_state, which=which)
+    finally:
+        ck.close()
+    return merge_model(defs, state, train=False), exp, meta
+
+
+def warn_if_converted_not_official(workdir: str | os.PathLike, experiment) -> bool:
+    """For ``evaluate``/``predict``/``parity``: warn when ``workdir`` holds converted official weights
+    (it has ``porting.json``) and ``experiment`` (its ``ExperimentConfig``) uses the ``paper`` sampler or loss.
+    """
+    if not (Path(workdir) / PORTING_FILE).is_file():
+        return False
+    return warn_if_not_official(experiment.model.sampler, experiment.train.loss_fidelity, where=str(workdir))
+
+
+def warn_if_not_official(sampler: str, loss_fidelity: str, *, where: str = "") -> bool:
+    """Warn (``UserWarning`` + a printed ``WARNING``) when converted weights are set to the ``paper`` fidelity.
+
+    Official checkpoints were trained with the released (axis-scrambled) aggregation sampler and the released
+    losses; the ``paper`` variants change what the weights compute. Returns True when it warned.
+    """
+    bad = [
+        f"{n}={v!r}" for n, v in (("model.sampler", sampler), ("train.loss_fidelity", loss_fidelity)) if v != "official"
+    ]
+    if not bad:
+        return False
+    msg = (
+        f"WARNING{' (' + where + ')' if where else ''}: converted official weights run with {', '.join(bad)}; they "
+        "were trained with the official sampler and losses, so predictions/losses will differ from the torch model"
+    )
+    print(msg)
+    warnings.warn(msg, UserWarning, stacklevel=2)
+    return True
