@@ -45,6 +45,23 @@ def test_api_parity(e2e, e2e_model):
     assert row.ok is False and abs(row.max_abs - 1e-3) < 1e-5
 
 
+def test_intermediate_rows_mechanics(e2e, e2e_model):
+    """mid/* rows: the e2e fixture has no torch intermediates, so this checks only the mechanics (names, the
+    channel-last -> torch layout move, skipped unknown names) with the JAX model's own intermediates."""
+    mid = parity.eval_outputs(e2e_model, e2e)["mid"]
+    neck = np.moveaxis(np.asarray(mid["voxel_neck:out0"]), -1, 1)  # (B, C, X, Y, Z) like a torch hook
+    ref = dict(e2e)
+    ref["mid/voxel_neck:out0"] = neck
+    ref["mid/local_encoder_neck:cls0"] = np.moveaxis(np.asarray(mid["local_encoder_neck:cls0"]), -1, 1) + 0.5
+    ref["mid/no_such_module:out"] = neck
+    rows = {r.name: r for r in parity.run_parity(e2e_model, ref)}
+    assert rows["mid/voxel_neck:out0"].ok and rows["mid/voxel_neck:out0"].shape == (1, 16, 8, 8, 4)
+    assert rows["mid/local_encoder_neck:cls0"].ok is False
+    assert rows["mid/no_such_module:out"].ok is None and "no such JAX intermediate" in parity.format_rows(
+        list(rows.values())
+    )
+
+
 @pytest.mark.slow
 def test_api_train_parity_losses(e2e, e2e_model):
     """Training forward (BN batch statistics, aux head) + official losses: each of the 7 terms, the total, pred."""
@@ -65,11 +82,12 @@ def test_cli_convert_parity_and_back(tmp_path, capsys, e2e):
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["params"] == 421_076
     assert (out / "config.json").is_file() and (out / "porting.json").is_file()
 
-    assert cli.main(["parity", "--ckpt", str(out), "--reference", str(ref), "--json"]) == 0
+    assert cli.main(["parity", "--ckpt", str(out), "--reference", str(ref), "--json", "--train"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     rows = [json.loads(x) for x in lines if x.startswith("{")]
-    assert {r["name"] for r in rows} == {"out/eval/output_voxels", "out/eval/output_bbox", "out/eval/pred"}
-    assert all(r["ok"] for r in rows) and lines[-1] == "parity: 3/3 within tolerance"
+    names = {r["name"] for r in rows}
+    assert {"out/eval/output_voxels", "out/eval/output_bbox", "out/eval/pred", "out/train/loss_total"} <= names
+    assert len(rows) == 12 and all(r["ok"] for r in rows) and lines[-1] == "parity: 12/12 within tolerance"
 
     # back to the official layout: a Lightning .ckpt when torch is there, else .npz
     try:

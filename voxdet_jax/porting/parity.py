@@ -26,7 +26,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-__all__ = ["ParityRow", "format_rows", "load_reference", "reference_inputs", "run_parity", "run_train_parity"]
+__all__ = [
+    "ParityRow",
+    "eval_outputs",
+    "format_rows",
+    "load_reference",
+    "reference_inputs",
+    "run_parity",
+    "run_train_parity",
+]
 
 # README "suggested tolerances (float32, CPU torch vs XLA)": outputs of conv/GN chains rtol 1e-4 / atol 1e-5.
 DEFAULT_ATOL = 1e-5
@@ -126,6 +134,21 @@ def _compare(name: str, got: np.ndarray, want: np.ndarray, atol: float, rtol: fl
     return ParityRow(name, tuple(want.shape), max_abs, max_rel, atol, rtol, ok)
 
 
+def eval_outputs(model, reference: str | os.PathLike | Mapping[str, np.ndarray]) -> dict:
+    """The eval-mode outputs of ``model`` on the reference inputs, on the host: ``logits``, ``offsets``, ``mid``.
+
+    ``model.eval()`` is set; float32 with ``jax.default_matmul_precision("highest")``; one compile per model
+    structure (the state is put on the device committed, so converted and restored models share it).
+    """
+    points, grid_ind = reference_inputs(load_reference(reference))
+    model.eval()
+    graphdef, state = nnx.split(model)
+    model = nnx.merge(graphdef, jax.device_put(state, jax.local_devices()[0]))
+    with jax.default_matmul_precision("highest"):
+        out = _eval_forward(model, points, grid_ind)
+    return jax.device_get(out)
+
+
 def run_parity(
     model,
     reference: str | os.PathLike | Mapping[str, np.ndarray],
@@ -145,14 +168,7 @@ def run_parity(
     has no intermediate of that name).
     """
     ref = load_reference(reference)
-    points, grid_ind = reference_inputs(ref)
-    model.eval()
-    # committed copies: a restored (committed) and a freshly converted (uncommitted) model then share one compile
-    graphdef, state = nnx.split(model)
-    model = nnx.merge(graphdef, jax.device_put(state, jax.local_devices()[0]))
-    with jax.default_matmul_precision("highest"):
-        out = _eval_forward(model, points, grid_ind)
-    out = jax.device_get(out)
+    out = eval_outputs(model, ref)
     rows = []
     for key, name in _OUTPUTS.items():
         if key in ref:
