@@ -1,0 +1,294 @@
+"""Speed and memory of the VoxDet head and of whole VoxDet-L train steps on this CPU (JSON lines).
+
+Each configuration runs in its own subprocess, so its peak RSS (``resource.getrusage(RUSAGE_SELF).ru_maxrss``
+of that process, reported by the child) is not polluted by the others; the parent also polls the child's RSS
+(psutil) and kills it above ``--max-rss-gb`` so a too-large configuration cannot take the shared machine down.
+
+Configurations (``--configs``, comma separated):
+
+* ``head_fwd``: ``VoxDetHead`` forward at the released size (features (1,128,128,16,128), logits
+  (1,256,256,32,20)), jitted.
+* ``head_train`` / ``head_train_remat``: head forward + ``voxdet_loss`` (CE, sem/geo scal, regression) + backward
+  w.r.t. the head parameters and both input features, labels (1,256,256,32); ``_remat`` recomputes each
+  aggregation layer and the upsampled classification output in the backward pass (``jax.checkpoint``), the
+  bench composes the head's public pieces for that (``regress_offsets``, ``refine_conv[i]``, ``cls_convs``).
+* ``model_train`` / ``model_train_remat``: the whole VoxDet-L train step (forward, all 7 loss terms, backward,
+  AdamW update) at the released size with P LiDAR points (``--points``); ``_remat`` = ``config.remat=True``.
+* ``tiny_train_b1`` / ``tiny_train_b2`` (``tiny_synthetic``), ``tiny_train_b1_xla`` (``conv_impl="xla"``): the
+  CPU preset's train step.
+
+Each line: ``{"config", "conv_impl", "compile_s", "step_s" (median of --repeats), "steps_s", "peak_rss_gb",
+"ref_*", "ratio_*"}``; the reference is the released torch head on this CPU (issue 4): forward ~6.6 s,
+forward+loss+backward ~25 s, 6.8 GB peak RSS.
+
+Usage: ``python experiments/bench_model.py --configs head_fwd,head_train,head_train_remat --repeats 3``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+REF = {"head_fwd_s": 6.6, "head_train_s": 25.0, "head_peak_rss_gb": 6.8}
+ALL = (
+    "head_fwd",
+    "head_train",
+    "head_train_remat",
+    "tiny_train_b1",
+    "tiny_train_b2",
+    "tiny_train_b1_xla",
+    "model_train_remat",
+)
+
+
+def _peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2  # Linux: KiB
+
+
+def _labels(shape, seed=0):
+    """Blocky synthetic labels (ground stripes + boxes + some 255), (1, X, Y, Z) int32."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    x, y, z = shape
+    lab = np.zeros((1, x, y, z), np.int32)
+    lab[..., : max(1, z // 8)] = rng.integers(9, 12)
+    for _ in range(60):
+        c = rng.integers(1, 20)
+        x0, y0, z0 = rng.integers(0, x - 8), rng.integers(0, y - 8), rng.integers(0, z - 4)
+        lab[0, x0 : x0 + rng.integers(2, 20), y0 : y0 + rng.integers(2, 20), z0 : z0 + rng.integers(1, 6)] = c
+    lab[0, : x // 10, : y // 10] = 255
+    return lab
+
+
+def _time(fn, repeats):
+    import jax
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    compile_s = time.perf_counter() - t0
+    steps = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        steps.append(time.perf_counter() - t0)
+    steps.sort()
+    return compile_s, steps
+
+
+def _head_bench(name: str, repeats: int, conv_impl: str) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from flax import nnx
+
+    from voxdet_jax.data.labels import class_weights
+    from voxdet_jax.losses import LossWeights, voxdet_loss
+    from voxdet_jax.nn.head import VoxDetHead
+    from voxdet_jax.ops.sampling import resize
+    from voxdet_jax.ops.voxnt import official_offsets, refine_labels_official, run_lengths
+
+    head = VoxDetHead(128, 20, out_shape=(256, 256, 32), conv_impl=conv_impl, rngs=nnx.Rngs(0))
+    head.eval()
+    k1, k2 = jax.random.split(jax.random.key(0))
+    cls = jax.random.normal(k1, (1, 128, 128, 16, 128), jnp.float32)
+    box = jax.random.normal(k2, (1, 128, 128, 16, 128), jnp.float32)
+    graphdef, params = nnx.split(head)
+    if name == "head_fwd":
+
+        @jax.jit
+        def fwd(params, cls, box):
+            return nnx.merge(graphdef, params)(cls, box)["logits"]
+
+        compile_s, steps = _time(lambda: fwd(params, cls, box), repeats)
+        ref = REF["head_fwd_s"]
+    else:
+        labels = jnp.asarray(_labels((256, 256, 32)))
+        rl = run_lengths(labels)
+        target, gt_off = refine_labels_official(labels, rl), official_offsets(rl)
+        cw = jnp.asarray(class_weights())
+        weights = LossWeights(aux_ce=0.0, aux_sem_scal=0.0, aux_geo_scal=0.0)
+        remat = name.endswith("_remat")
+
+        def forward(h, cls, box):
+            if not remat:
+                return h(cls, box)
+            offsets = h.regress_offsets(box)
+            feats = cls
+            for layer in h.refine_conv:
+                feats = nnx.remat(lambda m, f, o: m(f, o, sampler=h.sampler))(layer, feats, offsets)
+            logits = nnx.remat(lambda m, f: resize(m(f), size=h.out_shape, mode="linear"))(h.cls_convs[0], feats)
+            return {"logits": logits, "offsets": offsets}
+
+        @jax.jit
+        def train(params, cls, box, target, gt_off, cw):  # targets as arguments: no constant folding
+            def loss(params, cls, box):
+                out = forward(nnx.merge(graphdef, params), cls, box)
+                return voxdet_loss(out, target, gt_off, cw, weights)[0]
+
+            return jax.value_and_grad(loss, argnums=(0, 1, 2))(params, cls, box)
+
+        compile_s, steps = _time(lambda: train(params, cls, box, target, gt_off, cw), repeats)
+        ref = REF["head_train_s"]
+    med = float(np.median(steps))
+    rss = _peak_rss_gb()
+    return {
+        "config": name,
+        "conv_impl": conv_impl,
+        "compile_s": round(compile_s, 2),
+        "step_s": round(med, 3),
+        "steps_s": [round(s, 3) for s in steps],
+        "peak_rss_gb": round(rss, 3),
+        "ref_torch_s": ref,
+        "ratio_time_vs_torch": round(med / ref, 3),
+        "ref_torch_peak_rss_gb": REF["head_peak_rss_gb"],
+        "ratio_rss_vs_torch": round(rss / REF["head_peak_rss_gb"], 3),
+    }
+
+
+def _model_bench(name: str, repeats: int, conv_impl: str, points: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import optax
+    from flax import nnx
+
+    from voxdet_jax.data.labels import class_weights
+    from voxdet_jax.losses import voxdet_loss
+    from voxdet_jax.models.presets import build_model, get_preset
+    from voxdet_jax.ops.voxnt import official_offsets, refine_labels_official, run_lengths
+
+    if name.startswith("tiny"):
+        cfg = get_preset("tiny_synthetic")
+        batch = 2 if "_b2" in name else 1
+        if name.endswith("_xla"):
+            cfg = cfg.replace(conv_impl="xla")
+    else:
+        cfg = get_preset("voxdet_l_semantickitti").replace(conv_impl=conv_impl, remat=name.endswith("_remat"))
+        batch = 1
+    model = build_model(cfg)
+    model.train()
+    rng = np.random.default_rng(0)
+    fs = cfg.feature_shape
+    gi = np.stack([rng.integers(0, s, (batch, points)) for s in fs], -1).astype(np.int32)
+    pts = rng.normal(size=(batch, points, cfg.point_in_channels)).astype(np.float32)
+    mask = np.ones((batch, points), bool)
+    labels = jnp.asarray(np.concatenate([_labels(cfg.label_shape, s) for s in range(batch)]))
+    cw = jnp.asarray(class_weights())
+    tx = optax.adamw(1e-4, b1=0.9, b2=0.999, weight_decay=0.01)
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    opt_state = tx.init(params)
+
+    @jax.jit
+    def step(params, rest, opt_state, pts, gi, mask, labels):
+        rl = run_lengths(labels)
+        target, gt_off = refine_labels_official(labels, rl), official_offsets(rl)
+
+        def loss(params):
+            m = nnx.merge(graphdef, params, jax.tree.map(lambda x: x, rest))
+            out = m(pts, gi, mask)
+            total, _ = voxdet_loss(out, target, gt_off, cw)
+            return total, nnx.state(m, nnx.Not(nnx.Param))
+
+        (total, new_rest), grads = jax.value_and_grad(loss, has_aux=True)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), new_rest, opt_state, total
+
+    args = (jnp.asarray(pts), jnp.asarray(gi), jnp.asarray(mask), labels)
+    t0 = time.perf_counter()
+    compiled = step.lower(params, rest, opt_state, *args).compile()
+    compile_s = time.perf_counter() - t0
+    steps = []
+    state = (params, rest, opt_state)
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        p, r, o, total = compiled(*state, *args)
+        jax.block_until_ready(total)
+        steps.append(time.perf_counter() - t0)
+        state = (p, r, o)
+    steps.sort()
+    return {
+        "config": name,
+        "conv_impl": cfg.conv_impl,
+        "remat": cfg.remat,
+        "batch": batch,
+        "points": points,
+        "label_shape": list(cfg.label_shape),
+        "compile_s": round(compile_s, 2),
+        "step_s": round(float(np.median(steps)), 3),
+        "steps_s": [round(s, 3) for s in steps],
+        "loss": float(total),
+        "peak_rss_gb": round(_peak_rss_gb(), 3),
+    }
+
+
+def _child(name: str, repeats: int, conv_impl: str, points: int) -> None:
+    if name.startswith("head"):
+        row = _head_bench(name, repeats, conv_impl)
+    else:
+        row = _model_bench(name, repeats, conv_impl, points)
+    print("RESULT " + json.dumps(row), flush=True)
+
+
+def _run_child(name: str, args) -> dict:
+    import psutil
+
+    cmd = [sys.executable, __file__, "--child", name, "--repeats", str(args.repeats), "--conv-impl", args.conv_impl]
+    cmd += ["--points", str(args.points if not name.startswith("tiny") else args.tiny_points)]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ps = psutil.Process(proc.pid)
+    peak, killed = 0.0, False
+    while proc.poll() is None:
+        try:
+            peak = max(peak, ps.memory_info().rss / 1024**3)
+        except psutil.Error:
+            pass
+        if peak > args.max_rss_gb:
+            proc.kill()
+            killed = True
+            break
+        if time.perf_counter() - t0 > args.timeout:
+            proc.kill()
+            break
+        time.sleep(0.2)
+    out, err = proc.communicate()
+    for line in out.splitlines():
+        if line.startswith("RESULT "):
+            row = json.loads(line[7:])
+            row["wall_s"] = round(time.perf_counter() - t0, 1)
+            row["polled_peak_rss_gb"] = round(peak, 3)
+            return row
+    reason = "killed: RSS above --max-rss-gb" if killed else "failed or timed out"
+    errs = [ln for ln in err.splitlines() if "Error" in ln or "error:" in ln]
+    tail = {"stderr_errors": errs[-3:], "stderr_tail": err[-400:], "returncode": proc.returncode}
+    return {"config": name, "error": reason, "polled_peak_rss_gb": round(peak, 3), **tail}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--configs", default=",".join(ALL[:6]), help=f"comma separated, from {ALL + ('model_train',)}")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--conv-impl", default="fold", choices=("xla", "fold"))
+    ap.add_argument("--points", type=int, default=100_000, help="LiDAR points of the released-size model step")
+    ap.add_argument("--tiny-points", type=int, default=20_000, help="points per sample of the tiny preset")
+    ap.add_argument("--max-rss-gb", type=float, default=18.0)
+    ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per configuration")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        _child(args.child, args.repeats, args.conv_impl, args.points)
+        return 0
+    print(json.dumps({"uptime_load": os.getloadavg(), "cpus": os.cpu_count()}), flush=True)
+    for name in args.configs.split(","):
+        print(json.dumps(_run_child(name.strip(), args)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
