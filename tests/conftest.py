@@ -16,6 +16,11 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
+# One persistent XLA compilation cache for the whole test session (and the subprocesses tests start): the
+# suite is dominated by compiling small models, and many tests compile the same programs.
+_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO_ROOT / ".pytest_cache" / "jax"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
 
 def fixtures_dir() -> Path:
     """The folder holding the official ``*.npz`` fixtures."""

@@ -50,10 +50,17 @@ def _params(workdir: Path):
     return meta["step"], [np.asarray(x) for x in jax.tree.leaves(state.params)]
 
 
-def test_resume_equals_uninterrupted_and_best_checkpoint(tmp_path):
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """One uninterrupted 4-step run, validated and checkpointed every step (shared by the tests below)."""
     cfg = tiny_cfg("train.steps=4", "train.eval_every=1", "train.checkpoint_every=1", "train.keep_checkpoints=2")
-    full = tmp_path / "full"
-    report = train(cfg, full, progress=False, render=False)
+    work = tmp_path_factory.mktemp("full") / "run"
+    report = train(cfg, work, progress=False, render=True)
+    return cfg, work, report
+
+
+def test_resume_equals_uninterrupted_and_best_checkpoint(full_run, tmp_path):
+    cfg, full, report = full_run
     split = tmp_path / "split"
     train(cfg, split, progress=False, render=False, stop_at=2)
     assert [r["step"] for r in _log(split, "train")] == [1, 2]
@@ -87,10 +94,28 @@ def test_bfloat16_training_runs(tmp_path):
     assert len(losses) == 2 and all(np.isfinite(losses)) and losses[0] > 0
 
 
-def test_incompatible_workdir_is_refused_without_writing(tmp_path, capsys):
-    cfg = tiny_cfg("train.steps=1", "train.eval_every=1", "train.checkpoint_every=1")
-    work = tmp_path / "w"
-    train(cfg, work, progress=False, render=False)
+def test_evaluate_and_predict_cli(full_run, tmp_path, capsys):
+    from voxdet_jax.data.labels import SEMANTIC_KITTI
+    from voxdet_jax.data.submission import read_prediction
+
+    cfg, work, report = full_run
+    assert (work / "predictions.png").stat().st_size > 1000
+    assert main(["evaluate", "--ckpt", str(work), "--which", "latest", "--json"]) == 0
+    text = capsys.readouterr().out
+    scores = json.loads(text[text.index("{") :])
+    assert scores["miou"] == pytest.approx(report["end"]["miou"]) and scores["step"] == 4
+    out = tmp_path / "pred"
+    assert main(["predict", "--ckpt", str(work), "--out", str(out), "--submission"]) == 0
+    files = sorted((out / "sequences" / "08" / "predictions").glob("*.label"))
+    assert [f.name for f in files] == ["000000.label"]
+    grid = tuple(s * cfg.data.label_downsample for s in cfg.model.label_shape)
+    pred = read_prediction(files[0], SEMANTIC_KITTI, grid_shape=grid)
+    assert pred.shape == grid and pred.max() < 20
+    assert (out / "submission.zip").stat().st_size > 0
+
+
+def test_incompatible_workdir_is_refused_without_writing(full_run):
+    cfg, work, _ = full_run
     before = sorted(str(p.relative_to(work)) for p in work.rglob("*"))
     other = apply_overrides(cfg, ["model.channels=16", "model.head_channels=16"])
     with pytest.raises(ValueError, match="incompatible model config"):

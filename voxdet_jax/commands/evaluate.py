@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from voxdet_jax.commands._common import add_distributed_arguments, init_distributed
+from voxdet_jax.commands._common import add_distributed_arguments, init_distributed, warn_if_converted_paper
 
 NAME = "evaluate"
 HELP = "evaluate a training work directory's best (or latest) checkpoint: completion IoU, per-class IoU, mIoU"
@@ -22,6 +22,7 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     init_distributed(args)
+    warn_if_converted_paper(args.ckpt)
     from voxdet_jax.train.loop import evaluate
 
     scores = evaluate(args.ckpt, data_root=args.data, which=args.which)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from voxdet_jax.commands._common import add_distributed_arguments, init_distributed
+from voxdet_jax.commands._common import add_distributed_arguments, init_distributed, warn_if_converted_paper
 
 NAME = "predict"
 HELP = "predict a split with a trained checkpoint: sequences/SS/predictions/*.label (raw ids) [+ submission zip]"
@@ -22,6 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     init_distributed(args)
+    warn_if_converted_paper(args.ckpt)
     from voxdet_jax.train.loop import predict
 
     predict(args.ckpt, args.out, data_root=args.data, split=args.split, which=args.which, submission=args.submission)

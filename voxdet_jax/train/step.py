@@ -81,15 +81,18 @@ def _forward(model, batch):
     return model(batch["points"], batch["grid_ind"], batch["point_mask"])
 
 
-def train_step(
+def loss_and_grads(
     defs: ModelDefs,
-    tx: optax.GradientTransformation,
     cfg: StepConfig,
     state: TrainState,
     batch: dict[str, jax.Array],
     logits_sharding: NamedSharding | None = None,
-) -> tuple[TrainState, dict[str, jax.Array]]:
-    """One optimiser update. Pure: returns the new state and scalar metrics (loss terms, total, lr, grad norm)."""
+):
+    """Pure forward + backward: ``((total, terms), grads, new_batch_stats, new_other)``.
+
+    ``grads`` has the tree of ``state.params``. The VoxNT targets and the GT refinement are computed here from
+    ``batch["labels"]`` (regression targets from the unrefined labels, as released).
+    """
     target, gt_offsets = _targets(batch["labels"], cfg.gt_refine)
     class_weights = jnp.asarray(cfg.class_weights, jnp.float32)
 
@@ -109,6 +112,20 @@ def train_step(
         return total, (terms, new_bs, new_other)
 
     (total, (terms, new_bs, new_other)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    return (total, terms), grads, new_bs, new_other
+
+
+def train_step(
+    defs: ModelDefs,
+    tx: optax.GradientTransformation,
+    cfg: StepConfig,
+    state: TrainState,
+    batch: dict[str, jax.Array],
+    logits_sharding: NamedSharding | None = None,
+) -> tuple[TrainState, dict[str, jax.Array]]:
+    """One optimiser update. Pure: returns the new state and scalar metrics (weighted loss terms, ``loss``,
+    ``grad_norm``)."""
+    (total, terms), grads, new_bs, new_other = loss_and_grads(defs, cfg, state, batch, logits_sharding)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state, batch_stats=new_bs, other=new_other)
@@ -116,6 +133,16 @@ def train_step(
     out["loss"] = total
     out["grad_norm"] = optax.tree.norm(grads)
     return new_state, out
+
+
+def jit_loss_and_grads(defs: ModelDefs, cfg: StepConfig, mesh: Mesh, state: TrainState) -> Callable:
+    """``jax.jit(loss_and_grads)`` with the train step's shardings (for gradient checks and accumulation)."""
+    s_sh = state_shardings(state, mesh)
+
+    def fn(state, batch):
+        return loss_and_grads(defs, cfg, state, batch)
+
+    return jax.jit(fn, in_shardings=(s_sh, batch_shardings(mesh)))
 
 
 def eval_step(
