@@ -32,6 +32,7 @@ def _manager(directory: Path, keep: int, best: bool, read_only: bool = False) ->
         keep_checkpoints_without_metrics=not best,
         create=not read_only,
         read_only=read_only,
+        cleanup_tmp_directories=not read_only,
         enable_async_checkpointing=False,
     )
     return ocp.CheckpointManager(directory, options=options, item_names=("state", "data", "meta"))
@@ -41,7 +42,7 @@ class Checkpointer:
     """Saves/restores train states under ``workdir/checkpoints/{latest,best}``."""
 
     def __init__(self, workdir: str | Path, keep: int = 2, read_only: bool = False):
-        self.workdir = Path(workdir)
+        self.workdir = Path(workdir).resolve()  # orbax requires absolute paths
         root = self.workdir / "checkpoints"
         if read_only and not (root / "latest").is_dir():
             raise FileNotFoundError(f"no checkpoints under {str(root)!r} (expected a voxdet-jax work directory)")

@@ -170,12 +170,14 @@ def _from_dict(klass, d: dict, where: str):
 
 
 def _tiny_synthetic() -> ExperimentConfig:
+    # The README's main job: fits 10 minutes on a 2-core CPU including compilation. The auxiliary OccHead is
+    # off here: its three full-resolution losses double the step time of this small model.
     return ExperimentConfig(
         name="tiny_synthetic",
-        model=get_preset("tiny_synthetic"),
-        data=DataConfig(num_train_scenes=32, num_val_scenes=4, label_downsample=2, max_points=60_000, batch_size=1),
+        model=get_preset("tiny_synthetic").replace(aux_head=False),
+        data=DataConfig(num_train_scenes=32, num_val_scenes=4, label_downsample=2, max_points=16_384, batch_size=1),
         train=TrainConfig(
-            steps=300, max_lr=3e-3, pct_start=0.1, eval_every=150, checkpoint_every=150, log_every=10, seed=0
+            steps=200, max_lr=3e-3, pct_start=0.1, eval_every=100, checkpoint_every=100, log_every=10, seed=0
         ),
     )
 

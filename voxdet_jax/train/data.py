@@ -10,7 +10,10 @@ not regenerate them. Labels are downsampled to the model's label grid with the L
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
+import multiprocessing
+import os
 from typing import Any
 
 import jax
@@ -69,15 +72,24 @@ def synthetic_point_cloud_range(grid: tuple[int, int, int]) -> tuple[float, ...]
     return (0.0, -0.1 * y, -2.0, 0.2 * x, 0.1 * y, -2.0 + 0.2 * z)
 
 
-@functools.lru_cache(maxsize=4)
-def _synthetic_scenes(seed: int, count: int, grid: tuple[int, int, int], desc: str) -> tuple:
+def _generate(seed: int, grid: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
     from voxdet_jax.data.synthetic import generate_scene
 
-    out = []
-    for i in tqdm(range(count), desc=f"generating {desc} scenes", leave=False):
-        s = generate_scene(seed + i, grid_shape=grid)
-        out.append((s.labels, s.points))
-    return tuple(out)
+    s = generate_scene(seed, grid_shape=grid)
+    return s.labels, s.points
+
+
+@functools.lru_cache(maxsize=4)
+def _synthetic_scenes(seed: int, count: int, grid: tuple[int, int, int], desc: str) -> tuple:
+    """Generate ``count`` scenes, in parallel worker processes (spawned: JAX is not fork-safe) when it pays."""
+    workers = min(os.cpu_count() or 1, count, 8)
+    seeds = [seed + i for i in range(count)]
+    bar = functools.partial(tqdm, total=count, desc=f"generating {count} {desc} scenes", leave=False)
+    if workers <= 1 or count < 4:
+        return tuple(_generate(s, grid) for s in bar(seeds))
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        return tuple(bar(pool.map(_generate, seeds, [grid] * count)))
 
 
 class _SceneList:
