@@ -32,7 +32,7 @@ def _c2t(a):
     return np.moveaxis(np.asarray(a), -1, 1)
 
 
-def _close(name, got, want, rtol, atol):
+def _assert_close(name, got, want, rtol, atol):
     got, want = np.asarray(got), np.asarray(want)
     assert got.shape == want.shape, f"{name}: shape {got.shape} != {want.shape}"
     err = float(np.max(np.abs(got - want)))
@@ -50,7 +50,7 @@ def _check_param_grads(module, grads, fx, rtol=1e-4, rel_atol=1e-4):
     assert want and set(gsd) == set(want)
     floor = 1e-3 * max(float(np.max(np.abs(v))) for v in want.values())
     for k, v in want.items():
-        _close(f"gsd/{k}", gsd[k], v, rtol, rel_atol * max(float(np.max(np.abs(v))), floor))
+        _assert_close(f"gsd/{k}", gsd[k], v, rtol, rel_atol * max(float(np.max(np.abs(v))), floor))
         if k.endswith("key_norm.bias"):
             assert float(np.max(np.abs(gsd[k]))) < 1e-5 * max(floor, 1.0), k
 
@@ -183,23 +183,23 @@ def test_vaa_parity_official(official):
     with jax.default_matmul_precision("highest"):
         mid = nnx.jit(_vaa_intermediates)(m, x, offsets)
         grads, gx, goff = nnx.jit(nnx.grad(lambda mod, x, o: jnp.sum(mod(x, o)), argnums=(0, 1, 2)))(m, x, offsets)
-    _close("out/y", _c2t(mid.pop("y")), fx["out/y"], 1e-4, 1e-4)
+    _assert_close("out/y", _c2t(mid.pop("y")), fx["out/y"], 1e-4, 1e-4)
     for name, v in mid.items():
-        _close(name, _c2t(v), fx[f"mid/{name}"], 1e-4, 1e-4)
-    _close("mid/grids", official_sampling_grids(offsets), fx["mid/grids"], 1e-6, 1e-6)
-    _close(
+        _assert_close(name, _c2t(v), fx[f"mid/{name}"], 1e-4, 1e-4)
+    _assert_close("mid/grids", official_sampling_grids(offsets), fx["mid/grids"], 1e-6, 1e-6)
+    _assert_close(
         "mid/grids_zero_offsets",
         official_sampling_grids(jnp.zeros_like(offsets[:1])),
         fx["mid/grids_zero_offsets"],
         1e-6,
         1e-6,
     )
-    _close("grad/x", _c2t(gx), fx["grad/x"], 1e-4, 1e-4)
+    _assert_close("grad/x", _c2t(gx), fx["grad/x"], 1e-4, 1e-4)
     # d/d(offsets) goes through grid_sample's coordinate derivative x x size/2 and reaches |g| ~ 122 here. The
     # torch float32 values themselves are off by up to 2.7e-3 from a float64 evaluation of the same formula (ours,
     # float32: 1e-4), so the tolerance is relative to the gradient's scale: 5e-5 * max|g|.
     goff_ref = fx["grad/offsets"]
-    _close("grad/offsets", _c2t(goff), goff_ref, 1e-4, 5e-5 * float(np.max(np.abs(goff_ref))))
+    _assert_close("grad/offsets", _c2t(goff), goff_ref, 1e-4, 5e-5 * float(np.max(np.abs(goff_ref))))
     _check_param_grads(m, grads, fx)
 
 
@@ -219,16 +219,16 @@ def test_head_parity_official(official, name):
 
     with jax.default_matmul_precision("highest"):
         (grads, gc, gr), (out, terms) = nnx.jit(nnx.grad(total, argnums=(0, 1, 2), has_aux=True))(m, cls_feat, reg_feat)
-    _close("out/output_bbox", _c2t(out["offsets"]), fx["out/output_bbox"], 1e-4, 1e-5)
+    _assert_close("out/output_bbox", _c2t(out["offsets"]), fx["out/output_bbox"], 1e-4, 1e-5)
     if "out/output_voxels" in fx:
-        _close("out/output_voxels", _c2t(out["logits"]), fx["out/output_voxels"], 1e-4, 1e-4)
+        _assert_close("out/output_voxels", _c2t(out["logits"]), fx["out/output_voxels"], 1e-4, 1e-4)
     for k, v in terms.items():
-        _close(f"out/{k}", v, fx[f"out/{k}"], 1e-5, 1e-6)
-    _close("out/loss_total", sum(terms.values()), fx["out/loss_total"], 1e-5, 1e-6)
+        _assert_close(f"out/{k}", v, fx[f"out/{k}"], 1e-5, 1e-6)
+    _assert_close("out/loss_total", sum(terms.values()), fx["out/loss_total"], 1e-5, 1e-6)
     # input gradients of a mean-type loss are small (max ~1e-2): atol relative to their scale
-    _close("grad/reg_feat", _c2t(gr), fx["grad/reg_feat"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/reg_feat"]))))
+    _assert_close("grad/reg_feat", _c2t(gr), fx["grad/reg_feat"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/reg_feat"]))))
     if "grad/cls_feat" in fx:
-        _close("grad/cls_feat", _c2t(gc), fx["grad/cls_feat"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/cls_feat"]))))
+        _assert_close("grad/cls_feat", _c2t(gc), fx["grad/cls_feat"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/cls_feat"]))))
         _check_param_grads(m, grads, fx)
 
 
@@ -254,10 +254,10 @@ def test_occ_head_parity_official(official):
 
     with jax.default_matmul_precision("highest"):
         (grads, gx), (logits, terms) = nnx.jit(nnx.grad(total, argnums=(0, 1), has_aux=True))(m, x)
-    _close("out/output_voxels", _c2t(logits), fx["out/output_voxels"], 1e-4, 1e-4)
+    _assert_close("out/output_voxels", _c2t(logits), fx["out/output_voxels"], 1e-4, 1e-4)
     for k, v in terms.items():
-        _close(f"out/{k}", v, fx[f"out/{k}"], 1e-5, 1e-6)
-    _close("grad/x", _c2t(gx), fx["grad/x"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/x"]))))
+        _assert_close(f"out/{k}", v, fx[f"out/{k}"], 1e-5, 1e-6)
+    _assert_close("grad/x", _c2t(gx), fx["grad/x"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/x"]))))
     _check_param_grads(m, grads, fx)
 
 
@@ -394,5 +394,5 @@ def test_vaa_paper_sampler_numpy():
         fwd = nnx.jit(lambda mod, x, o, sampler: mod(x, o, sampler=sampler), static_argnums=3)
         paper, official_out = fwd(m, x, offsets, "paper"), fwd(m, x, offsets, "official")
     want = _np_vaa(m, np.asarray(x, np.float64), np.asarray(offsets, np.float64), 2)
-    _close("paper VAA vs NumPy", paper, want, 1e-4, 1e-4)
+    _assert_close("paper VAA vs NumPy", paper, want, 1e-4, 1e-4)
     assert np.max(np.abs(np.asarray(paper) - np.asarray(official_out))) > 1e-2

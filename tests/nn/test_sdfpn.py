@@ -22,7 +22,7 @@ def _c2t(a):
     return np.moveaxis(np.asarray(a), -1, 1)
 
 
-def _close(name, got, want, rtol, atol):
+def _assert_close(name, got, want, rtol, atol):
     got, want = np.asarray(got), np.asarray(want)
     assert got.shape == want.shape, f"{name}: shape {got.shape} != {want.shape}"
     err = float(np.max(np.abs(got - want)))
@@ -94,9 +94,9 @@ def test_parity_official(official):
     with jax.default_matmul_precision("highest"):
         gx, (cls, reg) = nnx.jit(nnx.grad(total, argnums=1, has_aux=True))(m, xs)
     for name, o in (("cls0", cls[0]), ("cls1", cls[1]), ("reg0", reg[0]), ("reg1", reg[1])):
-        _close(f"out/{name}", _c2t(o), fx[f"out/{name}"], 1e-4, 1e-4)
+        _assert_close(f"out/{name}", _c2t(o), fx[f"out/{name}"], 1e-4, 1e-4)
     for i in range(3):
-        _close(f"grad/x{i}", _c2t(gx[i]), fx[f"grad/x{i}"], 1e-4, 1e-4)
+        _assert_close(f"grad/x{i}", _c2t(gx[i]), fx[f"grad/x{i}"], 1e-4, 1e-4)
 
 
 def test_shared_branch_is_one_output():
