@@ -119,7 +119,7 @@ class VoxelAttentionAggregation(nnx.Module):
                 f"offsets must be (B, X/2, Y/2, Z/2, 6) = {(b, *ds, NUM_DIRECTIONS)} for x {x.shape}, "
                 f"got {offsets.shape}"
             )
-        s = sample_directions(f, offsets.astype(f.dtype), sampler=sampler)  # (B, 6, x, y, z, C)
+        s = sample_directions(f, offsets, sampler=sampler)  # (B, 6, x, y, z, C)
         q = self.query_norm(self.query_conv(f))
         s_flat = s.reshape(b * NUM_DIRECTIONS, *ds, c)  # direction-major within a sample, as torch's view
         k = self.key_norm(self.key_conv(s_flat)).reshape(b, NUM_DIRECTIONS, *ds, c)
