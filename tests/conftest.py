@@ -64,3 +64,21 @@ def torch_or_skip():
             pytest.fail("torch is not installed but CI=true (the test extra installs torch==2.13.0)")
         pytest.skip("torch not installed")
     return torch
+
+
+def to_channels_last(a):
+    """torch ``(N, C, ...)`` -> ``(N, ..., C)`` as NumPy."""
+    return np.moveaxis(np.asarray(a), 1, -1)
+
+
+def to_channels_first(a):
+    """``(N, ..., C)`` -> torch ``(N, C, ...)`` as NumPy."""
+    return np.moveaxis(np.asarray(a), -1, 1)
+
+
+def assert_close(name, got, want, rtol, atol):
+    """``assert_allclose`` with a shape check and the max error in the message."""
+    got, want = np.asarray(got), np.asarray(want)
+    assert got.shape == want.shape, f"{name}: shape {got.shape} != {want.shape}"
+    err = float(np.max(np.abs(got - want)))
+    np.testing.assert_allclose(got, want, rtol=rtol, atol=atol, err_msg=f"{name}: max|err| {err:.3g}")

@@ -9,6 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_close as _assert_close
+from conftest import to_channels_first as _c2t
+from conftest import to_channels_last as _t2c
 from flax import nnx
 
 from voxdet_jax import losses
@@ -22,21 +25,6 @@ from voxdet_jax.porting.torch_state import (
     state_dict_from_fixture,
     torch_key_table,
 )
-
-
-def _t2c(a):
-    return np.moveaxis(np.asarray(a), 1, -1)
-
-
-def _c2t(a):
-    return np.moveaxis(np.asarray(a), -1, 1)
-
-
-def _assert_close(name, got, want, rtol, atol):
-    got, want = np.asarray(got), np.asarray(want)
-    assert got.shape == want.shape, f"{name}: shape {got.shape} != {want.shape}"
-    err = float(np.max(np.abs(got - want)))
-    np.testing.assert_allclose(got, want, rtol=rtol, atol=atol, err_msg=f"{name}: max|err| {err:.3g}")
 
 
 def _check_param_grads(module, grads, fx, rtol=1e-4, rel_atol=1e-4):
@@ -226,9 +214,13 @@ def test_head_parity_official(official, name):
         _assert_close(f"out/{k}", v, fx[f"out/{k}"], 1e-5, 1e-6)
     _assert_close("out/loss_total", sum(terms.values()), fx["out/loss_total"], 1e-5, 1e-6)
     # input gradients of a mean-type loss are small (max ~1e-2): atol relative to their scale
-    _assert_close("grad/reg_feat", _c2t(gr), fx["grad/reg_feat"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/reg_feat"]))))
+    _assert_close(
+        "grad/reg_feat", _c2t(gr), fx["grad/reg_feat"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/reg_feat"])))
+    )
     if "grad/cls_feat" in fx:
-        _assert_close("grad/cls_feat", _c2t(gc), fx["grad/cls_feat"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/cls_feat"]))))
+        _assert_close(
+            "grad/cls_feat", _c2t(gc), fx["grad/cls_feat"], 1e-4, 1e-4 * float(np.max(np.abs(fx["grad/cls_feat"])))
+        )
         _check_param_grads(m, grads, fx)
 
 

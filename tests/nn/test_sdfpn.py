@@ -7,26 +7,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import assert_close as _assert_close
+from conftest import to_channels_first as _c2t
+from conftest import to_channels_last as _t2c
 from flax import nnx
 
 from voxdet_jax.nn.layers import count_params
 from voxdet_jax.nn.sdfpn import SpatiallyDecoupledFPN
 from voxdet_jax.porting.torch_state import load_torch_state_dict, state_dict_from_fixture, torch_key_table
-
-
-def _t2c(a):
-    return np.moveaxis(np.asarray(a), 1, -1)
-
-
-def _c2t(a):
-    return np.moveaxis(np.asarray(a), -1, 1)
-
-
-def _assert_close(name, got, want, rtol, atol):
-    got, want = np.asarray(got), np.asarray(want)
-    assert got.shape == want.shape, f"{name}: shape {got.shape} != {want.shape}"
-    err = float(np.max(np.abs(got - want)))
-    np.testing.assert_allclose(got, want, rtol=rtol, atol=atol, err_msg=f"{name}: max|err| {err:.3g}")
 
 
 def _shape(**kw):

@@ -146,6 +146,21 @@ def _record(labels: np.ndarray, points: np.ndarray | None, *, index: int, sequen
     return rec
 
 
+def _init_frames(src, root, split, cache_dir, with_points: bool, with_labels: bool) -> None:
+    """Frame list, flags and optional label cache of a file-backed source (``src.layout`` already set)."""
+    src.split = split if isinstance(split, str) else tuple(split)
+    src.frames = src.layout.frame_list(src.split)
+    if not src.frames:
+        raise FileNotFoundError(f"no frames (voxels/*.bin) for split {src.split!r} under {str(root)!r}")
+    src.with_points = with_points
+    src.with_labels = with_labels
+    src.cache = None
+    if cache_dir is not None and with_labels:
+        from voxdet_jax.data.cache import open_or_build_label_cache
+
+        src.cache = open_or_build_label_cache(src.layout, cache_dir, src.frames)
+
+
 class SemanticKittiSource:
     """Random-access source over a SemanticKITTI-layout tree (grain ``RandomAccessDataSource``).
 
@@ -175,17 +190,7 @@ class SemanticKittiSource:
         with_labels: bool = True,
     ) -> None:
         self.layout = SemanticKittiLayout(root, grid_shape=grid_shape, labelset=labelset)
-        self.split = split if isinstance(split, str) else tuple(split)
-        self.frames = self.layout.frame_list(self.split)
-        if not self.frames:
-            raise FileNotFoundError(f"no frames (voxels/*.bin) for split {self.split!r} under {str(root)!r}")
-        self.with_points = with_points
-        self.with_labels = with_labels
-        self.cache = None
-        if cache_dir is not None and with_labels:
-            from voxdet_jax.data.cache import open_or_build_label_cache
-
-            self.cache = open_or_build_label_cache(self.layout, cache_dir, self.frames)
+        _init_frames(self, root, split, cache_dir, with_points, with_labels)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -239,17 +244,7 @@ class Kitti360Source(SemanticKittiSource):
         if label_root is not None and cache_dir is not None:
             raise ValueError("cache_dir: not used with label_root (the preprocessed _1_1.npy already are a cache)")
         self.layout = Kitti360Layout(root, label_root=label_root, grid_shape=grid_shape)  # type: ignore[assignment]
-        self.split = split if isinstance(split, str) else tuple(split)
-        self.frames = self.layout.frame_list(self.split)
-        if not self.frames:
-            raise FileNotFoundError(f"no frames (voxels/*.bin) for split {self.split!r} under {str(root)!r}")
-        self.with_points = with_points
-        self.with_labels = with_labels
-        self.cache = None
-        if cache_dir is not None and with_labels:
-            from voxdet_jax.data.cache import open_or_build_label_cache
-
-            self.cache = open_or_build_label_cache(self.layout, cache_dir, self.frames)
+        _init_frames(self, root, split, cache_dir, with_points, with_labels)
 
     def __repr__(self) -> str:
         return (
