@@ -193,6 +193,10 @@ _TINY = VoxDetLiDARConfig(
     conv_impl="fold",
 )
 
+# The paper-analysis studies (experiments/ablation.py, alpha_sweep.py, fidelity.py, notebook 02): the tiny
+# network at half its width on 64x64x8 labels (0.8 m voxels), ~0.2 s per batch-1 train step on 2 CPU cores.
+_STUDY = _TINY.replace(label_shape=(64, 64, 8), channels=16, head_channels=8, num_groups=4)
+
 PRESETS: dict[str, VoxDetLiDARConfig] = {
     # the released configs/voxdet-semnatickitti-lidar.py: 22,084,900 params (21,862,308 without the aux head)
     "voxdet_l_semantickitti": _RELEASED,
@@ -200,6 +204,9 @@ PRESETS: dict[str, VoxDetLiDARConfig] = {
     "tiny_synthetic": _TINY,
     # tiny ablation rows (a)-(f)
     **{f"tiny_ablation_{row}": _TINY.replace(**ov) for row, ov in ABLATION_ROWS.items()},
+    # the studies' model: 16 channels, 32x32x4 features, 64x64x8 labels; and its ablation rows (a)-(f)
+    "synthetic_study": _STUDY,
+    **{f"synthetic_study_{row}": _STUDY.replace(**ov) for row, ov in ABLATION_ROWS.items()},
 }
 
 

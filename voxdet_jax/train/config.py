@@ -182,6 +182,21 @@ def _tiny_synthetic() -> ExperimentConfig:
     )
 
 
+def _synthetic_study() -> ExperimentConfig:
+    # The paper-analysis studies (experiments/ablation.py, alpha_sweep.py, fidelity.py) and notebook 02: 64x64x8
+    # labels (the synthetic 256x256x32 scenes downsampled 4x), 16 channels, 800 batch-1 steps: ~2.5 minutes per
+    # run on a 2-core CPU including compilation, and long enough to learn the large classes (road, sidewalk,
+    # terrain, car, building).
+    return ExperimentConfig(
+        name="synthetic_study",
+        model=get_preset("synthetic_study").replace(aux_head=False),
+        data=DataConfig(num_train_scenes=32, num_val_scenes=8, label_downsample=4, max_points=8192, batch_size=1),
+        train=TrainConfig(
+            steps=800, max_lr=3e-3, pct_start=0.1, eval_every=200, checkpoint_every=400, log_every=20, seed=0
+        ),
+    )
+
+
 def _voxdet_l_semantickitti() -> ExperimentConfig:
     return ExperimentConfig(
         name="voxdet_l_semantickitti",
@@ -193,6 +208,7 @@ def _voxdet_l_semantickitti() -> ExperimentConfig:
 
 EXPERIMENTS = {
     "tiny_synthetic": _tiny_synthetic,
+    "synthetic_study": _synthetic_study,
     "voxdet_l_semantickitti": _voxdet_l_semantickitti,
 }
 
