@@ -116,11 +116,26 @@ def test_255_and_0_are_classes():
     np.testing.assert_array_equal(rl[:, 5], [1, 2, 1, 2, 3, 1])
 
 
-def test_internal_variants_agree():
-    # the bench's alternative layouts of the same monoid (tiny shape: they only need to be right)
+@pytest.mark.parametrize("method", ["start_max", "count_monoid"])
+@pytest.mark.parametrize("layout", ["transposed", "native"])
+def test_internal_variants_agree(method, layout):
+    # the bench's alternative scans / layouts (tiny shape: they only need to be right)
     lab = blocky((2, 5, 4, 3), 5)
     ref = sequential_run_lengths(lab)
-    np.testing.assert_array_equal(np.asarray(voxnt._run_lengths_jit(jnp.asarray(lab), layout="native")), ref)
+    got = voxnt._run_lengths_jit(jnp.asarray(lab), layout=layout, method=method)
+    np.testing.assert_array_equal(np.asarray(got), ref)
+
+
+@pytest.mark.parametrize("shape", [(1, 256, 3, 2), (1, 257, 2, 3), (1, 2, 300, 2)])
+def test_index_dtype_boundaries(shape):
+    # runs of the full axis length: 256 voxels is the largest count whose "R - 1" fits uint8; 257 / 300 switch
+    # the position dtype to int16
+    lab = blocky(shape, 7)
+    lab[0, :, 0, 0] = 4  # one run along the whole x axis
+    ref = sequential_run_lengths(lab)
+    for method in ("start_max", "count_monoid"):
+        got = voxnt._run_lengths_jit(jnp.asarray(lab), method=method)
+        np.testing.assert_array_equal(np.asarray(got), ref, err_msg=method)
     # (the unpacked pair-monoid variant is checked by the benchmark itself: it is slow to compile)
 
 

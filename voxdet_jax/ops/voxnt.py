@@ -16,26 +16,29 @@ included, and the volume border ends a run. For a voxel at 0-based position ``p`
 The paper instead describes an accumulator that starts at zero, i.e. the distance to the instance boundary
 ``d = R - 1`` (:func:`boundary_distance`).
 
-Implementation (:func:`run_lengths`): per axis, ``jax.lax.associative_scan`` over a *segmented-count monoid*.
-An element is ``(count c, start flag f)``; ``combine(a, b) = (c_b, 1) if f_b else (c_a + c_b, f_a)`` (``a``
-precedes ``b`` in scan order), identity ``(0, 0)``. Scanning ``(1, [voxel starts a run])`` forwards gives
-``R-``; scanning ``(1, [voxel ends a run])`` backwards gives ``R+``. Deliberately hand-tuned for CPU speed
-(numbers in ``experiments/bench_voxnt.py``):
+Implementation (:func:`run_lengths`): per axis, ``jax.lax.associative_scan`` over a segmented count. Think of
+each run as a segment; ``R-`` counts from the segment's start to the voxel, ``R+`` from the voxel to its end. The
+segmented-count monoid ``(count c, start flag f)``, ``combine(a, b) = (c_b, 1) if f_b else (c_a + c_b, f_a)``, has
+the closed form ``R-[i] = i - max{j <= i : start[j]} + 1`` (and mirrored for ``R+``), so the shipped scan
+(``method="start_max"``) is an ``associative_scan(jnp.maximum)`` over the segment-start positions (segment-end
+positions on the reversed axis for ``R+``). Deliberately hand-tuned for CPU speed (numbers in
+``experiments/bench_voxnt.py``):
 
-* the pair is packed into ONE small integer ``f * F + c`` (``F`` = a flag bit above every possible count), so
-  the combine is ``where(b >= F, b, a + b)``; the dtype is the narrowest that holds the axis length
-  (uint8 for axes < 128, int16 below 16384, int32 otherwise);
-* both directions of an axis are one scan over ``concat([forward, reverse(backward)])`` along the axis (the
-  border flag of the reversed half restarts the count, so the halves never mix);
+* positions ``0 .. L-1`` are scanned in the narrowest dtype (uint8 up to 256 voxels, int16 up to 32768) and the
+  combine is one ``max``: 2x fewer bytes than the packed int16 count monoid (``method="count_monoid"``: the pair
+  packed as ``f * F + c``, combine ``where(b >= F, b, a + b)``, both directions of an axis in one scan; kept and
+  benchmarked) and a cheaper combine;
 * every scan runs on a 3-D view ``(outer, L, inner)`` with a long minor dim: x on ``(B, X, Y*Z)``, y on the
   transposed flags ``(B, Y, X*Z)``, z on ``(B*X, Z, Y)``, because XLA:CPU vectorises slices along an outer
-  axis far better than along a short minor axis.
+  axis far better than along a short minor axis;
+* the six narrow results (``R - 1``) are stacked channel-first and turned channel-last by ONE 2-D transpose
+  fused with the widening to int32: XLA:CPU writes a minor-axis ``stack`` of six int32 operands ~3x slower
+  (at 256x256x32 the 50 MB int32 output is most of the time).
 
-Measured alternatives that lost (``experiments/bench_voxnt.py``, 2-core CPU): the unpacked ``(int32, bool)``
-pair monoid with one scan per direction, scanning z along the minor axis, and a two-level uint8 scan for axes
->= 128 (blocks of 64 plus a carry scan; no faster than int16). Run with
-``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``: the 50 MB int32 output at 256x256x32 otherwise costs page faults on
-every call (~1.8x the CPU time measured).
+Measured alternatives that lost (``experiments/bench_voxnt.py``, 2-core CPU): the packed count monoid, the
+unpacked ``(int32, bool)`` pair monoid with one scan per direction, scanning z along the minor axis, and a
+two-level uint8 count scan for axes >= 128. Run with ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``: the 50 MB int32
+output at 256x256x32 otherwise costs page faults on every call (~1.8x the CPU time measured).
 """
 
 from __future__ import annotations
@@ -67,6 +70,7 @@ IGNORE = 255
 """Label value set by :func:`refine_labels` (the ignore index of every loss and metric)."""
 
 CHANNELS = ("x+", "x-", "y+", "y-", "z+", "z-")
+NUM_CHANNELS = len(CHANNELS)
 """Channel order of run lengths / offsets (the official ``[B, 6, X, Y, Z]`` order, channel-last here)."""
 
 
@@ -169,6 +173,47 @@ def _start_end_flags(labels: jax.Array, axis: int) -> tuple[jax.Array, jax.Array
     return jnp.concatenate([border, change], axis=axis), jnp.concatenate([change, border], axis=axis)
 
 
+def _index_dtype(n: int):
+    """Narrowest unsigned/signed integer dtype holding positions ``0 .. n - 1``."""
+    if n <= 0x100:
+        return jnp.uint8
+    if n <= 0x8000:
+        return jnp.int16
+    return jnp.int32
+
+
+def _both_directions_start_max(start: jax.Array, end: jax.Array, axis: int) -> tuple[jax.Array, jax.Array]:
+    """``(R+ - 1, R- - 1)`` along ``axis`` as running maxima of segment-boundary positions.
+
+    The segmented count has a closed form: ``R-[i] - 1 = i - max{j <= i : start[j]}`` and ``R+[i] - 1 =
+    max{j >= i : end[j]}`` mirrored, i.e. ``(n-1-i) - max{r <= n-1-i : end[n-1-r]}`` on the reversed axis. Both
+    maxima are one ``associative_scan(jnp.maximum)`` each over positions ``0 .. n-1`` in the narrowest dtype
+    (uint8 up to 256 voxels), so the scans move 2-4x fewer bytes than the packed count monoid and the combine
+    is a single max. Returned in that dtype (``R - 1`` fits it; ``+ 1`` happens after widening).
+    """
+    n = start.shape[axis]
+    dtype = _index_dtype(n)
+    shape = [1] * start.ndim
+    shape[axis] = n
+    pos = lax.broadcasted_iota(dtype, tuple(shape), axis)
+    rpos = jnp.asarray(n - 1, dtype) - pos
+    zero = jnp.zeros((), dtype)
+    last_start = lax.associative_scan(jnp.maximum, jnp.where(start, pos, zero), axis=axis)
+    last_end_rev = lax.associative_scan(jnp.maximum, lax.rev(jnp.where(end, rpos, zero), (axis,)), axis=axis)
+    minus = pos - last_start
+    plus = rpos - lax.rev(last_end_rev, (axis,))
+    return plus, minus
+
+
+def _both_directions_count(start: jax.Array, end: jax.Array, axis: int) -> tuple[jax.Array, jax.Array]:
+    """``(R+ - 1, R- - 1)`` with the packed segmented-count monoid (:func:`_both_directions`)."""
+    plus, minus = _both_directions(start, end, axis)
+    one = jnp.asarray(1, plus.dtype)
+    return plus - one, minus - one
+
+
+_METHODS = {"start_max": _both_directions_start_max, "count_monoid": _both_directions_count}
+
 # scan layout per spatial axis: (permutation of (B, X, Y, Z) to scan in, scan axis in that layout). "transposed"
 # (the default) then scans the 3-D view (outer, L, inner) of that layout: x on (B, X, Y*Z), y on (B, Y, X*Z),
 # z on (B*X, Z, Y); "native" scans every axis in place (z along the minor axis), kept for the benchmark.
@@ -178,9 +223,14 @@ _LAYOUTS = {
 }
 
 
-def _run_lengths_impl(labels: jax.Array, layout: str = "transposed") -> jax.Array:
-    """Traceable core of :func:`run_lengths` (no validation). ``layout`` picks where each axis is scanned."""
+def _run_lengths_impl(labels: jax.Array, layout: str = "transposed", method: str = "start_max") -> jax.Array:
+    """Traceable core of :func:`run_lengths` (no validation).
+
+    ``layout`` picks where each axis is scanned, ``method`` the scan (``"start_max"``: running maxima of
+    segment-boundary positions, the default; ``"count_monoid"``: the packed segmented-count monoid).
+    """
     chex.assert_rank(labels, 4)
+    both_directions = _METHODS[method]
     outs = []
     for axis in (1, 2, 3):
         perm, scan_axis = _LAYOUTS[layout][axis]
@@ -193,11 +243,16 @@ def _run_lengths_impl(labels: jax.Array, layout: str = "transposed") -> jax.Arra
             # minor dim is short (measured ~2x on the u8/int16 scans at 256x256x32)
             view = (int(np.prod(shape[:scan_axis])), shape[scan_axis], int(np.prod(shape[scan_axis + 1 :])))
             start, end, scan_axis = start.reshape(view), end.reshape(view), 1
-        plus, minus = _both_directions(start, end, scan_axis)
+        plus, minus = both_directions(start, end, scan_axis)
         plus, minus = plus.reshape(shape), minus.reshape(shape)
         inv = tuple(int(i) for i in np.argsort(perm))
         outs += [jnp.transpose(plus, inv), jnp.transpose(minus, inv)]
-    out = jnp.stack([o.astype(jnp.int32) for o in outs], axis=-1)
+    # Channel-last output: stack the six narrow results channel-first, then ONE 2-D transpose (N, 6) and the
+    # widening to int32. XLA:CPU writes a minor-axis stack of six int32 operands ~3x slower than this transpose
+    # (measured: 13-16 ms vs 4-5 ms for the 50 MB output at 256x256x32).
+    dtype = jnp.result_type(*outs)
+    narrow = jnp.stack([o.astype(dtype) for o in outs], axis=0).reshape(NUM_CHANNELS, -1)
+    out = (narrow.T.astype(jnp.int32) + 1).reshape(labels.shape + (NUM_CHANNELS,))
     chex.assert_shape(out, labels.shape + (6,))
     return out
 
@@ -221,7 +276,7 @@ def _run_lengths_pair_monoid(labels: jax.Array) -> jax.Array:
     return jnp.stack(outs, axis=-1)
 
 
-_run_lengths_jit = jax.jit(_run_lengths_impl, static_argnames="layout")
+_run_lengths_jit = jax.jit(_run_lengths_impl, static_argnames=("layout", "method"))
 
 
 def run_lengths(labels) -> jax.Array:
@@ -243,8 +298,8 @@ def run_lengths(labels) -> jax.Array:
         are just not rejected.
 
     Official counterpart: ``compute_all_direction_distances(label)`` -> int32 ``(B, 6, X, Y, Z)`` (a sequential
-    loop of ``L - 1`` sliced steps per direction, flips for ``-``); here ``jax.lax.associative_scan`` over a
-    segmented-count monoid (module docstring), jit- and vmap-safe.
+    loop of ``L - 1`` sliced steps per direction, flips for ``-``); here ``jax.lax.associative_scan`` computing
+    the segmented count as a running maximum of segment-start positions (module docstring), jit- and vmap-safe.
     """
     labels = _check_labels(labels)
     if isinstance(labels, np.ndarray):
