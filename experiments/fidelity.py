@@ -108,7 +108,8 @@ def reuse_ablation_row_f(args) -> dict | None:
 
     ab = json.loads(path.read_text())
     row = ab.get("rows", {}).get("f")
-    want = study.study_config(model_preset="synthetic_study_f", steps=args.steps).to_dict()
+    # compared as JSON (the file holds lists where the config holds tuples)
+    want = json.loads(json.dumps(study.study_config(model_preset="synthetic_study_f", steps=args.steps).to_dict()))
     got = dict(ab.get("config", {}))
     if row is None or got != want or sorted(ab.get("seeds", [])) != sorted(args.seeds):
         return None
