@@ -2,12 +2,12 @@
 
 Prints JSON lines, one per (shape, implementation), all measured in the same run on the same labels:
 
-* ``jax_assoc_scan``: the shipped implementation (``method="start_max"``: per axis two
-  ``associative_scan(jnp.maximum)`` over the positions of segment starts / ends in uint8, Y/Z scanned on
-  transposed flags, the six narrow results widened to int32 through one 2-D transpose);
-* ``jax_assoc_scan_count_monoid``: the packed segmented-count monoid (``flag * F + count`` in int16 at 256,
-  both directions of an axis in one scan), same layout and output stage;
-* ``jax_assoc_scan_native``: the shipped method with every axis scanned in place (Z along the minor axis);
+* ``jax_assoc_scan``: the shipped implementation (packed segmented-count monoid, both directions of an axis in
+  one ``associative_scan``, x and y scanned in place on 3-D views, z on the transposed labels, the six narrow
+  results widened to int32 through one 2-D transpose);
+* ``jax_assoc_scan_start_max``: the monoid's closed form, two ``associative_scan(jnp.maximum)`` per axis over the
+  uint8 positions of run starts / ends, same layout and output stage;
+* ``jax_assoc_scan_native``: the shipped monoid with every axis scanned in place (Z along the minor axis);
 * ``jax_assoc_scan_pairs``: the unpacked ``(int32 count, bool flag)`` monoid, one scan per direction;
 * ``numpy_sequential``: ``voxnt.reference_run_lengths``, a NumPy port of the released loop (sliced steps,
   vectorised over the other axes);
@@ -116,7 +116,7 @@ def bench_shape(shape, repeats: int, use_torch: bool, hugetlb: bool) -> list[dic
 
     jax_impls = {
         "jax_assoc_scan": voxnt.run_lengths,
-        "jax_assoc_scan_count_monoid": jax.jit(lambda lab: voxnt._run_lengths_impl(lab, method="count_monoid")),
+        "jax_assoc_scan_start_max": jax.jit(lambda lab: voxnt._run_lengths_impl(lab, method="start_max")),
         "jax_assoc_scan_native": jax.jit(lambda lab: voxnt._run_lengths_impl(lab, layout="native")),
         "jax_assoc_scan_pairs": jax.jit(voxnt._run_lengths_pair_monoid),
     }

@@ -16,29 +16,31 @@ included, and the volume border ends a run. For a voxel at 0-based position ``p`
 The paper instead describes an accumulator that starts at zero, i.e. the distance to the instance boundary
 ``d = R - 1`` (:func:`boundary_distance`).
 
-Implementation (:func:`run_lengths`): per axis, ``jax.lax.associative_scan`` over a segmented count. Think of
-each run as a segment; ``R-`` counts from the segment's start to the voxel, ``R+`` from the voxel to its end. The
-segmented-count monoid ``(count c, start flag f)``, ``combine(a, b) = (c_b, 1) if f_b else (c_a + c_b, f_a)``, has
-the closed form ``R-[i] = i - max{j <= i : start[j]} + 1`` (and mirrored for ``R+``), so the shipped scan
-(``method="start_max"``) is an ``associative_scan(jnp.maximum)`` over the segment-start positions (segment-end
-positions on the reversed axis for ``R+``). Deliberately hand-tuned for CPU speed (numbers in
-``experiments/bench_voxnt.py``):
+Implementation (:func:`run_lengths`): per axis, ``jax.lax.associative_scan`` over a *segmented-count monoid*.
+An element is ``(count c, start flag f)``; ``combine(a, b) = (c_b, 1) if f_b else (c_a + c_b, f_a)`` (``a``
+precedes ``b`` in scan order), identity ``(0, 0)``. Scanning ``(1, [voxel starts a run])`` forwards gives
+``R-``; scanning ``(1, [voxel ends a run])`` backwards gives ``R+``. Deliberately hand-tuned for CPU speed
+(numbers in ``experiments/bench_voxnt.py``):
 
-* positions ``0 .. L-1`` are scanned in the narrowest dtype (uint8 up to 256 voxels, int16 up to 32768) and the
-  combine is one ``max``: 2x fewer bytes than the packed int16 count monoid (``method="count_monoid"``: the pair
-  packed as ``f * F + c``, combine ``where(b >= F, b, a + b)``, both directions of an axis in one scan; kept and
-  benchmarked) and a cheaper combine;
-* every scan runs on a 3-D view ``(outer, L, inner)`` with a long minor dim: x on ``(B, X, Y*Z)``, y on the
-  transposed flags ``(B, Y, X*Z)``, z on ``(B*X, Z, Y)``, because XLA:CPU vectorises slices along an outer
-  axis far better than along a short minor axis;
-* the six narrow results (``R - 1``) are stacked channel-first and turned channel-last by ONE 2-D transpose
-  fused with the widening to int32: XLA:CPU writes a minor-axis ``stack`` of six int32 operands ~3x slower
-  (at 256x256x32 the 50 MB int32 output is most of the time).
+* the pair is packed into ONE small integer ``f * F + c`` (``F`` = a flag bit above every possible count), so
+  the combine is ``where(b >= F, b, a + b)``; the dtype is the narrowest that holds the axis length
+  (uint8 for axes < 128, int16 below 16384, int32 otherwise);
+* both directions of an axis are one scan over ``concat([forward, reverse(backward)])`` along the axis (the
+  border flag of the reversed half restarts the count, so the halves never mix);
+* every scan runs on a 3-D view ``(outer, L, inner)``: x on ``(B, X, Y*Z)``, y in place on ``(B*X, Y, Z)``, z on
+  the transposed labels ``(B*X, Z, Y)`` (XLA:CPU vectorises slices along an outer axis far better than along a
+  short minor axis; transposing the uint8 labels once is 2-3x cheaper than transposing the two flag arrays);
+* the six narrow results are stacked channel-first and turned channel-last by ONE 2-D transpose fused with the
+  widening to int32: XLA:CPU writes a minor-axis ``stack`` of six int32 operands ~3x slower (at 256x256x32 the
+  50 MB int32 output is a large part of the time).
 
-Measured alternatives that lost (``experiments/bench_voxnt.py``, 2-core CPU): the packed count monoid, the
-unpacked ``(int32, bool)`` pair monoid with one scan per direction, scanning z along the minor axis, and a
-two-level uint8 count scan for axes >= 128. Run with ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``: the 50 MB int32
-output at 256x256x32 otherwise costs page faults on every call (~1.8x the CPU time measured).
+``method="start_max"`` computes the same counts from the monoid's closed form, ``R-[i] = i - max{j <= i :
+start[j]} + 1`` (mirrored for ``R+``), as ``associative_scan(jnp.maximum)`` over uint8 positions: half the bytes
+per scan, but two scans per axis, and measured slightly slower in the whole graph, so it is not the default.
+Other alternatives that lost: the unpacked ``(int32, bool)`` pair monoid with one scan per direction, scanning z
+along the minor axis, and a two-level uint8 count scan for axes >= 128. Run with
+``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``: the 50 MB int32 output at 256x256x32 otherwise costs page faults on
+every call (~1.8x the CPU time measured).
 """
 
 from __future__ import annotations
@@ -215,28 +217,29 @@ def _both_directions_count(start: jax.Array, end: jax.Array, axis: int) -> tuple
 _METHODS = {"start_max": _both_directions_start_max, "count_monoid": _both_directions_count}
 
 # scan layout per spatial axis: (permutation of (B, X, Y, Z) to scan in, scan axis in that layout). "transposed"
-# (the default) then scans the 3-D view (outer, L, inner) of that layout: x on (B, X, Y*Z), y on (B, Y, X*Z),
-# z on (B*X, Z, Y); "native" scans every axis in place (z along the minor axis), kept for the benchmark.
+# (the default) then scans the 3-D view (outer, L, inner) of that layout: x on (B, X, Y*Z), y in place on
+# (B*X, Y, Z), z on the transposed labels (B*X, Z, Y); "native" scans every axis in place (z along the minor
+# axis), kept for the benchmark.
 _LAYOUTS = {
-    "transposed": {1: ((0, 1, 2, 3), 1), 2: ((0, 2, 1, 3), 1), 3: ((0, 1, 3, 2), 2)},
+    "transposed": {1: ((0, 1, 2, 3), 1), 2: ((0, 1, 2, 3), 2), 3: ((0, 1, 3, 2), 2)},
     "native": {1: ((0, 1, 2, 3), 1), 2: ((0, 1, 2, 3), 2), 3: ((0, 1, 2, 3), 3)},
 }
 
 
-def _run_lengths_impl(labels: jax.Array, layout: str = "transposed", method: str = "start_max") -> jax.Array:
+def _run_lengths_impl(labels: jax.Array, layout: str = "transposed", method: str = "count_monoid") -> jax.Array:
     """Traceable core of :func:`run_lengths` (no validation).
 
-    ``layout`` picks where each axis is scanned, ``method`` the scan (``"start_max"``: running maxima of
-    segment-boundary positions, the default; ``"count_monoid"``: the packed segmented-count monoid).
+    ``layout`` picks where each axis is scanned, ``method`` the scan (``"count_monoid"``: the packed
+    segmented-count monoid, the default; ``"start_max"``: running maxima of segment-boundary positions).
     """
     chex.assert_rank(labels, 4)
     both_directions = _METHODS[method]
     outs = []
     for axis in (1, 2, 3):
         perm, scan_axis = _LAYOUTS[layout][axis]
-        start, end = _start_end_flags(labels, axis)
-        if perm != (0, 1, 2, 3):
-            start, end = jnp.transpose(start, perm), jnp.transpose(end, perm)
+        # transpose the uint8 labels (once), not the two bool flag arrays (measured 2-3x cheaper)
+        lab = labels if perm == (0, 1, 2, 3) else jnp.transpose(labels, perm)
+        start, end = _start_end_flags(lab, scan_axis)
         shape = start.shape
         if layout == "transposed":
             # scan a 3-D view (outer, L, inner): XLA:CPU emits much tighter loops than for the 4-D array whose
@@ -245,8 +248,10 @@ def _run_lengths_impl(labels: jax.Array, layout: str = "transposed", method: str
             start, end, scan_axis = start.reshape(view), end.reshape(view), 1
         plus, minus = both_directions(start, end, scan_axis)
         plus, minus = plus.reshape(shape), minus.reshape(shape)
-        inv = tuple(int(i) for i in np.argsort(perm))
-        outs += [jnp.transpose(plus, inv), jnp.transpose(minus, inv)]
+        if perm != (0, 1, 2, 3):
+            inv = tuple(int(i) for i in np.argsort(perm))
+            plus, minus = jnp.transpose(plus, inv), jnp.transpose(minus, inv)
+        outs += [plus, minus]
     # Channel-last output: stack the six narrow results channel-first, then ONE 2-D transpose (N, 6) and the
     # widening to int32. XLA:CPU writes a minor-axis stack of six int32 operands ~3x slower than this transpose
     # (measured: 13-16 ms vs 4-5 ms for the 50 MB output at 256x256x32).
@@ -298,8 +303,8 @@ def run_lengths(labels) -> jax.Array:
         are just not rejected.
 
     Official counterpart: ``compute_all_direction_distances(label)`` -> int32 ``(B, 6, X, Y, Z)`` (a sequential
-    loop of ``L - 1`` sliced steps per direction, flips for ``-``); here ``jax.lax.associative_scan`` computing
-    the segmented count as a running maximum of segment-start positions (module docstring), jit- and vmap-safe.
+    loop of ``L - 1`` sliced steps per direction, flips for ``-``); here ``jax.lax.associative_scan`` over a
+    segmented-count monoid (module docstring), jit- and vmap-safe.
     """
     labels = _check_labels(labels)
     if isinstance(labels, np.ndarray):
