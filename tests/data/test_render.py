@@ -115,6 +115,23 @@ def test_figures_written(tmp_path):
         render.render_bev(gt[0])
 
 
+def test_saving_figures_keeps_the_matplotlib_backend(tmp_path):
+    # a notebook's inline backend must survive train(render=True) / save_* (they used to switch to Agg)
+    import matplotlib
+
+    before = matplotlib.get_backend()
+    matplotlib.use("svg")
+    try:
+        gt = np.zeros((16, 16, 8), np.uint8)
+        gt[:, :, 0] = 9
+        render.save_comparison(tmp_path / "c.png", gt, gt)
+        render.save_image(tmp_path / "i.png", np.zeros((4, 4, 3), np.uint8))
+        assert matplotlib.get_backend() == "svg"
+        assert _read_png(tmp_path / "c.png").shape[0] > 100
+    finally:
+        matplotlib.use(before)
+
+
 def test_cli_render(tmp_path, capsys):
     from voxdet_jax.cli import main
     from voxdet_jax.data import semantickitti as sk

@@ -59,3 +59,12 @@ def test_all_problems_reported_and_nothing_changed():
     msg = str(info.value)
     assert "heads.0.0.gn.bias" in msg and "extra.weight" in msg and "stem.conv.weight" in msg
     np.testing.assert_array_equal(np.asarray(net.stem.conv.weight[...]), before)
+
+
+def test_report_message_says_when_nothing_is_wrong():
+    from voxdet_jax.porting.torch_state import StateDictReport
+
+    assert StateDictReport().ok
+    assert StateDictReport().message() == "state_dict matches the model"
+    bad = StateDictReport(missing=("a.weight",))
+    assert not bad.ok and "missing keys (1): a.weight" in bad.message()

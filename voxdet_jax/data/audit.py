@@ -263,10 +263,7 @@ def plot_scale_histograms(path: str | os.PathLike, hist: ScaleHistogram, class_n
     """PNG: one panel per class with voxels, the x / y / z instance-scale histograms on log-log axes."""
     import io
 
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # no backend switch: a notebook's inline plots keep working
     from matplotlib.ticker import FixedFormatter, FixedLocator, LogLocator, NullLocator
 
     from voxdet_jax.io_utils import atomic_write_bytes

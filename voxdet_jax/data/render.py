@@ -253,9 +253,8 @@ def _legend_handles(labelset: LabelSet, present: np.ndarray):
 
 
 def _new_figure(nrows, ncols, size):
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
+    # a bare Figure (no pyplot, no backend switch): saving works headless and leaves a notebook's inline
+    # backend alone
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=size, dpi=100)
@@ -479,9 +478,6 @@ def save_image(path: str | os.PathLike, img: np.ndarray) -> Path:
     """Write an ``(H, W, 3) uint8`` image as PNG (atomic), without axes."""
     import io
 
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     from matplotlib import image as mpimg
 
     from voxdet_jax.io_utils import atomic_write_bytes

@@ -79,6 +79,9 @@ class StateDictReport:
         return not (self.missing or self.unexpected or self.mismatched)
 
     def message(self, limit: int = 40) -> str:
+        """A readable summary: ``"state_dict matches the model"`` or every problem (grouped beyond ``limit``)."""
+        if self.ok:
+            return "state_dict matches the model"
         problems = []
         if self.missing:
             problems.append(f"missing keys ({len(self.missing)}): " + _format_keys(self.missing, limit))

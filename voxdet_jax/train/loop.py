@@ -189,6 +189,9 @@ def train(
     the metrics report (also printed): completion IoU / mIoU at the start, the end, the best checkpoint, and the
     trivial LiDAR-majority baseline computed on the same validation scenes. ``stop_at`` stops after that many
     steps (with a checkpoint), as a preemption would; a later call resumes exactly.
+
+    The built-in synthetic scenes are generated in spawned worker processes: call ``train`` from a script under
+    ``if __name__ == "__main__":`` (notebooks and the CLI need nothing).
     """
     workdir = Path(workdir)
     is_main = jax.process_index() == 0
