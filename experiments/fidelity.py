@@ -17,7 +17,8 @@ The ``official/official`` combination is ablation row (f): when ``experiments/re
 row with the same config and seeds, its runs are reused (marked in the table; ``--no-reuse`` retrains them).
 
 Usage: ``python experiments/fidelity.py [--seeds 0 1] [--steps 800] [--no-reuse]``.
-Runtime: ~3 min per (combination, seed) on a quiet 2-core CPU (~20-25 min for the default 4 x 2).
+Runtime: ~3 min per (combination, seed) on a quiet 2-core CPU: ~20-25 min for the default 4 x 2; ``--seeds 0``
+with row (f) reused is 3 runs, its differences judged against row (f)'s seed spread.
 """
 
 from __future__ import annotations
@@ -111,15 +112,18 @@ def reuse_ablation_row_f(args) -> dict | None:
     # compared as JSON (the file holds lists where the config holds tuples)
     want = json.loads(json.dumps(study.study_config(model_preset="synthetic_study_f", steps=args.steps).to_dict()))
     got = dict(ab.get("config", {}))
-    if row is None or got != want or sorted(ab.get("seeds", [])) != sorted(args.seeds):
+    if row is None or got != want or not set(args.seeds) <= set(ab.get("seeds", [])):
         return None
+    runs = [r for r in row["runs"] if r["seed"] in args.seeds]
     return {
         "sampler": "official",
         "loss_fidelity": "official",
-        "completion_iou": row["completion_iou"],
-        "miou": row["miou"],
-        "runs": row["runs"],
+        "completion_iou": study.spread([r["completion_iou"] for r in runs]),
+        "miou": study.spread([r["miou"] for r in runs]),
+        "runs": runs,
         "source": "experiments/results/ablation.json row (f)",
+        # the seed spread of row (f) over all its seeds: a noise reference when this study runs one seed
+        "ablation_miou_spread": row["miou"],
     }
 
 
@@ -150,18 +154,23 @@ def markdown(payload: dict) -> str:
 def note(res: dict) -> str:
     if "official/official" not in res:
         return ""
-    base = res["official/official"]["miou"]["mean"]
+    ref = res["official/official"]
+    base = ref["miou"]["mean"]
     noise = max(r["miou"]["std"] for r in res.values())
+    spread = ref.get("ablation_miou_spread")
+    if len(ref["runs"]) < 2 and spread is not None and spread["n"] > 1:
+        noise = spread["std"]  # one seed here: the full model's seed spread measured by the ablation
     parts = []
     for name, r in res.items():
         if name == "official/official":
             continue
         d = r["miou"]["mean"] - base
-        if len(r["runs"]) < 2:
+        if len(r["runs"]) < 2 and not (spread is not None and spread["n"] > 1):
             parts.append(f"{name} {100 * d:+.2f} (one seed: no noise estimate)")
             continue
         tag = "beyond" if abs(d) > 2 * noise else "within"
-        parts.append(f"{name} {100 * d:+.2f} ({tag} twice the largest seed std, {100 * noise:.2f})")
+        what = "the seed std of the full model (ablation row f)" if len(r["runs"]) < 2 else "the largest seed std"
+        parts.append(f"{name} {100 * d:+.2f} ({tag} twice {what}, {100 * noise:.2f})")
     return (
         "mIoU relative to the released behaviour: "
         + "; ".join(parts)

@@ -109,8 +109,13 @@ def test_fidelity_note_and_ablation_reuse(tmp_path, monkeypatch):
     (tmp_path / "ablation.json").write_text(json.dumps(ablation_json))
     reused = fidelity.reuse_ablation_row_f(args)
     assert reused is not None and reused["miou"]["mean"] == pytest.approx(0.15)
-    args.seeds = [0]
-    assert fidelity.reuse_ablation_row_f(args) is None  # other seeds
+    args.seeds = [1]
+    one = fidelity.reuse_ablation_row_f(args)  # a subset of the ablation's seeds
+    assert [r["seed"] for r in one["runs"]] == [1] and one["miou"]["mean"] == pytest.approx(0.2)
+    res1 = {"official/official": one, "paper/paper": {**_row([0.1]), "sampler": "paper", "loss_fidelity": "paper"}}
+    assert "seed std of the full model (ablation row f), 7.07" in fidelity.note(res1)
+    args.seeds = [0, 5]
+    assert fidelity.reuse_ablation_row_f(args) is None  # a seed the ablation did not run
     args.seeds, args.steps = [0, 1], 10
     assert fidelity.reuse_ablation_row_f(args) is None  # other config
     args.steps, args.no_reuse = None, True
