@@ -107,6 +107,38 @@ def write_results(name: str, payload: dict, markdown: str, figure=None, out_dir:
     return out
 
 
+def new_figure(ncols: int, figsize: tuple[float, float]):
+    """A bare matplotlib ``Figure`` with ``ncols`` axes (no pyplot: no backend switch, works headless)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(1, ncols)
+
+
+def seed_bars(groups: dict, labels, title: str, color: str):
+    """Two panels (completion IoU, mIoU): bars = mean ± std over seeds, dots = the seeds.
+
+    ``groups``: name -> ``{"completion_iou": spread, "miou": spread, "runs": [{metric: value}, ...]}``.
+    """
+    fig, axes = new_figure(2, (10, 3.6))
+    names = list(groups)
+    for ax, metric, panel in zip(axes, ("completion_iou", "miou"), ("completion IoU (%)", "mIoU (%)")):
+        means = [100 * groups[n][metric]["mean"] for n in names]
+        stds = [100 * groups[n][metric]["std"] for n in names]
+        ax.bar(range(len(names)), means, yerr=stds, color=color, alpha=0.8, capsize=4)
+        for i, n in enumerate(names):
+            runs = groups[n]["runs"]
+            ax.scatter([i] * len(runs), [100 * r[metric] for r in runs], color="k", s=12, zorder=3)
+        ax.set_xticks(range(len(names)), list(labels), rotation=15 if max(map(len, labels)) > 4 else 0)
+        ax.set_title(panel)
+        lo = min(100 * r[metric] for n in names for r in groups[n]["runs"])
+        ax.set_ylim(max(0.0, lo - 5), None)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(f"{title} (bars: mean ± std over seeds; dots: seeds)")
+    fig.tight_layout()
+    return fig
+
+
 def command_line() -> str:
     return "python " + " ".join([os.path.relpath(sys.argv[0])] + sys.argv[1:])
 

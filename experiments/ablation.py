@@ -146,29 +146,7 @@ def trend_note(rows: dict) -> str:
 
 
 def figure(rows: dict):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    keys = list(rows)
-    for ax, metric in zip(axes, ("completion_iou", "miou")):
-        means = [100 * rows[k][metric]["mean"] for k in keys]
-        stds = [100 * rows[k][metric]["std"] for k in keys]
-        ax.bar(range(len(keys)), means, yerr=stds, color="#4c72b0", alpha=0.8, capsize=4)
-        for i, k in enumerate(keys):
-            ax.scatter(
-                [i] * len(rows[k]["runs"]), [100 * r[metric] for r in rows[k]["runs"]], color="k", s=12, zorder=3
-            )
-        ax.set_xticks(range(len(keys)), [f"({k})" for k in keys])
-        ax.set_title({"completion_iou": "completion IoU (%)", "miou": "mIoU (%)"}[metric])
-        lo = min(100 * r[metric] for k in keys for r in rows[k]["runs"])
-        ax.set_ylim(max(0.0, lo - 5), None)
-        ax.grid(axis="y", alpha=0.3)
-    fig.suptitle("Ablation rows (a)-(f), synthetic benchmark (bars: mean ± std over seeds; dots: seeds)")
-    fig.tight_layout()
-    return fig
+    return study.seed_bars(rows, [f"({k})" for k in rows], "Ablation rows (a)-(f), synthetic benchmark", "#4c72b0")
 
 
 if __name__ == "__main__":

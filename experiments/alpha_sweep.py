@@ -169,12 +169,7 @@ def trend_note(summary: list[dict]) -> str:
 
 
 def figure(payload: dict):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = study.new_figure(2, (10, 3.6))
     alphas = [r["alpha"] for r in payload["summary"]]
     for ax, metric, title in zip(axes, ("completion_iou", "miou"), ("completion IoU (%)", "mIoU (%)")):
         for seed, rows in payload["per_seed"].items():

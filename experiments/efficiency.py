@@ -186,12 +186,9 @@ def markdown(payload: dict) -> str:
 
 
 def figure(rows: list[dict]):
-    import matplotlib
+    import _study as study
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, axes = study.new_figure(2, (11, 3.8))
     names = [r["module"] for r in rows]
     axes[0].barh(names, [r["params"] / 1e6 for r in rows], color="#8172b2")
     axes[0].set_xlabel("parameters (M)")

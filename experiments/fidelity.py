@@ -180,32 +180,7 @@ def note(res: dict) -> str:
 
 
 def figure(res: dict):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    names = list(res)
-    for ax, metric, title in zip(axes, ("completion_iou", "miou"), ("completion IoU (%)", "mIoU (%)")):
-        ax.bar(
-            range(len(names)),
-            [100 * res[n][metric]["mean"] for n in names],
-            yerr=[100 * res[n][metric]["std"] for n in names],
-            color="#55a868",
-            alpha=0.8,
-            capsize=4,
-        )
-        for i, n in enumerate(names):
-            ax.scatter([i] * len(res[n]["runs"]), [100 * r[metric] for r in res[n]["runs"]], color="k", s=12, zorder=3)
-        ax.set_xticks(range(len(names)), names, rotation=15)
-        ax.set_title(title)
-        lo = min(100 * r[metric] for n in names for r in res[n]["runs"])
-        ax.set_ylim(max(0.0, lo - 5), None)
-        ax.grid(axis="y", alpha=0.3)
-    fig.suptitle("official vs paper fidelity (bars: mean ± std over seeds; dots: seeds)")
-    fig.tight_layout()
-    return fig
+    return study.seed_bars(res, list(res), "official vs paper fidelity", "#55a868")
 
 
 if __name__ == "__main__":
