@@ -58,6 +58,36 @@ def train_and_score(cfg, workdir: str | None = None) -> dict:
     }
 
 
+def train_seeds(make_config, seeds, label: str) -> dict:
+    """Train ``make_config(seed)`` for every seed -> ``{"completion_iou": spread, "miou": spread, "runs": [...]}``."""
+    runs = []
+    for seed in seeds:
+        r = train_and_score(make_config(seed))
+        log(
+            f"{label} seed {seed}: IoU {100 * r['completion_iou']:.2f} mIoU {100 * r['miou']:.2f} "
+            f"({r['train_seconds']:.0f} s, {r['params']:,} params)"
+        )
+        runs.append({"seed": seed, **r})
+    return {
+        "completion_iou": spread([r["completion_iou"] for r in runs]),
+        "miou": spread([r["miou"] for r in runs]),
+        "runs": runs,
+    }
+
+
+def finish(name: str, t0: float, fields: dict, markdown, figure, out_dir=None) -> dict:
+    """Complete a study: the payload (``study``, ``command``, ``runtime_s``, ``environment`` + ``fields``), its
+    markdown and figure written by :func:`write_results`, the markdown printed; returns the payload."""
+    runtime = time.time() - t0
+    payload = {"study": name, "command": command_line(), "runtime_s": runtime, "environment": environment()}
+    payload.update(fields)
+    md = markdown(payload)
+    out = write_results(name, payload, md, figure(payload), out_dir)
+    print(md)
+    log(f"wrote {out}/{name}.{{json,md,png}} in {runtime / 60:.1f} min")
+    return payload
+
+
 def spread(values) -> dict:
     """``{"mean", "std" (sample; 0 for one value), "min", "max", "n"}`` of a list of floats."""
     values = [float(v) for v in values]
@@ -87,6 +117,7 @@ def environment() -> dict:
         "backend": jax.default_backend(),
         "cpu_count": os.cpu_count(),
         "load_avg_1min_at_end": round(load, 2),
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
     }
 
 

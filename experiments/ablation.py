@@ -49,40 +49,16 @@ def main(argv=None) -> dict:
     study.log(f"ablation: rows {args.rows} x seeds {args.seeds}")
     rows = {}
     for row in args.rows:
-        runs = []
-        for seed in args.seeds:
-            cfg = study.study_config(model_preset=f"synthetic_study_{row}", seed=seed, steps=args.steps)
-            r = study.train_and_score(cfg)
-            study.log(
-                f"row ({row}) seed {seed}: IoU {100 * r['completion_iou']:.2f} mIoU {100 * r['miou']:.2f} "
-                f"({r['train_seconds']:.0f} s, {r['params']:,} params)"
-            )
-            runs.append({"seed": seed, **r})
-        rows[row] = {
-            "name": ROW_NAMES[row],
-            "switches": ABLATION_ROWS[row],
-            "params": runs[0]["params"],
-            "completion_iou": study.spread([r["completion_iou"] for r in runs]),
-            "miou": study.spread([r["miou"] for r in runs]),
-            "runs": runs,
-        }
-    runtime = time.time() - t0
+        preset = f"synthetic_study_{row}"
+        res = study.train_seeds(
+            lambda seed, p=preset: study.study_config(model_preset=p, seed=seed, steps=args.steps),
+            args.seeds,
+            f"row ({row})",
+        )
+        rows[row] = {"name": ROW_NAMES[row], "switches": ABLATION_ROWS[row], "params": res["runs"][0]["params"], **res}
     cfg0 = study.study_config(model_preset="synthetic_study_f", steps=args.steps)
-    payload = {
-        "study": "ablation",
-        "command": study.command_line(),
-        "runtime_s": runtime,
-        "environment": study.environment(),
-        "config": cfg0.to_dict(),
-        "seeds": args.seeds,
-        "rows": rows,
-    }
-    md = markdown(payload)
-    fig = figure(rows)
-    out = study.write_results("ablation", payload, md, fig, args.out)
-    print(md)
-    study.log(f"wrote {out}/ablation.{{json,md,png}} in {runtime / 60:.1f} min")
-    return payload
+    fields = {"config": cfg0.to_dict(), "seeds": args.seeds, "rows": rows}
+    return study.finish("ablation", t0, fields, markdown, lambda payload: figure(payload["rows"]), args.out)
 
 
 def markdown(payload: dict) -> str:

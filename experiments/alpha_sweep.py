@@ -107,22 +107,13 @@ def main(argv=None) -> dict:
                 "miou": study.spread([per_seed[s][i]["miou"] for s in args.seeds]),
             }
         )
-    runtime = time.time() - t0
-    payload = {
-        "study": "alpha_sweep",
-        "command": study.command_line(),
-        "runtime_s": runtime,
-        "environment": study.environment(),
+    fields = {
         "config": study.study_config(model_preset="synthetic_study_f", steps=args.steps).to_dict(),
         "seeds": args.seeds,
         "per_seed": {str(k): v for k, v in per_seed.items()},
         "summary": summary,
     }
-    md = markdown(payload)
-    out = study.write_results("alpha_sweep", payload, md, figure(payload), args.out)
-    print(md)
-    study.log(f"wrote {out}/alpha_sweep.{{json,md,png}} in {runtime / 60:.1f} min")
-    return payload
+    return study.finish("alpha_sweep", t0, fields, markdown, figure, args.out)
 
 
 def markdown(payload: dict) -> str:

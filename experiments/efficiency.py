@@ -133,21 +133,8 @@ def main(argv=None) -> dict:
     record("model (eval forward)", None, _jit_module(model), points, grid_ind, mask)
     rows[-1]["params"] = total
 
-    runtime = time.time() - t_all
-    payload = {
-        "study": "efficiency",
-        "command": study.command_line(),
-        "runtime_s": runtime,
-        "environment": {**study.environment(), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", "")},
-        "preset": args.preset,
-        "points": args.points,
-        "total_params": total,
-        "rows": rows,
-    }
-    md = markdown(payload)
-    out = study.write_results("efficiency", payload, md, figure(rows), args.out)
-    print(md)
-    study.log(f"wrote {out}/efficiency.{{json,md,png}} in {runtime / 60:.1f} min")
+    fields = {"preset": args.preset, "points": args.points, "total_params": total, "rows": rows}
+    payload = study.finish("efficiency", t_all, fields, markdown, lambda p: figure(p["rows"]), args.out)
     return payload
 
 

@@ -56,42 +56,21 @@ def main(argv=None) -> dict:
             results[name] = reused
             study.log(f"{name}: taken from {reused['source']} (same config and seeds)")
             continue
-        runs = []
-        for seed in args.seeds:
-            cfg = study.study_config(
-                model_preset="synthetic_study_f",
-                seed=seed,
-                steps=args.steps,
-                overrides=[f"model.sampler={sampler}", f"train.loss_fidelity={loss}"],
-            )
-            r = study.train_and_score(cfg)
-            study.log(
-                f"{name} (sampler {sampler}, loss {loss}) seed {seed}: IoU {100 * r['completion_iou']:.2f} "
-                f"mIoU {100 * r['miou']:.2f} ({r['train_seconds']:.0f} s)"
-            )
-            runs.append({"seed": seed, **r})
-        results[name] = {
-            "sampler": sampler,
-            "loss_fidelity": loss,
-            "completion_iou": study.spread([r["completion_iou"] for r in runs]),
-            "miou": study.spread([r["miou"] for r in runs]),
-            "runs": runs,
-        }
-    runtime = time.time() - t0
-    payload = {
-        "study": "fidelity",
-        "command": study.command_line(),
-        "runtime_s": runtime,
-        "environment": study.environment(),
+        overrides = [f"model.sampler={sampler}", f"train.loss_fidelity={loss}"]
+        res = study.train_seeds(
+            lambda seed, o=overrides: study.study_config(
+                model_preset="synthetic_study_f", seed=seed, steps=args.steps, overrides=o
+            ),
+            args.seeds,
+            f"{name} (sampler {sampler}, loss {loss})",
+        )
+        results[name] = {"sampler": sampler, "loss_fidelity": loss, **res}
+    fields = {
         "config": study.study_config(model_preset="synthetic_study_f", steps=args.steps).to_dict(),
         "seeds": args.seeds,
         "results": results,
     }
-    md = markdown(payload)
-    out = study.write_results("fidelity", payload, md, figure(results), args.out)
-    print(md)
-    study.log(f"wrote {out}/fidelity.{{json,md,png}} in {runtime / 60:.1f} min")
-    return payload
+    return study.finish("fidelity", t0, fields, markdown, lambda payload: figure(payload["results"]), args.out)
 
 
 def reuse_ablation_row_f(args) -> dict | None:
