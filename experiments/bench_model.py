@@ -9,9 +9,8 @@ Configurations (``--configs``, comma separated):
 * ``head_fwd``: ``VoxDetHead`` forward at the released size (features (1,128,128,16,128), logits
   (1,256,256,32,20)), jitted.
 * ``head_train`` / ``head_train_remat``: head forward + ``voxdet_loss`` (CE, sem/geo scal, regression) + backward
-  w.r.t. the head parameters and both input features, labels (1,256,256,32); ``_remat`` recomputes each
-  aggregation layer and the upsampled classification output in the backward pass (``jax.checkpoint``), the
-  bench composes the head's public pieces for that (``regress_offsets``, ``refine_conv[i]``, ``cls_convs``).
+  w.r.t. the head parameters and both input features, labels (1,256,256,32); ``_remat`` is
+  ``VoxDetHead(remat=True)``: each aggregation layer recomputed in the backward pass.
 * ``model_train`` / ``model_train_remat``: the whole VoxDet-L train step (forward, all 7 loss terms, backward,
   AdamW update) at the released size with P LiDAR points (``--points``); ``_remat`` = ``config.remat=True``.
 * ``tiny_train_b1`` / ``tiny_train_b2`` (``tiny_synthetic``), ``tiny_train_b1_xla`` (``conv_impl="xla"``): the
@@ -90,10 +89,10 @@ def _head_bench(name: str, repeats: int, conv_impl: str) -> dict:
     from voxdet_jax.data.labels import class_weights
     from voxdet_jax.losses import LossWeights, voxdet_loss
     from voxdet_jax.nn.head import VoxDetHead
-    from voxdet_jax.ops.sampling import resize
     from voxdet_jax.ops.voxnt import official_offsets, refine_labels_official, run_lengths
 
-    head = VoxDetHead(128, 20, out_shape=(256, 256, 32), conv_impl=conv_impl, rngs=nnx.Rngs(0))
+    remat = name.endswith("_remat")
+    head = VoxDetHead(128, 20, out_shape=(256, 256, 32), conv_impl=conv_impl, remat=remat, rngs=nnx.Rngs(0))
     head.eval()
     k1, k2 = jax.random.split(jax.random.key(0))
     cls = jax.random.normal(k1, (1, 128, 128, 16, 128), jnp.float32)
@@ -113,22 +112,11 @@ def _head_bench(name: str, repeats: int, conv_impl: str) -> dict:
         target, gt_off = refine_labels_official(labels, rl), official_offsets(rl)
         cw = jnp.asarray(class_weights())
         weights = LossWeights(aux_ce=0.0, aux_sem_scal=0.0, aux_geo_scal=0.0)
-        remat = name.endswith("_remat")
-
-        def forward(h, cls, box):
-            if not remat:
-                return h(cls, box)
-            offsets = h.regress_offsets(box)
-            feats = cls
-            for layer in h.refine_conv:
-                feats = nnx.remat(lambda m, f, o: m(f, o, sampler=h.sampler))(layer, feats, offsets)
-            logits = nnx.remat(lambda m, f: resize(m(f), size=h.out_shape, mode="linear"))(h.cls_convs[0], feats)
-            return {"logits": logits, "offsets": offsets}
 
         @jax.jit
         def train(params, cls, box, target, gt_off, cw):  # targets as arguments: no constant folding
             def loss(params, cls, box):
-                out = forward(nnx.merge(graphdef, params), cls, box)
+                out = nnx.merge(graphdef, params)(cls, box)
                 return voxdet_loss(out, target, gt_off, cw, weights)[0]
 
             return jax.value_and_grad(loss, argnums=(0, 1, 2))(params, cls, box)

@@ -15,7 +15,9 @@ from voxdet_jax.nn.layers import (
     DropPath,
     GroupNorm,
     Linear,
+    after,
     count_params,
+    remat_call,
 )
 from voxdet_jax.porting.torch_state import export_torch_state_dict, load_torch_state_dict
 
@@ -39,6 +41,35 @@ def test_conv3d_matches_torch(impl, stride, padding, k):
     with jax.default_matmul_precision("highest"):
         y = np.asarray(conv(jnp.asarray(x)))
     np.testing.assert_allclose(y, _from_t(tc(_to_t(torch, x))), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("impl", ["xla", "fold"])
+@pytest.mark.parametrize(
+    "stride,padding,k", [(1, 1, 3), (2, 1, 3), ((1, 1, 2), 1, 3), (1, 0, 1), ((2, 1, 1), (1, 0, 1), 3)]
+)
+def test_conv3d_gradients_match_torch(impl, stride, padding, k):
+    """Input and weight gradients (``fold`` has a hand-written VJP: matmul weight gradient for x/y stride 1)."""
+    torch = torch_or_skip()
+    tc = torch.nn.Conv3d(5, 7, k, stride=stride, padding=padding)
+    conv = Conv3d(5, 7, k, stride=stride, padding=padding, impl=impl, rngs=nnx.Rngs(0))
+    load_torch_state_dict(conv, tc.state_dict())
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((2, 9, 6, 5, 5)).astype(np.float32)
+    xt = _to_t(torch, x).requires_grad_(True)
+    yt = tc(xt)
+    gt = rng.standard_normal(yt.shape).astype(np.float32)
+    (yt * torch.from_numpy(gt)).sum().backward()
+    graphdef, params = nnx.split(conv)
+
+    def loss(p, x):
+        return jnp.sum(nnx.merge(graphdef, p)(x) * jnp.asarray(np.moveaxis(gt, 1, -1)))
+
+    with jax.default_matmul_precision("highest"):
+        gp, gx = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(gx), _from_t(xt.grad), rtol=1e-4, atol=1e-4)
+    w_t = np.transpose(np.asarray(gp["weight"][...]), (4, 3, 0, 1, 2))  # (kx,ky,kz,I,O) -> torch (O,I,kx,ky,kz)
+    np.testing.assert_allclose(w_t, tc.weight.grad.numpy(), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(gp["bias"][...]), tc.bias.grad.numpy(), rtol=1e-4, atol=1e-4)
 
 
 def test_conv2d_groups_dilation_matches_torch():
@@ -78,6 +109,63 @@ def test_group_norm_two_pass_matches_torch():
     # large offset: a one-pass E[x^2]-E[x]^2 variance would lose precision here
     x = (np.random.default_rng(3).standard_normal((2, 5, 4, 3, 8)) * 0.1 + 300).astype(np.float32)
     np.testing.assert_allclose(np.asarray(gn(jnp.asarray(x))), _from_t(tg(_to_t(torch, x))), rtol=1e-4, atol=2e-3)
+
+
+@pytest.mark.parametrize("shape,groups", [((2, 5, 4, 3, 8), 4), ((3, 7, 16), 16), ((1, 6, 5, 4, 32), 1)])
+def test_group_norm_gradients_match_torch(shape, groups):
+    """The hand-written VJP (per-channel sums) against torch autograd: input, weight and bias gradients."""
+    torch = torch_or_skip()
+    c = shape[-1]
+    tg = torch.nn.GroupNorm(groups, c)
+    with torch.no_grad():
+        tg.weight.normal_()
+        tg.bias.normal_()
+    gn = GroupNorm(groups, c)
+    load_torch_state_dict(gn, tg.state_dict())
+    rng = np.random.default_rng(5)
+    x = (rng.standard_normal(shape) * 2 + 3).astype(np.float32)
+    g = rng.standard_normal(shape).astype(np.float32)
+    xt = _to_t(torch, x).requires_grad_(True)
+    (tg(xt) * _to_t(torch, g)).sum().backward()
+    graphdef, params = nnx.split(gn)
+    gp, gx = jax.jit(jax.grad(lambda p, x: jnp.sum(nnx.merge(graphdef, p)(x) * jnp.asarray(g)), argnums=(0, 1)))(
+        params, jnp.asarray(x)
+    )
+    np.testing.assert_allclose(np.asarray(gx), _from_t(xt.grad), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(gp["weight"][...]), tg.weight.grad.numpy(), rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(gp["bias"][...]), tg.bias.grad.numpy(), rtol=1e-4, atol=1e-3)
+
+
+def test_remat_call_same_values_and_gradients():
+    conv = ConvModule(4, 6, 3, padding=1, norm="gn", num_groups=2, ndim=3, conv_impl="fold", rngs=nnx.Rngs(0))
+    x = jax.random.normal(jax.random.key(0), (2, 5, 4, 3, 4))
+    graphdef, params = nnx.split(conv)
+
+    def loss(p, x, remat):
+        m = nnx.merge(graphdef, p)
+        y = remat_call(m, x) if remat else m(x)
+        return jnp.sum(jnp.sin(y))
+
+    plain = jax.jit(jax.value_and_grad(lambda p, x: loss(p, x, False), argnums=(0, 1)))(params, x)
+    remat = jax.jit(jax.value_and_grad(lambda p, x: loss(p, x, True), argnums=(0, 1)))(params, x)
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(remat), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+
+
+def test_remat_call_rejects_batch_statistics():
+    bn = BatchNorm(4)
+    with pytest.raises(ValueError, match="all nnx.Param"):
+        remat_call(bn, jnp.ones((2, 4)))
+
+
+def test_after_is_exact_and_keeps_dtypes():
+    tree = {"a": jnp.arange(5.0), "i": jnp.arange(3), "b": jnp.full((2,), -1.5, jnp.bfloat16)}
+    for cot in (jnp.ones(3), jnp.array([jnp.nan, 1.0]), jnp.array([jnp.inf])):
+        out = after(tree, cot)
+        assert all(out[k].dtype == tree[k].dtype for k in tree)
+        for k in tree:
+            np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(tree[k]))
+    assert after(tree, jnp.arange(3)) is tree  # integer cotangent: nothing to depend on
 
 
 def test_batch_norm_train_eval_and_running_stats():

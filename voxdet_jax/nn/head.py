@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from voxdet_jax.nn.layers import Conv3d, GroupNorm, Sequential, assert_channels_last, relu
+from voxdet_jax.nn.layers import Conv3d, GroupNorm, Sequential, assert_channels_last, relu, remat_call
 from voxdet_jax.ops.aggregation import direction_attention, sample_directions
 from voxdet_jax.ops.sampling import resize
 
@@ -55,8 +55,9 @@ def _conv_gn_relu_conv(cin: int, mid: int, cout: int, num_groups: int, conv_impl
 
 
 def _maybe_remat(module: nnx.Module, x: jax.Array, remat: bool) -> jax.Array:
-    """``module(x)``, under ``nnx.remat`` (activations recomputed in the backward pass) when ``remat``."""
-    return nnx.remat(lambda m, y: m(y))(module, x) if remat else module(x)
+    """``module(x)``, with its activations recomputed in the backward pass when ``remat``
+    (:func:`~voxdet_jax.nn.layers.remat_call`)."""
+    return remat_call(module, x) if remat else module(x)
 
 
 class VoxelAttentionAggregation(nnx.Module):
@@ -149,8 +150,10 @@ class VoxDetHead(nnx.Module):
       out_shape: label grid ``(X, Y, Z)`` the logits are trilinearly upsampled to (torch ``occ_size``).
       kernel_size, use_bias: of the VAA ``out_conv`` / convs (released 1, False).
       conv_impl: ``"xla"`` or ``"fold"`` 3-D convs (numerically identical).
-      remat: recompute each aggregation layer and each conv branch in the backward pass (``nnx.remat``, i.e.
-        ``jax.checkpoint``; the official ``with_cp``): less activation memory, same numbers.
+      remat: recompute each aggregation layer in the backward pass (:func:`~voxdet_jax.nn.layers.remat_call`,
+        i.e. ``jax.checkpoint``; the official ``with_cp``): same numbers, less memory (released size,
+        forward+loss+backward: 2.9 GB of XLA temporaries instead of 9.1 GB, ~10% more time). The two conv
+        branches are not recomputed: their saved activations are small next to re-running a 3x3x3 conv.
       rngs: parameter RNG.
 
     ``__call__(cls_feat, box_feat, *, offset_scale=1.0, sampler=None)`` with both features ``(B, X, Y, Z, C)``
@@ -224,7 +227,7 @@ class VoxDetHead(nnx.Module):
 
     def regress_offsets(self, box_feat: jax.Array) -> jax.Array:
         """``sigmoid(resize(bbox_convs.0(box_feat), ×0.5))``: ``(B, X, Y, Z, C)`` -> ``(B, X/2, Y/2, Z/2, 6)``."""
-        r = _maybe_remat(self.bbox_convs[0], box_feat, self.remat)
+        r = self.bbox_convs[0](box_feat)
         return jax.nn.sigmoid(resize(r, scale_factor=0.5, mode="linear"))
 
     def __call__(
@@ -254,10 +257,10 @@ class VoxDetHead(nnx.Module):
                 grid_offsets = offsets * jnp.asarray(offset_scale, offsets.dtype)
                 for layer in self.refine_conv:
                     if self.remat:
-                        feats = nnx.remat(lambda m, f, o: m(f, o, sampler=sampler))(layer, feats, grid_offsets)
+                        feats = remat_call(layer, feats, grid_offsets, sampler=sampler)
                     else:
                         feats = layer(feats, grid_offsets, sampler=sampler)
-        logits = _maybe_remat(self.cls_convs[0], feats, self.remat)
+        logits = self.cls_convs[0](feats)
         out["logits"] = resize(logits, size=self.out_shape, mode="linear")
         return out
 

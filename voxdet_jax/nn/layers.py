@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from functools import partial
 
 import chex
 import jax
@@ -156,7 +157,14 @@ class Conv(nnx.Module):
                 f"got {x.shape}"
             )
         w = self.weight[...].astype(x.dtype)
-        if self.impl == "fold" and self.ndim == 3 and self.groups == 1 and self.dilation == (1, 1, 1):
+        if self._is_pointwise():
+            # A 1x1(x1) conv is a matmul over channels: one (N, I) @ (I, O) on the flattened input, whose backward
+            # is two plain matmuls (measured at (1,128,128,16,128) -> 128: fwd+bwd 0.22 s vs 1.0 s for the
+            # folded conv, 0.30 s for the 3-D conv; same sums, different order).
+            y = (x.reshape(-1, self.in_channels) @ w.reshape(self.in_channels, self.out_channels)).reshape(
+                x.shape[:-1] + (self.out_channels,)
+            )
+        elif self.impl == "fold" and self.ndim == 3 and self.groups == 1 and self.dilation == (1, 1, 1):
             y = _conv3d_folded(x, w, self.stride, self.padding)
         else:
             spec = {2: ("NHWC", "HWIO", "NHWC"), 3: ("NDHWC", "DHWIO", "NDHWC"), 1: ("NWC", "WIO", "NWC")}
@@ -173,22 +181,28 @@ class Conv(nnx.Module):
             y = y + self.bias[...].astype(y.dtype)
         return y
 
+    def _is_pointwise(self) -> bool:
+        ones = (1,) * self.ndim
+        return (
+            self.kernel_size == ones and self.stride == ones and self.padding == (0,) * self.ndim and self.groups == 1
+        )
 
-def _conv3d_folded(x: jax.Array, w: jax.Array, stride, padding) -> jax.Array:
-    """3-D conv as one 2-D conv: the kz input slices stacked into channels, output Z folded into the batch.
 
-    ``x (B, X, Y, Z, I)``, ``w (kx, ky, kz, I, O)``. Exact (same sums in a different order).
-    """
-    b, _, _, nz, ci = x.shape
-    kx, ky, kz, _, co = w.shape
-    sz = stride[2]
-    pz = padding[2]
+def _z_stacked(x: jax.Array, kz: int, sz: int, pz: int) -> jax.Array:
+    """``(B, X, Y, Z, I)`` -> ``(B, X, Y, Zo, kz*I)``: for every output z the kz input slices it reads (z padded by
+    ``pz``, stride ``sz``), stacked channel-major in ``(dz, I)`` order to match ``w.reshape(kx, ky, kz*I, O)``."""
+    nz = x.shape[3]
     zo = (nz + 2 * pz - kz) // sz + 1
     xp = jnp.pad(x, ((0, 0), (0, 0), (0, 0), (pz, pz), (0, 0))) if pz else x
-    # (B, X, Y, Zo, kz*I): slice dz of every output z, channel-major in (dz, I) order to match w's reshape.
     taps = [jax.lax.slice_in_dim(xp, dz, dz + sz * (zo - 1) + 1, stride=sz, axis=3) for dz in range(kz)]
-    stacked = jnp.concatenate(taps, axis=-1) if kz > 1 else taps[0]
-    nx, ny = stacked.shape[1], stacked.shape[2]
+    return jnp.concatenate(taps, axis=-1) if kz > 1 else taps[0]
+
+
+def _conv3d_folded_forward(x: jax.Array, w: jax.Array, stride, padding) -> jax.Array:
+    b, ci = x.shape[0], x.shape[-1]
+    kx, ky, kz, _, co = w.shape
+    stacked = _z_stacked(x, kz, stride[2], padding[2])
+    nx, ny, zo = stacked.shape[1], stacked.shape[2], stacked.shape[3]
     folded = jnp.transpose(stacked, (0, 3, 1, 2, 4)).reshape(b * zo, nx, ny, kz * ci)
     y = jax.lax.conv_general_dilated(
         folded,
@@ -199,6 +213,64 @@ def _conv3d_folded(x: jax.Array, w: jax.Array, stride, padding) -> jax.Array:
     )
     xo, yo = y.shape[1], y.shape[2]
     return jnp.transpose(y.reshape(b, zo, xo, yo, co), (0, 2, 3, 1, 4))
+
+
+def _conv3d_folded_weight_grad(x: jax.Array, dy: jax.Array, w_shape, stride, padding) -> jax.Array:
+    """``dL/dw`` of :func:`_conv3d_folded` for x/y stride 1 as ``kx`` matmuls over the padded grid.
+
+    ``dw[i, j] = sum_q S[q] dy[q - (i, j)]`` with ``S`` the z-stacked, x/y-padded input ``(B, X', Y', Zo, kz*I)``
+    and ``dy`` zero-padded into that grid at offset ``(i, j)``. Shifting the narrow ``dy`` (``O`` channels)
+    instead of slicing ``kx*ky`` windows out of the ``kz*I``-channel ``S`` keeps the transient memory at one
+    copy of ``S`` plus ``ky`` shifted ``dy``; per ``i`` one matmul ``S^T (kz*I, N') @ [dy_i0 .. dy_i(ky-1)]``.
+    Written by hand because XLA:CPU's weight gradient of the folded 2-D conv is ~2x slower (measured at
+    (1,128,128,16,128) -> 64, 3x3x3).
+    """
+    kx, ky, kz, ci, co = w_shape
+    px, py, _ = padding
+    stacked = _z_stacked(x, kz, stride[2], padding[2])
+    sp = jnp.pad(stacked, ((0, 0), (px, px), (py, py), (0, 0), (0, 0)))
+    b, gx, gy, zo, kc = sp.shape
+    xo, yo = dy.shape[1], dy.shape[2]
+    s2 = sp.reshape(-1, kc)
+    rows = []
+    for i in range(kx):
+        shifted = [
+            jnp.pad(dy, ((0, 0), (i, gx - xo - i), (j, gy - yo - j), (0, 0), (0, 0))).reshape(-1, co) for j in range(ky)
+        ]
+        d = jnp.concatenate(shifted, axis=-1) if ky > 1 else shifted[0]  # (N', ky*O)
+        rows.append(jax.lax.dot_general(s2, d, (((0,), (0,)), ((), ()))))  # (kz*I, ky*O)
+    dw = jnp.stack(rows).reshape(kx, kz, ci, ky, co)
+    return jnp.transpose(dw, (0, 3, 1, 2, 4))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv3d_folded(x: jax.Array, w: jax.Array, stride, padding) -> jax.Array:
+    """3-D conv as one 2-D conv: the kz input slices stacked into channels, output Z folded into the batch.
+
+    ``x (B, X, Y, Z, I)``, ``w (kx, ky, kz, I, O)``. Exact (same sums in a different order). Custom VJP: the
+    input gradient is XLA's (the transposed folded conv), the weight gradient
+    :func:`_conv3d_folded_weight_grad`; the residual is ``x`` itself, not the 3x larger z-stacked copy.
+    """
+    return _conv3d_folded_forward(x, w, stride, padding)
+
+
+def _conv3d_folded_fwd(x, w, stride, padding):
+    return _conv3d_folded_forward(x, w, stride, padding), (x, w)
+
+
+def _conv3d_folded_bwd(stride, padding, res, dy):
+    # Pinned after dy: otherwise XLA:CPU hoists the z-stacking and padding of x (which needs only the forward
+    # input) into the forward pass and keeps that 3x larger copy alive until here.
+    x, w = after(res, dy)
+    (dx,) = jax.vjp(lambda x_: _conv3d_folded_forward(x_, w, stride, padding), x)[1](dy)
+    if stride[:2] == (1, 1):
+        dw = _conv3d_folded_weight_grad(x, dy, w.shape, stride, padding)
+    else:  # strided x/y (the ResNet3D downsampling convs): XLA's weight gradient
+        (dw,) = jax.vjp(lambda w_: _conv3d_folded_forward(x, w_, stride, padding), w)[1](dy)
+    return dx, dw.astype(w.dtype)
+
+
+_conv3d_folded.defvjp(_conv3d_folded_fwd, _conv3d_folded_bwd)
 
 
 class Conv2d(Conv):
@@ -270,14 +342,63 @@ class GroupNorm(nnx.Module):
         return group_norm(x, self.weight[...], self.bias[...], self.num_groups, self.eps)
 
 
+def _gn_stats(x3: jax.Array, num_groups: int, eps: float) -> tuple[jax.Array, jax.Array]:
+    """Per-channel broadcasts ``(B, C)`` of the group mean and ``1/sqrt(var + eps)`` of ``x3 (B, N, C)`` float32.
+
+    Two-pass: per-channel sums -> group mean; per-channel sums of squared deviations from it -> group variance.
+    """
+    b, n, c = x3.shape
+    cg = c // num_groups
+    count = n * cg
+    mean_g = jnp.einsum("bnc->bc", x3).reshape(b, num_groups, cg).sum(-1) / count
+    mean_c = jnp.repeat(mean_g, cg, axis=1)
+    d = x3 - mean_c[:, None, :]
+    var_g = jnp.einsum("bnc,bnc->bc", d, d).reshape(b, num_groups, cg).sum(-1) / count
+    return mean_c, jnp.repeat(jax.lax.rsqrt(var_g + eps), cg, axis=1)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _group_norm_f32(x3: jax.Array, weight: jax.Array, bias: jax.Array, num_groups: int, eps: float) -> jax.Array:
+    mean_c, rstd_c = _gn_stats(x3, num_groups, eps)
+    return (x3 - mean_c[:, None]) * (rstd_c * weight)[:, None] + bias
+
+
+def _group_norm_f32_fwd(x3, weight, bias, num_groups, eps):
+    mean_c, rstd_c = _gn_stats(x3, num_groups, eps)
+    return (x3 - mean_c[:, None]) * (rstd_c * weight)[:, None] + bias, (x3, weight, mean_c, rstd_c)
+
+
+def _group_norm_f32_bwd(num_groups, eps, res, g):
+    x3, weight, mean_c, rstd_c = res
+    b, n, c = x3.shape
+    cg = c // num_groups
+    count = n * cg
+    xhat = (x3 - mean_c[:, None]) * rstd_c[:, None]
+    sum_g = jnp.einsum("bnc->bc", g)  # per channel: sum g, sum g * xhat
+    sum_gx = jnp.einsum("bnc,bnc->bc", g, xhat)
+    # group means of dxhat = g * w and of dxhat * xhat, broadcast back to channels
+    m1 = jnp.repeat((sum_g * weight).reshape(b, num_groups, cg).sum(-1), cg, axis=1) / count
+    m2 = jnp.repeat((sum_gx * weight).reshape(b, num_groups, cg).sum(-1), cg, axis=1) / count
+    dx = rstd_c[:, None] * (g * weight - m1[:, None] - xhat * m2[:, None])
+    return dx, sum_gx.sum(0), sum_g.sum(0)
+
+
+_group_norm_f32.defvjp(_group_norm_f32_fwd, _group_norm_f32_bwd)
+
+
 def group_norm(x: jax.Array, weight: jax.Array, bias: jax.Array, num_groups: int, eps: float = 1e-5) -> jax.Array:
-    """Functional GroupNorm, channel-last: ``x (B, ..., C)``, ``weight``/``bias`` ``(C,)``."""
+    """Functional GroupNorm, channel-last: ``x (B, ..., C)``, ``weight``/``bias`` ``(C,)`` -> ``x.shape``, ``x.dtype``.
+
+    torch ``F.group_norm`` (biased variance, two-pass), computed in float32. Hand-written VJP: every statistic,
+    forward and backward, is a per-channel sum over the ``(B, N, C)`` view (contiguous, vectorised over C) reduced
+    to groups afterwards, and the backward pass needs only two of them (``sum g`` and ``sum g * xhat``, which are
+    also the bias and weight gradients). Autodiff of the grouped ``(B, N, G, C/G)`` formulation reduces over
+    strided axes and was ~3x slower (measured fwd+bwd at (1,128,128,16,128): 223 ms vs 67 ms).
+    """
     b, c = x.shape[0], x.shape[-1]
-    xf = x.astype(jnp.float32).reshape(b, -1, num_groups, c // num_groups)
-    mean = jnp.mean(xf, axis=(1, 3), keepdims=True)
-    var = jnp.mean(jnp.square(xf - mean), axis=(1, 3), keepdims=True)
-    y = ((xf - mean) * jax.lax.rsqrt(var + eps)).reshape(x.shape)
-    return (y * weight + bias).astype(x.dtype)
+    x3 = x.astype(jnp.float32).reshape(b, -1, c)
+    y = _group_norm_f32(x3, weight.astype(jnp.float32), bias.astype(jnp.float32), int(num_groups), float(eps))
+    return y.reshape(x.shape).astype(x.dtype)
 
 
 class BatchNorm(nnx.Module):
@@ -467,3 +588,79 @@ def assert_channels_last(x: jax.Array, rank: int, channels: int, name: str) -> N
     if x.ndim != rank or x.shape[-1] != channels:
         raise ValueError(f"{name} must have rank {rank} with {channels} channels last, got shape {x.shape}")
     chex.assert_rank(x, rank)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# rematerialisation
+
+
+def after(tree, cotangent):
+    """``tree`` unchanged, but data-dependent on ``cotangent``: XLA cannot compute anything from it earlier.
+
+    Adds ``0 * c`` (``c`` = the cotangent's first element, ``0`` where it is not finite) to every floating leaf:
+    exact (``v + 0 = v``), fused into the leaf's first consumer, and -- unlike ``lax.optimization_barrier``,
+    which XLA:CPU strips before scheduling -- a real dependency the scheduler must respect. Used in backward
+    passes so that work which needs only forward values (a recomputation, a padded copy of an input) runs when
+    the backward pass reaches it instead of being hoisted into the forward pass and kept alive.
+    """
+    leaves = [v for v in jax.tree.leaves(cotangent) if jnp.issubdtype(jnp.result_type(v), jnp.floating)]
+    if not leaves:
+        return tree
+    c = jnp.ravel(leaves[0])[0]
+    zero = jnp.where(jnp.isfinite(c), c, jnp.zeros_like(c)) * 0
+
+    def dep(v):
+        if hasattr(v, "dtype") and jnp.issubdtype(v.dtype, jnp.floating):
+            return v + zero.astype(v.dtype)
+        return v
+
+    return jax.tree.map(dep, tree)
+
+
+def _remat_after_cotangent(fn: Callable) -> Callable:
+    """``fn`` whose VJP recomputes ``fn``'s forward pass from its saved inputs, pinned after the cotangent.
+
+    Same numbers as ``jax.checkpoint(fn)``; the difference is scheduling. ``jax.checkpoint`` only keeps XLA from
+    merging the recomputation with the original forward pass (CSE); XLA:CPU's scheduler still runs every
+    recomputation as early as its inputs allow -- i.e. during the forward pass -- and keeps all of their outputs
+    alive until the backward pass, which undoes the memory saving (measured on the released head's
+    forward+loss+backward: 11.9 GB temporaries with ``nnx.remat`` vs 11.6 GB without). Here the saved inputs
+    are made data-dependent on the incoming cotangent (:func:`after`), so no recomputation can start before the
+    backward pass reaches it.
+    """
+
+    @jax.custom_vjp
+    def call(*args):
+        return fn(*args)
+
+    def fwd(*args):
+        return fn(*args), args
+
+    def bwd(args, g):
+        return jax.vjp(fn, *after(args, g))[1](g)
+
+    call.defvjp(fwd, bwd)
+    return call
+
+
+def remat_call(module: nnx.Module, *args: jax.Array, **kwargs) -> jax.Array:
+    """``module(*args, **kwargs)`` with its activations recomputed in the backward pass (``jax.checkpoint``).
+
+    Only the module's parameters and the array ``args`` are saved for the backward pass; the recomputation is
+    pinned after the incoming cotangent (see :func:`_remat_after_cotangent`), so the saving survives XLA:CPU's
+    scheduler. ``kwargs`` are static (e.g. ``sampler="official"``). The module's state must be all
+    ``nnx.Param`` (no batch statistics to update: use ``nnx.remat`` for BatchNorm blocks); the official
+    counterpart is ``torch.utils.checkpoint.checkpoint`` (``with_cp=True``).
+    """
+    graphdef, params, rest = nnx.split(module, nnx.Param, ...)
+    if jax.tree.leaves(rest):
+        raise ValueError(
+            f"remat_call needs a module whose state is all nnx.Param, {type(module).__name__} also has "
+            f"{sorted({type(v).__name__ for v in jax.tree.leaves(rest, is_leaf=lambda v: isinstance(v, nnx.Variable))})}"
+            " (use nnx.remat for modules with batch statistics)"
+        )
+
+    def apply(p, *xs):
+        return nnx.merge(graphdef, p, rest)(*xs, **kwargs)
+
+    return _remat_after_cotangent(apply)(params, *args)

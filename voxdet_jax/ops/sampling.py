@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import partial
 
 import chex
 import jax
@@ -294,9 +295,7 @@ def _is_double_plan(plan, n_in: int) -> bool:
     return bool(np.array_equal(i0, want_i0) and np.array_equal(w1, want_w1))
 
 
-def _upsample2_axis(x: jax.Array, axis: int) -> jax.Array:
-    """torch's x2 linear upsampling along ``axis`` by shifted slices (edge-clamped), interleaved: no gather, no
-    matmul; the gradient is slices and pads. Border outputs equal torch's ``1 * x[0]`` / ``.75 x + .25 x``."""
+def _upsample2_forward(x: jax.Array, axis: int) -> jax.Array:
     n = x.shape[axis]
     prev = jnp.concatenate(
         [jax.lax.slice_in_dim(x, 0, 1, axis=axis), jax.lax.slice_in_dim(x, 0, n - 1, axis=axis)], axis
@@ -308,6 +307,43 @@ def _upsample2_axis(x: jax.Array, axis: int) -> jax.Array:
     odd = 0.75 * x + 0.25 * nxt
     y = jnp.stack([even, odd], axis=axis + 1)
     return y.reshape(x.shape[:axis] + (2 * n,) + x.shape[axis + 1 :]).astype(x.dtype)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _upsample2_axis(x: jax.Array, axis: int) -> jax.Array:
+    """torch's x2 linear upsampling along ``axis`` by shifted slices (edge-clamped), interleaved: no gather, no
+    matmul. Border outputs equal torch's ``1 * x[0]`` / ``.75 x + .25 x``.
+
+    Custom VJP, the exact transpose written out (``dx[i] = .75 (g[2i] + g[2i+1]) + .25 g[2i+2] + .25 g[2i-1]``,
+    edge taps folded back) and materialised behind ``optimization_barrier``: autodiff's transpose is a chain of
+    pads that XLA:CPU fused into, and re-evaluated inside, every consumer of the gradient (measured 3x ~0.6 s
+    per aggregation layer of the released head's backward pass).
+    """
+    return _upsample2_forward(x, axis)
+
+
+def _upsample2_fwd(x, axis):
+    return _upsample2_forward(x, axis), None
+
+
+def _upsample2_bwd(axis, _, g):
+    n = g.shape[axis] // 2
+    pairs = g.reshape(g.shape[:axis] + (n, 2) + g.shape[axis + 1 :])
+    ge = jax.lax.index_in_dim(pairs, 0, axis + 1, keepdims=False)
+    go = jax.lax.index_in_dim(pairs, 1, axis + 1, keepdims=False)
+    # dx[i] gets .25 of the even output to its right (i + 1 reads x[i] as prev; the last one: the clamped next of
+    # odd[n-1]) and .25 of the odd output to its left (i - 1 reads x[i] as next; the first: prev of even[0]).
+    right = jnp.concatenate(
+        [jax.lax.slice_in_dim(ge, 1, n, axis=axis), jax.lax.slice_in_dim(go, n - 1, n, axis=axis)], axis
+    )
+    left = jnp.concatenate(
+        [jax.lax.slice_in_dim(ge, 0, 1, axis=axis), jax.lax.slice_in_dim(go, 0, n - 1, axis=axis)], axis
+    )
+    dx = 0.75 * (ge + go) + 0.25 * (right + left)
+    return (jax.lax.optimization_barrier(dx.astype(g.dtype)),)
+
+
+_upsample2_axis.defvjp(_upsample2_fwd, _upsample2_bwd)
 
 
 def _linear_axis(x: jax.Array, axis: int, plan) -> jax.Array:
