@@ -6,6 +6,10 @@ of that process, reported by the child) is not polluted by the others; the paren
 
 Configurations (``--configs``, comma separated):
 
+* ``torch_head_fwd`` / ``torch_head_train``: the live reference, the released head and its losses in torch
+  (``experiments/_torch_head.py``, checked against the JAX head by ``tests/experiments/test_torch_head.py``),
+  same shapes and targets, in its own process without JAX. The last line (``"summary"``) gives the JAX rows'
+  time and peak-RSS ratios over these, measured in the same run and environment.
 * ``head_fwd``: ``VoxDetHead`` forward at the released size (features (1,128,128,16,128), logits
   (1,256,256,32,20)), jitted.
 * ``head_train`` / ``head_train_remat``: head forward + ``voxdet_loss`` (CE, sem/geo scal, regression) + backward
@@ -17,10 +21,12 @@ Configurations (``--configs``, comma separated):
   CPU preset's train step.
 
 Each line: ``{"config", "conv_impl", "compile_s", "step_s" (median of --repeats), "steps_s", "peak_rss_gb",
-"ref_*", "ratio_*"}``; the reference is the released torch head on this CPU (issue 4): forward ~6.6 s,
-forward+loss+backward ~25 s, 6.8 GB peak RSS.
+"ref_*", "ratio_*"}``; ``ref_*`` are the figures issue 4 gives for the released torch head on this CPU (forward
+~6.6 s, forward+loss+backward ~25 s, 6.8 GB peak RSS), kept for comparison with that issue; the live torch rows are
+the reference that counts.
 
-Usage: ``python experiments/bench_model.py --configs head_fwd,head_train,head_train_remat --repeats 3``.
+Usage (the issue-4 comparison; set the same ``GLIBC_TUNABLES`` for the whole run, both sides inherit it):
+``python experiments/bench_model.py --configs torch_head_fwd,head_fwd,torch_head_train,head_train_remat``.
 """
 
 from __future__ import annotations
@@ -35,7 +41,9 @@ import time
 
 REF = {"head_fwd_s": 6.6, "head_train_s": 25.0, "head_peak_rss_gb": 6.8}
 ALL = (
+    "torch_head_fwd",
     "head_fwd",
+    "torch_head_train",
     "head_train",
     "head_train_remat",
     "tiny_train_b1",
@@ -139,6 +147,68 @@ def _head_bench(name: str, repeats: int, conv_impl: str) -> dict:
     }
 
 
+def _torch_head_bench(name: str, repeats: int) -> dict:
+    """The released head in torch (experiments/_torch_head.py), same inputs and targets, no JAX imported."""
+    import _torch_head
+    import numpy as np
+    import torch
+    from bench_voxnt import torch_released_loop
+
+    from voxdet_jax.data.labels import class_weights  # NumPy only: no JAX in this process
+
+    torch.manual_seed(0)
+    head = _torch_head.VoxDetHead(128, 20, out_shape=(256, 256, 32))
+    cls = torch.randn(1, 128, 128, 128, 16)
+    box = torch.randn(1, 128, 128, 128, 16)
+    labels = torch.from_numpy(_labels((256, 256, 32)))
+    rl = torch_released_loop(torch)(labels)  # (B, 6, X, Y, Z) official run lengths
+    scale = torch.stack([rl[:, 0] + rl[:, 1], rl[:, 2] + rl[:, 3], rl[:, 4] + rl[:, 5]], 1)
+    target = torch.where((labels == 1) & (scale > 30).any(1), 255, labels)  # the released car filter
+    gt_off = rl.float() / torch.tensor([256.0, 256, 256, 256, 32, 32]).view(1, 6, 1, 1, 1)
+    cw = torch.from_numpy(class_weights())
+    torch.set_num_threads(os.cpu_count() or 1)
+    if name == "torch_head_fwd":
+
+        def run():
+            with torch.no_grad():
+                return head(cls, box)[0]
+
+        ref = REF["head_fwd_s"]
+    else:
+        cls.requires_grad_(True)
+        box.requires_grad_(True)
+
+        def run():
+            head.zero_grad(set_to_none=True)
+            cls.grad = box.grad = None
+            logits, offsets = head(cls, box)
+            loss = _torch_head.head_loss(logits, offsets, target, gt_off, cw)
+            loss.backward()
+            return loss.detach()
+
+        ref = REF["head_train_s"]
+    t0 = time.perf_counter()
+    run()
+    first_s = time.perf_counter() - t0
+    steps = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        steps.append(time.perf_counter() - t0)
+    steps.sort()
+    med = float(np.median(steps))
+    return {
+        "config": name,
+        "framework": f"torch {torch.__version__}",
+        "threads": torch.get_num_threads(),
+        "first_call_s": round(first_s, 2),
+        "step_s": round(med, 3),
+        "steps_s": [round(v, 3) for v in steps],
+        "peak_rss_gb": round(_peak_rss_gb(), 3),
+        "issue_torch_s": ref,
+    }
+
+
 def _model_bench(name: str, repeats: int, conv_impl: str, points: int) -> dict:
     import jax
     import jax.numpy as jnp
@@ -216,7 +286,9 @@ def _model_bench(name: str, repeats: int, conv_impl: str, points: int) -> dict:
 
 
 def _child(name: str, repeats: int, conv_impl: str, points: int) -> None:
-    if name.startswith("head"):
+    if name.startswith("torch_head"):
+        row = _torch_head_bench(name, repeats)
+    elif name.startswith("head"):
         row = _head_bench(name, repeats, conv_impl)
     else:
         row = _model_bench(name, repeats, conv_impl, points)
@@ -260,7 +332,7 @@ def _run_child(name: str, args) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--configs", default=",".join(ALL[:6]), help=f"comma separated, from {ALL + ('model_train',)}")
+    ap.add_argument("--configs", default=",".join(ALL[:5]), help=f"comma separated, from {ALL + ('model_train',)}")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--conv-impl", default="fold", choices=("xla", "fold"))
     ap.add_argument("--points", type=int, default=100_000, help="LiDAR points of the released-size model step")
@@ -272,10 +344,39 @@ def main(argv=None) -> int:
     if args.child:
         _child(args.child, args.repeats, args.conv_impl, args.points)
         return 0
-    print(json.dumps({"uptime_load": os.getloadavg(), "cpus": os.cpu_count()}), flush=True)
+    env = {"uptime_load": os.getloadavg(), "cpus": os.cpu_count(), "GLIBC_TUNABLES": os.environ.get("GLIBC_TUNABLES")}
+    print(json.dumps(env), flush=True)
+    rows = {}
     for name in args.configs.split(","):
-        print(json.dumps(_run_child(name.strip(), args)), flush=True)
+        row = _run_child(name.strip(), args)
+        rows[row["config"]] = row
+        print(json.dumps(row), flush=True)
+    summary = same_run_ratios(rows)
+    if summary:
+        print(json.dumps({"summary": summary}), flush=True)
     return 0
+
+
+def same_run_ratios(rows: dict) -> dict:
+    """JAX head rows over the live torch head measured in the same run: ``{config: {time, rss}}`` ratios."""
+    out = {}
+    for jax_name, torch_name in (
+        ("head_fwd", "torch_head_fwd"),
+        ("head_train", "torch_head_train"),
+        ("head_train_remat", "torch_head_train"),
+    ):
+        j, t = rows.get(jax_name), rows.get(torch_name)
+        if not j or not t or "step_s" not in j or "step_s" not in t:
+            continue
+        out[jax_name] = {
+            "step_s": j["step_s"],
+            "torch_step_s": t["step_s"],
+            "ratio_time": round(j["step_s"] / t["step_s"], 3),
+            "peak_rss_gb": j["peak_rss_gb"],
+            "torch_peak_rss_gb": t["peak_rss_gb"],
+            "ratio_rss": round(j["peak_rss_gb"] / t["peak_rss_gb"], 3),
+        }
+    return out
 
 
 if __name__ == "__main__":
