@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from voxdet_jax.ops.schedule import after
+
 # ----------------------------------------------------------------------------------------------------------
 # layout transforms between torch and channel-last (used by porting)
 
@@ -249,7 +251,9 @@ def _conv3d_folded(x: jax.Array, w: jax.Array, stride, padding) -> jax.Array:
 
     ``x (B, X, Y, Z, I)``, ``w (kx, ky, kz, I, O)``. Exact (same sums in a different order). Custom VJP: the
     input gradient is XLA's (the transposed folded conv), the weight gradient
-    :func:`_conv3d_folded_weight_grad`; the residual is ``x`` itself, not the 3x larger z-stacked copy.
+    :func:`_conv3d_folded_weight_grad`; the residual is ``x`` itself, not the 3x larger z-stacked copy. (A
+    variant summing ``kz`` 2-D convs over z-slices, without the stacked copy, was faster alone -- 0.68 s vs
+    0.84 s forward at (1,128,128,16,128) -> 64 -- but slower inside the released head's train step.)
     """
     return _conv3d_folded_forward(x, w, stride, padding)
 
@@ -592,29 +596,6 @@ def assert_channels_last(x: jax.Array, rank: int, channels: int, name: str) -> N
 
 # ----------------------------------------------------------------------------------------------------------
 # rematerialisation
-
-
-def after(tree, cotangent):
-    """``tree`` unchanged, but data-dependent on ``cotangent``: XLA cannot compute anything from it earlier.
-
-    Adds ``0 * c`` (``c`` = the cotangent's first element, ``0`` where it is not finite) to every floating leaf:
-    exact (``v + 0 = v``), fused into the leaf's first consumer, and -- unlike ``lax.optimization_barrier``,
-    which XLA:CPU strips before scheduling -- a real dependency the scheduler must respect. Used in backward
-    passes so that work which needs only forward values (a recomputation, a padded copy of an input) runs when
-    the backward pass reaches it instead of being hoisted into the forward pass and kept alive.
-    """
-    leaves = [v for v in jax.tree.leaves(cotangent) if jnp.issubdtype(jnp.result_type(v), jnp.floating)]
-    if not leaves:
-        return tree
-    c = jnp.ravel(leaves[0])[0]
-    zero = jnp.where(jnp.isfinite(c), c, jnp.zeros_like(c)) * 0
-
-    def dep(v):
-        if hasattr(v, "dtype") and jnp.issubdtype(v.dtype, jnp.floating):
-            return v + zero.astype(v.dtype)
-        return v
-
-    return jax.tree.map(dep, tree)
 
 
 def _remat_after_cotangent(fn: Callable) -> Callable:

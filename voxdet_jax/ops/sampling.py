@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from voxdet_jax.ops.schedule import after
+
 __all__ = ["gather_combine", "grid_sample", "resize"]
 
 GRID_SAMPLE_MODES = ("bilinear", "nearest")
@@ -67,7 +69,10 @@ def _gather_combine_fwd(table, idx, w):
 
 
 def _gather_combine_bwd(res, g):
-    table, idx, w = res
+    # After g: the re-gather of rows for the weight cotangent must not be CSE'd with (or hoisted to) the forward
+    # pass's gathers, which would keep K gathered (N, C) row arrays alive from the forward pass until here.
+    table, w = after((res[0], res[2]), g)
+    idx = res[1]
     g = g.astype(table.dtype)
     gtable = jnp.zeros_like(table)
     gw = []
@@ -315,9 +320,9 @@ def _upsample2_axis(x: jax.Array, axis: int) -> jax.Array:
     matmul. Border outputs equal torch's ``1 * x[0]`` / ``.75 x + .25 x``.
 
     Custom VJP, the exact transpose written out (``dx[i] = .75 (g[2i] + g[2i+1]) + .25 g[2i+2] + .25 g[2i-1]``,
-    edge taps folded back) and materialised behind ``optimization_barrier``: autodiff's transpose is a chain of
-    pads that XLA:CPU fused into, and re-evaluated inside, every consumer of the gradient (measured 3x ~0.6 s
-    per aggregation layer of the released head's backward pass).
+    edge taps folded back; on the leading spatial axis a matmul with the banded matrix, whose output XLA must
+    materialise): autodiff's transpose is a chain of pads that XLA:CPU fused into, and re-evaluated inside, every
+    consumer of the gradient (measured ~0.4-0.6 s per aggregation layer of the released head's backward pass).
     """
     return _upsample2_forward(x, axis)
 
@@ -326,8 +331,27 @@ def _upsample2_fwd(x, axis):
     return _upsample2_forward(x, axis), None
 
 
+def _upsample2_matrix(n: int) -> np.ndarray:
+    """``M (2n, n)`` float32 with ``upsample2(x) = M @ x`` along the axis (edge-clamped torch weights)."""
+    m = np.zeros((2 * n, n), np.float32)
+    i = np.arange(n)
+    np.add.at(m, (2 * i, np.maximum(i - 1, 0)), 0.25)
+    np.add.at(m, (2 * i, i), 0.75)
+    np.add.at(m, (2 * i + 1, i), 0.75)
+    np.add.at(m, (2 * i + 1, np.minimum(i + 1, n - 1)), 0.25)
+    return m
+
+
 def _upsample2_bwd(axis, _, g):
     n = g.shape[axis] // 2
+    if axis == 1:
+        # The leading spatial axis (the last one the backward pass reaches): one exact matmul M^T (n, 2n) @ g.
+        # A dot's output is always materialised, so the transposes of the later axes are computed once instead of
+        # being fused into -- and re-evaluated inside -- every consumer of the gradient (XLA:CPU strips
+        # optimization barriers; measured ~0.4 s per aggregation layer of the released head's backward pass).
+        mt = jnp.asarray(_upsample2_matrix(n).T, g.dtype)
+        dx = jax.lax.dot_general(mt, g, (((1,), (1,)), ((), ())), precision=jax.lax.Precision.HIGHEST)
+        return (jnp.moveaxis(dx, 0, 1),)
     pairs = g.reshape(g.shape[:axis] + (n, 2) + g.shape[axis + 1 :])
     ge = jax.lax.index_in_dim(pairs, 0, axis + 1, keepdims=False)
     go = jax.lax.index_in_dim(pairs, 1, axis + 1, keepdims=False)
@@ -339,8 +363,7 @@ def _upsample2_bwd(axis, _, g):
     left = jnp.concatenate(
         [jax.lax.slice_in_dim(ge, 0, 1, axis=axis), jax.lax.slice_in_dim(go, 0, n - 1, axis=axis)], axis
     )
-    dx = 0.75 * (ge + go) + 0.25 * (right + left)
-    return (jax.lax.optimization_barrier(dx.astype(g.dtype)),)
+    return ((0.75 * (ge + go) + 0.25 * (right + left)).astype(g.dtype),)
 
 
 _upsample2_axis.defvjp(_upsample2_fwd, _upsample2_bwd)
