@@ -229,15 +229,19 @@ def _conv3d_folded_weight_grad(x: jax.Array, dy: jax.Array, w_shape, stride, pad
     """
     kx, ky, kz, ci, co = w_shape
     px, py, _ = padding
-    stacked = _z_stacked(x, kz, stride[2], padding[2])
-    sp = jnp.pad(stacked, ((0, 0), (px, px), (py, py), (0, 0), (0, 0)))
+    # pad x/y first, then z-stack: one (kz*I)-channel copy instead of a stacked copy plus its padded copy
+    xp = jnp.pad(x, ((0, 0), (px, px), (py, py), (0, 0), (0, 0)))
+    sp = _z_stacked(xp, kz, stride[2], padding[2])
     b, gx, gy, zo, kc = sp.shape
     xo, yo = dy.shape[1], dy.shape[2]
     s2 = sp.reshape(-1, kc)
     rows = []
     for i in range(kx):
+        # each row's shifted dy waits for the previous row's matmul: one (N', ky*O) copy alive at a time
+        d_src = after(dy, rows[-1]) if rows else dy
         shifted = [
-            jnp.pad(dy, ((0, 0), (i, gx - xo - i), (j, gy - yo - j), (0, 0), (0, 0))).reshape(-1, co) for j in range(ky)
+            jnp.pad(d_src, ((0, 0), (i, gx - xo - i), (j, gy - yo - j), (0, 0), (0, 0))).reshape(-1, co)
+            for j in range(ky)
         ]
         d = jnp.concatenate(shifted, axis=-1) if ky > 1 else shifted[0]  # (N', ky*O)
         rows.append(jax.lax.dot_general(s2, d, (((0,), (0,)), ((), ()))))  # (kz*I, ky*O)

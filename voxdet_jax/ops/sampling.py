@@ -78,11 +78,13 @@ def _gather_combine_bwd(res, g):
     gw = []
     for k in range(idx.shape[1]):
         # Materialising the weighted rows first (optimization_barrier) keeps XLA from fusing the multiply into the
-        # scatter, which made the scatter ~5x slower on CPU; idx is in bounds by contract.
-        upd = jax.lax.optimization_barrier(g * w[:, k, None])
+        # scatter, which made the scatter ~5x slower on CPU; idx is in bounds by contract. Tap k's rows wait for
+        # tap k-1's scatter (after): one (N, C) row array alive at a time, not K.
+        gk = after(g, gtable) if k else g
+        upd = jax.lax.optimization_barrier(gk * w[:, k, None])
         gtable = gtable.at[idx[:, k]].add(upd, mode="promise_in_bounds")
         rows = table.at[idx[:, k]].get(mode="promise_in_bounds")
-        gw.append(jnp.sum(rows * g, axis=-1))
+        gw.append(jnp.sum(rows * gk, axis=-1))
     gw = jnp.stack(gw, axis=1).astype(w.dtype)
     return gtable, None, gw
 
