@@ -152,10 +152,29 @@ def test_remat_call_same_values_and_gradients():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
 
 
-def test_remat_call_rejects_batch_statistics():
-    bn = BatchNorm(4)
-    with pytest.raises(ValueError, match="all nnx.Param"):
-        remat_call(bn, jnp.ones((2, 4)))
+def test_remat_call_updates_batch_statistics_like_the_plain_call():
+    """A BatchNorm block in training: same output, same gradients, same running-statistics update."""
+    block = ConvModule(3, 4, 3, padding=1, norm="bn", ndim=3, conv_impl="fold", rngs=nnx.Rngs(0))
+    block.train()
+    x = jax.random.normal(jax.random.key(1), (2, 4, 5, 3, 3)) * 2 + 1
+    graphdef, params, stats = nnx.split(block, nnx.Param, ...)
+
+    def loss(p, st, x, remat):
+        m = nnx.merge(graphdef, p, jax.tree.map(lambda v: v, st))  # fresh Variables at this trace level
+        y = remat_call(m, x) if remat else m(x)
+        return jnp.sum(jnp.sin(y)), nnx.split(m, nnx.Param, ...)[2]
+
+    def run(remat):
+        f = jax.value_and_grad(lambda p, st, x: loss(p, st, x, remat), has_aux=True)
+        return jax.jit(f)(params, stats, x)
+
+    (lp, sp), gp = run(False)
+    (lr, sr), gr = run(True)
+    np.testing.assert_allclose(float(lp), float(lr), rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(gp) + jax.tree.leaves(sp), jax.tree.leaves(gr) + jax.tree.leaves(sr), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    moved = [np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in zip(jax.tree.leaves(stats), jax.tree.leaves(sr))]
+    assert max(moved) > 0  # the running statistics were updated, through the remat path too
 
 
 def test_after_is_exact_and_keeps_dtypes():

@@ -603,15 +603,16 @@ def assert_channels_last(x: jax.Array, rank: int, channels: int, name: str) -> N
 
 
 def _remat_after_cotangent(fn: Callable) -> Callable:
-    """``fn`` whose VJP recomputes ``fn``'s forward pass from its saved inputs, pinned after the cotangent.
+    """``fn(*args) -> (y, aux)`` whose VJP recomputes ``fn``'s forward pass from its saved inputs, pinned after
+    the cotangent of ``y`` (``aux``: non-differentiated outputs such as updated batch statistics).
 
     Same numbers as ``jax.checkpoint(fn)``; the difference is scheduling. ``jax.checkpoint`` only keeps XLA from
     merging the recomputation with the original forward pass (CSE); XLA:CPU's scheduler still runs every
     recomputation as early as its inputs allow -- i.e. during the forward pass -- and keeps all of their outputs
     alive until the backward pass, which undoes the memory saving (measured on the released head's
     forward+loss+backward: 11.9 GB temporaries with ``nnx.remat`` vs 11.6 GB without). Here the saved inputs
-    are made data-dependent on the incoming cotangent (:func:`after`), so no recomputation can start before the
-    backward pass reaches it.
+    are made data-dependent on the incoming cotangent (:func:`~voxdet_jax.ops.schedule.after`), so no
+    recomputation can start before the backward pass reaches it.
     """
 
     @jax.custom_vjp
@@ -622,7 +623,7 @@ def _remat_after_cotangent(fn: Callable) -> Callable:
         return fn(*args), args
 
     def bwd(args, g):
-        return jax.vjp(fn, *after(args, g))[1](g)
+        return jax.vjp(fn, *after(args, g[0]))[1](g)
 
     call.defvjp(fwd, bwd)
     return call
@@ -631,21 +632,22 @@ def _remat_after_cotangent(fn: Callable) -> Callable:
 def remat_call(module: nnx.Module, *args: jax.Array, **kwargs) -> jax.Array:
     """``module(*args, **kwargs)`` with its activations recomputed in the backward pass (``jax.checkpoint``).
 
-    Only the module's parameters and the array ``args`` are saved for the backward pass; the recomputation is
-    pinned after the incoming cotangent (see :func:`_remat_after_cotangent`), so the saving survives XLA:CPU's
-    scheduler. ``kwargs`` are static (e.g. ``sampler="official"``). The module's state must be all
-    ``nnx.Param`` (no batch statistics to update: use ``nnx.remat`` for BatchNorm blocks); the official
-    counterpart is ``torch.utils.checkpoint.checkpoint`` (``with_cp=True``).
+    Only the module's state and the array ``args`` are saved for the backward pass; the recomputation is pinned
+    after the incoming cotangent (see :func:`_remat_after_cotangent`), so the saving survives XLA:CPU's
+    scheduler -- ``nnx.remat`` / ``jax.checkpoint`` alone do not (their recomputations get hoisted into the
+    forward pass). ``kwargs`` are static (e.g. ``sampler="official"``). State the call updates (BatchNorm
+    running statistics in training) is written back to ``module`` as the plain call would; the recomputation
+    runs from the state as it was before the call, so it sees the same inputs. Official counterpart:
+    ``torch.utils.checkpoint.checkpoint`` (``with_cp=True``).
     """
     graphdef, params, rest = nnx.split(module, nnx.Param, ...)
+
+    def apply(p, r, *xs):
+        m = nnx.merge(graphdef, p, jax.tree.map(lambda v: v, r))  # fresh Variables at this trace level
+        y = m(*xs, **kwargs)
+        return y, nnx.split(m, nnx.Param, ...)[2]
+
+    y, new_rest = _remat_after_cotangent(apply)(params, rest, *args)
     if jax.tree.leaves(rest):
-        raise ValueError(
-            f"remat_call needs a module whose state is all nnx.Param, {type(module).__name__} also has "
-            f"{sorted({type(v).__name__ for v in jax.tree.leaves(rest, is_leaf=lambda v: isinstance(v, nnx.Variable))})}"
-            " (use nnx.remat for modules with batch statistics)"
-        )
-
-    def apply(p, *xs):
-        return nnx.merge(graphdef, p, rest)(*xs, **kwargs)
-
-    return _remat_after_cotangent(apply)(params, *args)
+        nnx.update(module, new_rest)
+    return y

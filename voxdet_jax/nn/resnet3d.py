@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import jax
 from flax import nnx
 
-from voxdet_jax.nn.layers import ConvModule, DropPath, Sequential, assert_channels_last
+from voxdet_jax.nn.layers import ConvModule, DropPath, Sequential, assert_channels_last, remat_call
 
 __all__ = ["BasicBlock3D", "ResNet3D", "drop_path_rates"]
 
@@ -170,5 +170,6 @@ class ResNet3D(nnx.Module):
 
 
 def _remat_call(block: nnx.Module, x: jax.Array) -> jax.Array:
-    """``block(x)`` under ``nnx.remat`` (activations recomputed in the backward pass)."""
-    return nnx.remat(lambda m, y: m(y))(block, x)
+    """``block(x)`` with its activations recomputed in the backward pass (:func:`~voxdet_jax.nn.layers.remat_call`,
+    BatchNorm statistics updated as in the plain call)."""
+    return remat_call(block, x)

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from voxdet_jax.nn.layers import ConvModule, assert_channels_last
+from voxdet_jax.nn.layers import ConvModule, assert_channels_last, remat_call
 from voxdet_jax.nn.tpv import TPVDecoupleModule
 from voxdet_jax.ops.sampling import resize
 
@@ -30,8 +30,8 @@ __all__ = ["SpatiallyDecoupledFPN"]
 
 
 def _call(module: nnx.Module, x: jax.Array, remat: bool) -> jax.Array:
-    """``module(x)``, under ``nnx.remat`` when ``remat``."""
-    return nnx.remat(lambda m, y: m(y))(module, x) if remat else module(x)
+    """``module(x)``, recomputed in the backward pass when ``remat`` (:func:`~voxdet_jax.nn.layers.remat_call`)."""
+    return remat_call(module, x) if remat else module(x)
 
 
 class SpatiallyDecoupledFPN(nnx.Module):
@@ -154,10 +154,7 @@ class SpatiallyDecoupledFPN(nnx.Module):
             u = resize(c[i + 1], size=c[i].shape[1:4], mode="linear")
             t = _call(tpv[i], c[i], self.remat) if tpv is not None else c[i]
             cat = jnp.concatenate([t, u.astype(t.dtype)], axis=-1)
-            if self.remat:
-                c[i] = nnx.remat(lambda lat, fp, y: fp(lat(y)))(lateral[i], fpn[i], cat)
-            else:
-                c[i] = fpn[i](lateral[i](cat))
+            c[i] = _call(fpn[i], _call(lateral[i], cat, self.remat), self.remat)
         return c[:-1]
 
     def __call__(self, feats: Sequence[jax.Array]) -> tuple[list[jax.Array], list[jax.Array]]:
