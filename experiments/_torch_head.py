@@ -5,7 +5,8 @@ Written from ``shared/spec/official_voxdet.md`` §1.6 and §5 in the released co
 that the benchmark times what the official head costs on this CPU, in the same run and environment as the JAX
 head. Parameter names are the official ``pts_bbox_head`` keys, so :func:`voxdet_jax.porting.torch_state.
 export_torch_state_dict` of a JAX ``VoxDetHead`` loads with ``load_state_dict(strict=True)``;
-``tests/experiments/test_torch_head.py`` checks outputs, losses and gradients against the JAX head.
+``tests/experiments/test_torch_head.py`` checks outputs, losses and gradients against the JAX head, and
+``tests/test_losses.py`` uses its ``sem_scal_loss`` / ``geo_scal_loss`` as the live torch reference of the losses.
 
 Only imported where torch is installed (the test extra).
 """

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,8 @@ import pytest
 from conftest import torch_or_skip
 
 from voxdet_jax import losses as L
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 # spec official_voxdet.md §5: w = 1/ln(freq + 0.001) as listed there
 SPEC_WEIGHTS_SEMANTICKITTI = np.array(
@@ -304,57 +308,16 @@ def test_regression_loss_no_valid_voxel():
 
 
 # ------------------------------------------------------------------------------------------------------------
-# live torch (MonoScene's loops transcribed into torch, torch CE and BCE), values and gradients
+# live torch (MonoScene's loops transcribed into torch in experiments/_torch_head.py, the benchmark's reference
+# too; torch CE and BCE), values and gradients
 # ------------------------------------------------------------------------------------------------------------
-
-
-def _torch_sem_scal(torch, pred, ssc_target):
-    """The official sem_scal_loss loop (channel-first), literally."""
-    F = torch.nn.functional
-    pred = F.softmax(pred, dim=1)
-    loss, count = 0, 0
-    mask = ssc_target != 255
-    for i in range(pred.shape[1]):
-        p = pred[:, i][mask]
-        target = ssc_target[mask]
-        ct = torch.ones_like(target)
-        ct[target != i] = 0
-        if torch.sum(ct) > 0:
-            count += 1.0
-            nom = torch.sum(p * ct)
-            lc = 0
-            if torch.sum(p) > 0:
-                prec = nom / torch.sum(p)
-                lc += F.binary_cross_entropy(prec, torch.ones_like(prec))
-            if torch.sum(ct) > 0:
-                rec = nom / torch.sum(ct)
-                lc += F.binary_cross_entropy(rec, torch.ones_like(rec))
-            if torch.sum(1 - ct) > 0:
-                spec = torch.sum((1 - p) * (1 - ct)) / torch.sum(1 - ct)
-                lc += F.binary_cross_entropy(spec, torch.ones_like(spec))
-            loss += lc
-    return loss / count
-
-
-def _torch_geo_scal(torch, pred, ssc_target, empty=0):
-    F = torch.nn.functional
-    pred = F.softmax(pred, dim=1)
-    pe = pred[:, empty]
-    po = 1 - pe
-    mask = ssc_target != 255
-    t = (ssc_target != empty)[mask].float()
-    po, pe = po[mask], pe[mask]
-    inter = (t * po).sum()
-    prec = inter / (po.sum() + 1e-5)
-    rec = inter / (t.sum() + 1e-5)
-    spec = ((1 - t) * pe).sum() / ((1 - t).sum() + 1e-5)
-    one = torch.ones_like(prec)
-    return F.binary_cross_entropy(prec, one) + F.binary_cross_entropy(rec, one) + F.binary_cross_entropy(spec, one)
 
 
 @pytest.mark.parametrize("case", ["random", "absent_classes", "single_class", "saturated"])
 def test_losses_live_torch_with_grads(case):
     torch = torch_or_skip()
+    import _torch_head  # noqa: PLC0415  (experiments/, needs torch)
+
     logits, target = _edge_cases()[case]
     c = logits.shape[-1]
     w = np.linspace(0.5, 2.0, c).astype(np.float32)
@@ -363,8 +326,8 @@ def test_losses_live_torch_with_grads(case):
     ce = torch.nn.CrossEntropyLoss(weight=torch.tensor(w), ignore_index=255)
     refs = {
         "ce": (ce, lambda x: L.weighted_cross_entropy(x, jnp.asarray(target), jnp.asarray(w))),
-        "sem_scal": (lambda a, b: _torch_sem_scal(torch, a, b), lambda x: L.sem_scal_loss(x, jnp.asarray(target))),
-        "geo_scal": (lambda a, b: _torch_geo_scal(torch, a, b), lambda x: L.geo_scal_loss(x, jnp.asarray(target))),
+        "sem_scal": (_torch_head.sem_scal_loss, lambda x: L.sem_scal_loss(x, jnp.asarray(target))),
+        "geo_scal": (_torch_head.geo_scal_loss, lambda x: L.geo_scal_loss(x, jnp.asarray(target))),
     }
     for name, (tfn, jfn) in refs.items():
         lt.grad = None
