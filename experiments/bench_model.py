@@ -73,19 +73,22 @@ def _labels(shape, seed=0):
     return lab
 
 
-def _time(fn, repeats):
-    import jax
+def _time(fn, repeats, sync=None):
+    """``(first call s, sorted steady-state times)``; ``sync`` waits for a result (default: JAX's)."""
+    if sync is None:
+        import jax
 
+        sync = jax.block_until_ready
     t0 = time.perf_counter()
-    jax.block_until_ready(fn())
-    compile_s = time.perf_counter() - t0
+    sync(fn())
+    first_s = time.perf_counter() - t0
     steps = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn())
+        sync(fn())
         steps.append(time.perf_counter() - t0)
     steps.sort()
-    return compile_s, steps
+    return first_s, steps
 
 
 def _head_bench(name: str, repeats: int, conv_impl: str) -> dict:
@@ -187,15 +190,7 @@ def _torch_head_bench(name: str, repeats: int) -> dict:
             return loss.detach()
 
         ref = REF["head_train_s"]
-    t0 = time.perf_counter()
-    run()
-    first_s = time.perf_counter() - t0
-    steps = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        run()
-        steps.append(time.perf_counter() - t0)
-    steps.sort()
+    first_s, steps = _time(run, repeats, sync=lambda r: r)  # torch CPU ops return when done
     med = float(np.median(steps))
     return {
         "config": name,

@@ -276,7 +276,8 @@ class OccHead(nnx.Module):
       num_groups: GroupNorm groups (released 32).
       out_shape: label grid the logits are upsampled to (torch ``occ_size``).
       conv_impl, rngs: as elsewhere.
-      remat: recompute the conv branch in the backward pass (``nnx.remat``; the official ``with_cp=True``).
+      remat: recompute the conv branch in the backward pass (:func:`~voxdet_jax.nn.layers.remat_call`; the
+        official ``with_cp=True``).
 
     ``__call__(x (B, X, Y, Z, C)) -> (B, *out_shape, num_classes)``. Attribute ``occ_convs.0.{0,1,3}``.
     Parameters (released): 222,592. The official ``with_cp`` is ``remat`` here.

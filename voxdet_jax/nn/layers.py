@@ -367,8 +367,7 @@ def _gn_stats(x3: jax.Array, num_groups: int, eps: float) -> tuple[jax.Array, ja
 
 @partial(jax.custom_vjp, nondiff_argnums=(3, 4))
 def _group_norm_f32(x3: jax.Array, weight: jax.Array, bias: jax.Array, num_groups: int, eps: float) -> jax.Array:
-    mean_c, rstd_c = _gn_stats(x3, num_groups, eps)
-    return (x3 - mean_c[:, None]) * (rstd_c * weight)[:, None] + bias
+    return _group_norm_f32_fwd(x3, weight, bias, num_groups, eps)[0]
 
 
 def _group_norm_f32_fwd(x3, weight, bias, num_groups, eps):

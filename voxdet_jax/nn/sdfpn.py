@@ -54,8 +54,8 @@ class SpatiallyDecoupledFPN(nnx.Module):
       tpv_kernel_size: ``kernel_size`` of the TPV plane 1x1 convs (released 1).
       tpv_down_ratio: TPV ``mid_channels = int(out_channels // tpv_down_ratio)`` (released 1.0).
       conv_impl: ``"xla"`` or ``"fold"`` 3-D conv implementation (numerically identical).
-      remat: recompute each TPV module and each lateral+fpn conv pair in the backward pass (``nnx.remat``): less
-        activation memory, same numbers.
+      remat: recompute each TPV module and each lateral and fpn conv in the backward pass
+        (:func:`~voxdet_jax.nn.layers.remat_call`): less activation memory, same numbers.
       rngs: parameter RNG.
 
     ``__call__(feats)`` with ``feats`` a sequence of 3 arrays ``(B, X_i, Y_i, Z_i, C_i)`` -> ``(cls, reg)``, each a

@@ -333,14 +333,13 @@ def _upsample2_fwd(x, axis):
     return _upsample2_forward(x, axis), None
 
 
-def _upsample2_matrix(n: int) -> np.ndarray:
-    """``M (2n, n)`` float32 with ``upsample2(x) = M @ x`` along the axis (edge-clamped torch weights)."""
-    m = np.zeros((2 * n, n), np.float32)
-    i = np.arange(n)
-    np.add.at(m, (2 * i, np.maximum(i - 1, 0)), 0.25)
-    np.add.at(m, (2 * i, i), 0.75)
-    np.add.at(m, (2 * i + 1, i), 0.75)
-    np.add.at(m, (2 * i + 1, np.minimum(i + 1, n - 1)), 0.25)
+def _plan_matrix(plan, n_in: int) -> np.ndarray:
+    """The ``(n_out, n_in)`` float32 interpolation matrix of a 2-tap plan: ``out = M @ x`` along the axis."""
+    i0, i1, w0, w1 = plan
+    ar = np.arange(len(i0))
+    m = np.zeros((len(i0), n_in), np.float32)
+    np.add.at(m, (ar, i0), w0)
+    np.add.at(m, (ar, i1), w1)
     return m
 
 
@@ -351,7 +350,7 @@ def _upsample2_bwd(axis, _, g):
         # A dot's output is always materialised, so the transposes of the later axes are computed once instead of
         # being fused into -- and re-evaluated inside -- every consumer of the gradient (XLA:CPU strips
         # optimization barriers; measured ~0.4 s per aggregation layer of the released head's backward pass).
-        mt = jnp.asarray(_upsample2_matrix(n).T, g.dtype)
+        mt = jnp.asarray(_plan_matrix(_linear_plan(n, 2 * n, None), n).T, g.dtype)
         dx = jax.lax.dot_general(mt, g, (((1,), (1,)), ((), ())), precision=jax.lax.Precision.HIGHEST)
         return (jnp.moveaxis(dx, 0, 1),)
     pairs = g.reshape(g.shape[:axis] + (n, 2) + g.shape[axis + 1 :])
@@ -385,11 +384,8 @@ def _linear_axis(x: jax.Array, axis: int, plan) -> jax.Array:
         return (jnp.sum(xs.reshape(shape), axis=axis + 1) * 0.5).astype(x.dtype)
     if n_out == 2 * n_in and n_in >= 2 and _is_double_plan(plan, n_in):
         return _upsample2_axis(x, axis)
-    m = np.zeros((n_out, n_in), np.float32)
-    np.add.at(m, (ar, i0), w0)
-    np.add.at(m, (ar, i1), w1)
     # Banded matmul: exact (the zeros add nothing), and its gradient is a matmul too (no scatter).
-    m = jnp.asarray(m, dtype=x.dtype)
+    m = jnp.asarray(_plan_matrix(plan, n_in), dtype=x.dtype)
     y = jnp.tensordot(m, x, axes=[[1], [axis]], precision=jax.lax.Precision.HIGHEST)
     return jnp.moveaxis(y, 0, axis)
 
