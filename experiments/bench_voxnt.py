@@ -2,12 +2,16 @@
 
 Prints JSON lines, one per (shape, implementation), all measured in the same run on the same labels:
 
-* ``jax_assoc_scan``: the shipped implementation (packed segmented-count monoid, both directions of an axis in
-  one ``associative_scan``, x and y scanned in place on 3-D views, z on the transposed labels, the six narrow
-  results widened to int32 through one 2-D transpose);
-* ``jax_assoc_scan_start_max``: the monoid's closed form, two ``associative_scan(jnp.maximum)`` per axis over the
-  uint8 positions of run starts / ends, same layout and output stage;
-* ``jax_assoc_scan_native``: the shipped monoid with every axis scanned in place (Z along the minor axis);
+* ``jax_assoc_scan``: the shipped ``run_lengths`` as a user calls it: the segmented scan in position form
+  (``associative_scan(jnp.maximum)`` over the uint8 positions of run starts / ends), every axis scanned on a 3-D
+  view with a long contiguous inner extent (x in place, y and z on transposed labels), run as two XLA programs
+  (the scans, then the channel-last int32 output);
+* ``jax_assoc_scan_one_program``: the same as ONE jitted program -- what ``run_lengths`` costs inside an enclosing
+  ``jit`` (XLA:CPU fuses the scans' tail into the output loop);
+* ``jax_assoc_scan_count_monoid``: the packed segmented-count monoid (int16 ``f * F + c``, both directions of an
+  axis in one scan), two programs, same layout;
+* ``jax_assoc_scan_y_in_place``: the shipped scan with y scanned in place on ``(B*X, Y, Z)`` (two programs);
+* ``jax_assoc_scan_native``: every axis scanned in place, Z along the minor axis (two programs);
 * ``jax_assoc_scan_pairs``: the unpacked ``(int32 count, bool flag)`` monoid, one scan per direction;
 * ``numpy_sequential``: ``voxnt.reference_run_lengths``, a NumPy port of the released loop (sliced steps,
   vectorised over the other axes);
@@ -116,8 +120,10 @@ def bench_shape(shape, repeats: int, use_torch: bool, hugetlb: bool) -> list[dic
 
     jax_impls = {
         "jax_assoc_scan": voxnt.run_lengths,
-        "jax_assoc_scan_start_max": jax.jit(lambda lab: voxnt._run_lengths_impl(lab, method="start_max")),
-        "jax_assoc_scan_native": jax.jit(lambda lab: voxnt._run_lengths_impl(lab, layout="native")),
+        "jax_assoc_scan_one_program": jax.jit(voxnt._run_lengths_impl),
+        "jax_assoc_scan_count_monoid": lambda lab: voxnt._run_lengths_two_programs(lab, method="count_monoid"),
+        "jax_assoc_scan_y_in_place": lambda lab: voxnt._run_lengths_two_programs(lab, layout="y_in_place"),
+        "jax_assoc_scan_native": lambda lab: voxnt._run_lengths_two_programs(lab, layout="native"),
         "jax_assoc_scan_pairs": jax.jit(voxnt._run_lengths_pair_monoid),
     }
     dev_labels = jax.device_put(labels)

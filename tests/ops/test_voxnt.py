@@ -117,13 +117,17 @@ def test_255_and_0_are_classes():
 
 
 @pytest.mark.parametrize("method", ["start_max", "count_monoid"])
-@pytest.mark.parametrize("layout", ["transposed", "native"])
+@pytest.mark.parametrize("layout", ["transposed", "y_in_place", "native"])
 def test_internal_variants_agree(method, layout):
-    # the bench's alternative scans / layouts (tiny shape: they only need to be right)
+    # the bench's alternative scans / layouts, in one program and as the eager two-program path (tiny shape:
+    # they only need to be right)
     lab = blocky((2, 5, 4, 3), 5)
     ref = sequential_run_lengths(lab)
-    got = voxnt._run_lengths_jit(jnp.asarray(lab), layout=layout, method=method)
-    np.testing.assert_array_equal(np.asarray(got), ref)
+    one = voxnt._run_lengths_jit(jnp.asarray(lab), layout=layout, method=method)
+    two = voxnt._run_lengths_two_programs(jnp.asarray(lab), layout=layout, method=method)
+    np.testing.assert_array_equal(np.asarray(one), ref)
+    np.testing.assert_array_equal(np.asarray(two), ref)
+    assert two.dtype == jnp.int32
 
 
 @pytest.mark.parametrize("shape", [(1, 256, 3, 2), (1, 257, 2, 3), (1, 2, 300, 2)])
@@ -136,6 +140,7 @@ def test_index_dtype_boundaries(shape):
     for method in ("start_max", "count_monoid"):
         got = voxnt._run_lengths_jit(jnp.asarray(lab), method=method)
         np.testing.assert_array_equal(np.asarray(got), ref, err_msg=method)
+    np.testing.assert_array_equal(np.asarray(voxnt.run_lengths(lab)), ref)  # the eager two-program path
     # (the unpacked pair-monoid variant is checked by the benchmark itself: it is slow to compile)
 
 

@@ -16,29 +16,33 @@ included, and the volume border ends a run. For a voxel at 0-based position ``p`
 The paper instead describes an accumulator that starts at zero, i.e. the distance to the instance boundary
 ``d = R - 1`` (:func:`boundary_distance`).
 
-Implementation (:func:`run_lengths`): per axis, ``jax.lax.associative_scan`` over a *segmented-count monoid*.
-An element is ``(count c, start flag f)``; ``combine(a, b) = (c_b, 1) if f_b else (c_a + c_b, f_a)`` (``a``
-precedes ``b`` in scan order), identity ``(0, 0)``. Scanning ``(1, [voxel starts a run])`` forwards gives
-``R-``; scanning ``(1, [voxel ends a run])`` backwards gives ``R+``. Deliberately hand-tuned for CPU speed
-(numbers in ``experiments/bench_voxnt.py``):
+Implementation (:func:`run_lengths`): per axis, ``jax.lax.associative_scan`` over a *segmented scan* that
+restarts at every run start. As a count, an element is ``(count c, start flag f)`` with ``combine(a, b) = (c_b,
+1) if f_b else (c_a + c_b, f_a)`` (``a`` precedes ``b``), identity ``(0, 0)``; scanning ``(1, [voxel starts a
+run])`` forwards gives ``R-``, scanning ``(1, [voxel ends a run])`` backwards gives ``R+``. The default operator
+(``method="start_max"``) is the same segmented scan in *position form*: the element at position ``i`` is ``i`` if a
+run starts there (else 0), the combine is ``max``, and the scanned value is the start ``s_i`` of the run holding
+``i``, i.e. exactly ``i - c_i + 1`` of the count scan; ``R- = i - s_i + 1`` (mirrored for ``R+``). Positions of an
+axis up to 256 voxels fit uint8, half the bytes of the packed count and a one-instruction combine.
+``method="count_monoid"`` scans the counts themselves, packed into ONE small integer ``f * F + c`` (``F`` = a
+flag bit above every possible count, combine ``where(b >= F, b, a + b)``, int16 for axes of 128 .. 16383 voxels),
+both directions of an axis in one scan over ``concat([forward, reverse(backward)])``.
 
-* the pair is packed into ONE small integer ``f * F + c`` (``F`` = a flag bit above every possible count), so
-  the combine is ``where(b >= F, b, a + b)``; the dtype is the narrowest that holds the axis length
-  (uint8 for axes < 128, int16 below 16384, int32 otherwise);
-* both directions of an axis are one scan over ``concat([forward, reverse(backward)])`` along the axis (the
-  border flag of the reversed half restarts the count, so the halves never mix);
-* every scan runs on a 3-D view ``(outer, L, inner)``: x on ``(B, X, Y*Z)``, y in place on ``(B*X, Y, Z)``, z on
-  the transposed labels ``(B*X, Z, Y)`` (XLA:CPU vectorises slices along an outer axis far better than along a
-  short minor axis; transposing the uint8 labels once is 2-3x cheaper than transposing the two flag arrays);
-* the six narrow results are stacked channel-first and turned channel-last by ONE 2-D transpose fused with the
-  widening to int32: XLA:CPU writes a minor-axis ``stack`` of six int32 operands ~3x slower (at 256x256x32 the
-  50 MB int32 output is a large part of the time).
+Deliberately hand-tuned for XLA:CPU speed (numbers in ``experiments/bench_voxnt.py``):
 
-``method="start_max"`` computes the same counts from the monoid's closed form, ``R-[i] = i - max{j <= i :
-start[j]} + 1`` (mirrored for ``R+``), as ``associative_scan(jnp.maximum)`` over uint8 positions: half the bytes
-per scan, but two scans per axis, and measured slightly slower in the whole graph, so it is not the default.
-Other alternatives that lost: the unpacked ``(int32, bool)`` pair monoid with one scan per direction, scanning z
-along the minor axis, and a two-level uint8 count scan for axes >= 128. Run with
+* every scan runs on a 3-D view ``(outer, L, inner)`` with a long contiguous ``inner``: x on ``(B, X, Y*Z)``, y on
+  the labels transposed to ``(B, Y, X*Z)``, z on the labels transposed to ``(B*X, Z, Y)`` (XLA:CPU vectorises
+  slices along an outer axis far better than along a short minor axis; transposing the uint8 labels once is 2-3x
+  cheaper than transposing the two flag arrays);
+* :func:`run_lengths` runs as TWO XLA programs: the scans, returning the six narrow fields in the labels' layout,
+  then the channel-last int32 output (one 2-D transpose fused with the widening). In one program XLA:CPU fuses
+  the scans' last interleave and the transposes back into the output loop, which then gathers six strided
+  sources per int32 written: 21-23 ms vs 12-13 ms at 256x256x32. Inside an enclosing ``jit`` (e.g. the train
+  step, where the consumer is the float offset field anyway) the two are inlined into one program.
+
+Alternatives that lost, kept for the benchmark: the packed count monoid (int16: ~20 ms in two programs), y scanned
+in place on ``(B*X, Y, Z)`` (``layout="y_in_place"``), every axis scanned in place (``layout="native"``), the
+unpacked ``(int32, bool)`` pair monoid with one scan per direction, and a two-level uint8 count scan. Run with
 ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``: the 50 MB int32 output at 256x256x32 otherwise costs page faults on
 every call (~1.8x the CPU time measured).
 """
@@ -216,21 +220,25 @@ def _both_directions_count(start: jax.Array, end: jax.Array, axis: int) -> tuple
 
 _METHODS = {"start_max": _both_directions_start_max, "count_monoid": _both_directions_count}
 
-# scan layout per spatial axis: (permutation of (B, X, Y, Z) to scan in, scan axis in that layout). "transposed"
-# (the default) then scans the 3-D view (outer, L, inner) of that layout: x on (B, X, Y*Z), y in place on
-# (B*X, Y, Z), z on the transposed labels (B*X, Z, Y); "native" scans every axis in place (z along the minor
-# axis), kept for the benchmark.
+# scan layout per spatial axis: (permutation of (B, X, Y, Z) to scan in, scan axis in that layout). Every layout
+# but "native" then scans the 3-D view (outer, L, inner) of that layout. "transposed" (the default) gives every
+# scan a long contiguous inner extent: x on (B, X, Y*Z), y on the labels transposed to (B, Y, X*Z), z on the
+# labels transposed to (B*X, Z, Y). "y_in_place" scans y on (B*X, Y, Z) instead (the default until it measured
+# slower: 32-voxel rows); "native" scans every axis in place (z along the minor axis). Both kept for the benchmark.
 _LAYOUTS = {
-    "transposed": {1: ((0, 1, 2, 3), 1), 2: ((0, 1, 2, 3), 2), 3: ((0, 1, 3, 2), 2)},
+    "transposed": {1: ((0, 1, 2, 3), 1), 2: ((0, 2, 1, 3), 1), 3: ((0, 1, 3, 2), 2)},
+    "y_in_place": {1: ((0, 1, 2, 3), 1), 2: ((0, 1, 2, 3), 2), 3: ((0, 1, 3, 2), 2)},
     "native": {1: ((0, 1, 2, 3), 1), 2: ((0, 1, 2, 3), 2), 3: ((0, 1, 2, 3), 3)},
 }
+DEFAULT_LAYOUT, DEFAULT_METHOD = "transposed", "start_max"
 
 
-def _run_lengths_impl(labels: jax.Array, layout: str = "transposed", method: str = "count_monoid") -> jax.Array:
-    """Traceable core of :func:`run_lengths` (no validation).
+def _scan_axes(labels: jax.Array, layout: str = DEFAULT_LAYOUT, method: str = DEFAULT_METHOD) -> tuple:
+    """Stage 1 of :func:`run_lengths`: the six ``R - 1`` fields ``(x+, x-, y+, y-, z+, z-)``, each ``(B, X, Y, Z)``
+    in the narrow dtype of its scan (uint8 for axes up to 256 voxels), in the labels' own layout.
 
-    ``layout`` picks where each axis is scanned, ``method`` the scan (``"count_monoid"``: the packed
-    segmented-count monoid, the default; ``"start_max"``: running maxima of segment-boundary positions).
+    ``layout`` picks where each axis is scanned (:data:`_LAYOUTS`), ``method`` the scan (``"start_max"``: running
+    maxima of segment-boundary positions, the default; ``"count_monoid"``: the packed segmented-count monoid).
     """
     chex.assert_rank(labels, 4)
     both_directions = _METHODS[method]
@@ -241,7 +249,7 @@ def _run_lengths_impl(labels: jax.Array, layout: str = "transposed", method: str
         lab = labels if perm == (0, 1, 2, 3) else jnp.transpose(labels, perm)
         start, end = _start_end_flags(lab, scan_axis)
         shape = start.shape
-        if layout == "transposed":
+        if layout != "native":
             # scan a 3-D view (outer, L, inner): XLA:CPU emits much tighter loops than for the 4-D array whose
             # minor dim is short (measured ~2x on the u8/int16 scans at 256x256x32)
             view = (int(np.prod(shape[:scan_axis])), shape[scan_axis], int(np.prod(shape[scan_axis + 1 :])))
@@ -252,14 +260,27 @@ def _run_lengths_impl(labels: jax.Array, layout: str = "transposed", method: str
             inv = tuple(int(i) for i in np.argsort(perm))
             plus, minus = jnp.transpose(plus, inv), jnp.transpose(minus, inv)
         outs += [plus, minus]
-    # Channel-last output: stack the six narrow results channel-first, then ONE 2-D transpose (N, 6) and the
-    # widening to int32. XLA:CPU writes a minor-axis stack of six int32 operands ~3x slower than this transpose
-    # (measured: 13-16 ms vs 4-5 ms for the 50 MB output at 256x256x32).
-    dtype = jnp.result_type(*outs)
-    narrow = jnp.stack([o.astype(dtype) for o in outs], axis=0).reshape(NUM_CHANNELS, -1)
-    out = (narrow.T.astype(jnp.int32) + 1).reshape(labels.shape + (NUM_CHANNELS,))
-    chex.assert_shape(out, labels.shape + (6,))
+    return tuple(outs)
+
+
+def _channel_last(parts: Sequence[jax.Array]) -> jax.Array:
+    """Stage 2 of :func:`run_lengths`: six narrow ``R - 1`` fields -> ``(B, X, Y, Z, 6)`` int32 run lengths.
+
+    The six are stacked channel-first and turned channel-last by ONE 2-D transpose fused with the widening to
+    int32 and the ``+ 1``: XLA:CPU writes a minor-axis ``stack`` of six int32 operands ~3x slower (measured
+    13-16 ms vs 4-5 ms for the 50 MB output at 256x256x32).
+    """
+    dtype = jnp.result_type(*parts)
+    shape = parts[0].shape
+    narrow = jnp.stack([p.astype(dtype) for p in parts], axis=0).reshape(NUM_CHANNELS, -1)
+    out = (narrow.T.astype(jnp.int32) + 1).reshape(shape + (NUM_CHANNELS,))
+    chex.assert_shape(out, shape + (6,))
     return out
+
+
+def _run_lengths_impl(labels: jax.Array, layout: str = DEFAULT_LAYOUT, method: str = DEFAULT_METHOD) -> jax.Array:
+    """Traceable core of :func:`run_lengths` (no validation): both stages as one function."""
+    return _channel_last(_scan_axes(labels, layout, method))
 
 
 def _run_lengths_pair_monoid(labels: jax.Array) -> jax.Array:
@@ -282,6 +303,20 @@ def _run_lengths_pair_monoid(labels: jax.Array) -> jax.Array:
 
 
 _run_lengths_jit = jax.jit(_run_lengths_impl, static_argnames=("layout", "method"))
+"""Both stages in one XLA program: what :func:`run_lengths` becomes inside an enclosing ``jit``."""
+_scan_axes_jit = jax.jit(_scan_axes, static_argnames=("layout", "method"))
+_channel_last_jit = jax.jit(_channel_last)
+
+
+def _run_lengths_two_programs(labels: jax.Array, layout: str = DEFAULT_LAYOUT, method: str = DEFAULT_METHOD):
+    """:func:`run_lengths` as two XLA programs: the scans, then the channel-last output.
+
+    In one program XLA:CPU fuses the scans' last interleave, the transposes back from the scan layouts and the
+    stack into the output loop, which then computes six strided source indices per int32 it writes (measured
+    21-23 ms vs 12-13 ms for the two programs at 256x256x32; ``experiments/bench_voxnt.py``). Inside an enclosing
+    ``jit`` the two calls are inlined and fused like one program: same values, the one-program speed.
+    """
+    return _channel_last_jit(_scan_axes_jit(labels, layout=layout, method=method))
 
 
 def run_lengths(labels) -> jax.Array:
@@ -303,13 +338,14 @@ def run_lengths(labels) -> jax.Array:
         are just not rejected.
 
     Official counterpart: ``compute_all_direction_distances(label)`` -> int32 ``(B, 6, X, Y, Z)`` (a sequential
-    loop of ``L - 1`` sliced steps per direction, flips for ``-``); here ``jax.lax.associative_scan`` over a
-    segmented-count monoid (module docstring), jit- and vmap-safe.
+    loop of ``L - 1`` sliced steps per direction, flips for ``-``); here ``jax.lax.associative_scan`` over the
+    segmented scan that restarts at run starts (module docstring), jit- and vmap-safe. Called eagerly it runs
+    as two XLA programs (scans, then the channel-last output: ~2x faster on CPU than one fused program).
     """
     labels = _check_labels(labels)
     if isinstance(labels, np.ndarray):
         labels = labels.astype(np.uint8)  # values checked: exact, and 4x less to transfer than int32/int64
-    return _run_lengths_jit(labels)
+    return _run_lengths_two_programs(labels)
 
 
 _run_lengths_fn = run_lengths  # for functions whose ``run_lengths`` argument shadows the name
