@@ -250,6 +250,75 @@ def test_losses_match_numpy_reference(case):
     np.testing.assert_allclose(float(L.geo_scal_loss(lg, tg, empty_index=1)), np_geo_scal(logits, target, 1), rtol=1e-5)
 
 
+def _all_ignored_case():
+    logits, target = _random_case(6)
+    target[:] = 255
+    return logits, target
+
+
+@pytest.mark.parametrize("case", [*_edge_cases(), "all_ignored"])
+@pytest.mark.parametrize("empty_index", [0, 1])
+@pytest.mark.parametrize("chunk", [None, 37])
+def test_classification_losses_match_the_separate_losses(case, empty_index, chunk, monkeypatch):
+    # the one-pass triple with its hand-written VJP: values and gradients (logits and class weights) equal to
+    # autodiff of the three separate losses; chunk 37: several loop steps and a padded last chunk
+    if chunk is not None:
+        monkeypatch.setattr(L, "VOXEL_CHUNK", chunk)
+    L.classification_losses.clear_cache()  # VOXEL_CHUNK is read at trace time
+    logits, target = _all_ignored_case() if case == "all_ignored" else _edge_cases()[case]
+    c = logits.shape[-1]
+    lg, tg = jnp.asarray(logits), jnp.asarray(target)
+    w = jnp.asarray(np.linspace(0.5, 2.0, c).astype(np.float32))
+    coef = jnp.asarray([3.0, 1.0, 5.0])  # the LiDAR weights, so the three cotangents differ
+
+    def fused(x, w):
+        return jnp.dot(coef, jnp.stack(L.classification_losses(x, tg, w, empty_index=empty_index)))
+
+    def separate(x, w):
+        terms = (
+            L.weighted_cross_entropy(x, tg, w),
+            L.sem_scal_loss(x, tg),
+            L.geo_scal_loss(x, tg, empty_index=empty_index),
+        )
+        return jnp.dot(coef, jnp.stack(terms))
+
+    got = L.classification_losses(lg, tg, w, empty_index=empty_index)
+    want = (
+        L.weighted_cross_entropy(lg, tg, w),
+        L.sem_scal_loss(lg, tg),
+        L.geo_scal_loss(lg, tg, empty_index=empty_index),
+    )
+    for g_, w_, name in zip(got, want, ("ce", "sem_scal", "geo_scal")):
+        np.testing.assert_allclose(float(g_), float(w_), rtol=1e-6, atol=1e-7, err_msg=name)
+    (gx, gw) = jax.jit(jax.grad(fused, argnums=(0, 1)))(lg, w)
+    (rx, rw) = jax.jit(jax.grad(separate, argnums=(0, 1)))(lg, w)
+    assert np.all(np.isfinite(np.asarray(gx)))
+    np.testing.assert_allclose(
+        np.asarray(gx), np.asarray(rx), rtol=1e-5, atol=1e-6 * max(float(jnp.abs(rx).max()), 1e-6)
+    )
+    # d/dw_c = (sum_c nll - CE * count_c) / sum w: a difference of terms of the size of CE (exactly 0 with one
+    # class present), so an absolute tolerance on that scale
+    scale = max(float(jnp.abs(rw).max()), float(want[0]))
+    np.testing.assert_allclose(np.asarray(gw), np.asarray(rw), rtol=1e-5, atol=2e-6 * scale)
+
+
+def test_classification_losses_bfloat16_and_errors():
+    logits, target = _random_case(7)
+    lg16, tg = jnp.asarray(logits).astype(jnp.bfloat16), jnp.asarray(target)
+    w = jnp.ones((logits.shape[-1],), jnp.float32)
+    got = L.classification_losses(lg16, tg, w)
+    assert all(v.dtype == jnp.float32 for v in got)
+    np.testing.assert_allclose(float(got[1]), float(L.sem_scal_loss(lg16, tg)), rtol=1e-6)
+    g = jax.grad(lambda x: sum(L.classification_losses(x, tg, w)))(lg16)
+    assert g.dtype == jnp.bfloat16
+    with pytest.raises(ValueError, match="class_weights"):
+        L.classification_losses(jnp.asarray(logits), tg, w[:-1])
+    with pytest.raises(ValueError, match="empty_index"):
+        L.classification_losses(jnp.asarray(logits), tg, w, empty_index=99)
+    with pytest.raises(ValueError, match="target"):
+        L.classification_losses(jnp.asarray(logits), tg[..., :-1], w)
+
+
 def test_ce_with_spec_weights_kitti360():
     logits, target = _random_case(5, c=19)
     w = SPEC_WEIGHTS_KITTI360

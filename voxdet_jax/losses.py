@@ -30,6 +30,8 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from voxdet_jax.ops.schedule import after
+
 __all__ = [
     "IGNORE_INDEX",
     "LossWeights",
@@ -37,6 +39,7 @@ __all__ = [
     "CAMERA_SEMANTICKITTI",
     "CAMERA_KITTI360",
     "bce_target_one",
+    "classification_losses",
     "weighted_cross_entropy",
     "sem_scal_loss",
     "geo_scal_loss",
@@ -175,9 +178,13 @@ def sem_scal_loss(logits: jax.Array, target: jax.Array, ignore_index: int = IGNO
     sum_not_t = jnp.sum(valid, dtype=jnp.int32).astype(jnp.float32) - sum_t
     nominator = jnp.sum(jnp.where(t, probs, 0.0), axis=0)
     sum_p = jnp.sum(jnp.where(valid[:, None], probs, 0.0), axis=0)
+    return _sem_scal_from_sums(nominator, sum_p, sum_t, sum_not_t)
+
+
+def _sem_scal_from_sums(nominator, sum_p, sum_t, sum_not_t) -> jax.Array:
+    """:func:`sem_scal_loss` from its per-class sums ``(C,)``: ``sum P t``, ``sum P``, ``sum t``, ``sum (1-t)``."""
     # sum (1 - P)(1 - t) over valid voxels = sum (1 - t) - (sum P - sum P t): one fewer pass over (N, C)
     spec_num = sum_not_t - (sum_p - nominator)
-
     present = sum_t > 0
     loss_prec = jnp.where(sum_p > 0, bce_target_one(_safe_div(nominator, sum_p)), 0.0)
     loss_rec = bce_target_one(_safe_div(nominator, sum_t))
@@ -218,11 +225,192 @@ def geo_scal_loss(
     po = 1.0 - pe
     t = (target != empty_index).astype(jnp.float32) * valid
     not_t = (1.0 - t) * valid
-    inter = jnp.sum(t * po)
-    precision = inter / (jnp.sum(po * valid) + 1e-5)
-    recall = inter / (jnp.sum(t) + 1e-5)
-    spec = jnp.sum(not_t * pe) / (jnp.sum(not_t) + 1e-5)
+    return _geo_scal_from_sums(jnp.sum(t * po), jnp.sum(po * valid), jnp.sum(not_t * pe), jnp.sum(t), jnp.sum(not_t))
+
+
+def _geo_scal_from_sums(inter, sum_po, spec_num, sum_t, sum_not_t) -> jax.Array:
+    """:func:`geo_scal_loss` from its sums: ``sum t po``, ``sum po``, ``sum (1-t) pe``, ``sum t``, ``sum (1-t)``."""
+    precision = inter / (sum_po + 1e-5)
+    recall = inter / (sum_t + 1e-5)
+    spec = spec_num / (sum_not_t + 1e-5)
     return bce_target_one(precision) + bce_target_one(recall) + bce_target_one(spec)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the three classification terms in one pass
+# ----------------------------------------------------------------------------------------------------------------
+
+# sums over voxels that the three terms are functions of: differentiable ones (linear in P or log P) ...
+_DIFF_SUMS = ("nll", "nominator", "sum_p", "inter", "sum_po", "spec_num")
+# ... and label counts (constants)
+_COUNT_SUMS = ("count", "sum_not_t", "sum_tg", "sum_ntg")
+
+
+def _classification_masks(target: jax.Array, num_classes: int, ignore_index: int, empty_index: int):
+    """``(N,)`` labels -> masked one-hot ``t (N, C)`` bool, ``valid (N,)`` and geo's ``tg``/``ntg`` ``(N,)`` f32."""
+    valid = target != ignore_index
+    t = (target[:, None] == jnp.arange(num_classes, dtype=target.dtype)[None, :]) & valid[:, None]
+    vf = valid.astype(jnp.float32)
+    tg = (target != empty_index).astype(jnp.float32) * vf
+    return t, valid, tg, (1.0 - tg) * vf
+
+
+def _classification_sums(z: jax.Array, target: jax.Array, ignore_index: int, empty_index: int) -> dict:
+    """Every per-class / scalar sum of CE, sem_scal and geo_scal from ``z (N, C)`` float32 logits."""
+    num_classes = z.shape[-1]
+    t, valid, tg, ntg = _classification_masks(target, num_classes, ignore_index, empty_index)
+    logp = jax.nn.log_softmax(z, axis=-1)
+    probs = jax.nn.softmax(z, axis=-1)
+    count = jnp.sum(t, axis=0, dtype=jnp.int32).astype(jnp.float32)
+    vf = valid.astype(jnp.float32)
+    pe = probs[:, empty_index]
+    po = 1.0 - pe
+    return {
+        "nll": jnp.sum(jnp.where(t, -logp, 0.0), axis=0),
+        "nominator": jnp.sum(jnp.where(t, probs, 0.0), axis=0),
+        "sum_p": jnp.sum(jnp.where(valid[:, None], probs, 0.0), axis=0),
+        "inter": jnp.sum(tg * po),
+        "sum_po": jnp.sum(po * vf),
+        "spec_num": jnp.sum(ntg * pe),
+        "count": count,
+        "sum_not_t": jnp.sum(valid, dtype=jnp.int32).astype(jnp.float32) - count,
+        "sum_tg": jnp.sum(tg),
+        "sum_ntg": jnp.sum(ntg),
+    }
+
+
+def _classification_from_sums(sums: dict, class_weights: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    cw = class_weights.astype(jnp.float32)
+    ce = _safe_div(jnp.sum(cw * sums["nll"]), jnp.sum(cw * sums["count"]))
+    sem = _sem_scal_from_sums(sums["nominator"], sums["sum_p"], sums["count"], sums["sum_not_t"])
+    geo = _geo_scal_from_sums(sums["inter"], sums["sum_po"], sums["spec_num"], sums["sum_tg"], sums["sum_ntg"])
+    return ce, sem, geo
+
+
+VOXEL_CHUNK = 1 << 16
+"""Voxels per step of :func:`classification_losses`' loops (5 MB per float32 ``(chunk, 20)`` temporary)."""
+
+
+def _voxel_chunks(logits: jax.Array, target: jax.Array, ignore_index: int) -> tuple[jax.Array, jax.Array]:
+    """``(B, X, Y, Z, C)``, ``(B, X, Y, Z)`` -> ``(K, chunk, C)`` logits and ``(K, chunk)`` labels, padded with ignored
+    voxels (which add nothing to any sum) when ``B*X*Y*Z`` is not a multiple of the chunk."""
+    num_classes = logits.shape[-1]
+    z, y = logits.reshape(-1, num_classes), target.reshape(-1)
+    n = z.shape[0]
+    chunk = min(VOXEL_CHUNK, n)
+    pad = -n % chunk
+    if pad:
+        z = jnp.pad(z, ((0, pad), (0, 0)))
+        y = jnp.pad(y, (0, pad), constant_values=ignore_index)
+    return z.reshape(-1, chunk, num_classes), y.reshape(-1, chunk)
+
+
+def _chunked_sums(logits, target, ignore_index, empty_index) -> dict:
+    zs, ys = _voxel_chunks(logits, target, ignore_index)
+
+    def step(acc, chunk):
+        z, y = chunk
+        part = _classification_sums(z.astype(jnp.float32), y, ignore_index, empty_index)
+        return jax.tree.map(jnp.add, acc, part), None
+
+    zero = jax.tree.map(
+        jnp.zeros_like,
+        jax.eval_shape(lambda: _classification_sums(zs[0].astype(jnp.float32), ys[0], ignore_index, empty_index)),
+    )
+    sums, _ = jax.lax.scan(step, zero, (zs, ys))
+    return sums
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _classification_losses(logits, target, class_weights, ignore_index, empty_index):
+    return _classification_from_sums(_chunked_sums(logits, target, ignore_index, empty_index), class_weights)
+
+
+def _classification_losses_fwd(logits, target, class_weights, ignore_index, empty_index):
+    sums = _chunked_sums(logits, target, ignore_index, empty_index)
+    return _classification_from_sums(sums, class_weights), (logits, target, class_weights, sums)
+
+
+def _classification_logits_grad(z, y, d, ignore_index, empty_index):
+    """``dL/dz`` of one chunk ``z (n, C)`` float32 from the cotangents ``d`` of the sums (see the bwd)."""
+    num_classes = z.shape[-1]
+    t, valid, tg, ntg = _classification_masks(y, num_classes, ignore_index, empty_index)
+    probs = jax.nn.softmax(z, axis=-1)
+    is_empty = jnp.arange(num_classes) == empty_index
+    d_pe = -d["inter"] * tg - d["sum_po"] * valid.astype(jnp.float32) + d["spec_num"] * ntg  # (n,)
+    d_p = (
+        jnp.where(t, d["nominator"], 0.0)
+        + jnp.where(valid[:, None], d["sum_p"], 0.0)
+        + jnp.where(is_empty, d_pe[:, None], 0.0)
+    )
+    d_nll = jnp.sum(jnp.where(t, d["nll"], 0.0), axis=-1, keepdims=True)  # (n, 1): d nll[y] on valid voxels
+    # d(-log P_y)/dz = P - onehot(y); sum_P terms through the softmax Jacobian
+    return probs * (d_p - jnp.sum(probs * d_p, axis=-1, keepdims=True)) + d_nll * jnp.where(t, probs - 1.0, probs)
+
+
+def _classification_losses_bwd(ignore_index, empty_index, res, g):
+    logits, target, class_weights, sums = res
+    # cotangents of the sums: autodiff of the small (C,)-sized functions (same derivative rules as the separate
+    # losses: bce_target_one's, _safe_div's)
+    diff = {k: sums[k] for k in _DIFF_SUMS}
+
+    def from_diff(diff, cw):
+        return _classification_from_sums({**sums, **diff}, cw)
+
+    _, vjp = jax.vjp(from_diff, diff, class_weights)
+    d, d_cw = vjp(tuple(g))
+    # per voxel chunk: dL/dP from the sums linear in P, through the softmax; CE's sum is linear in log P. The loop
+    # keeps every temporary chunk-sized; it starts once the sums' cotangents exist (``after``), not in the forward.
+    zs, ys = _voxel_chunks(after(logits, d), target, ignore_index)
+    dz = jax.lax.map(
+        lambda c: _classification_logits_grad(c[0].astype(jnp.float32), c[1], d, ignore_index, empty_index).astype(
+            logits.dtype
+        ),
+        (zs, ys),
+    )
+    n = logits.size // logits.shape[-1]
+    dz = dz.reshape(-1, logits.shape[-1])[:n].reshape(logits.shape)
+    return dz, None, d_cw.astype(class_weights.dtype)
+
+
+_classification_losses.defvjp(_classification_losses_fwd, _classification_losses_bwd)
+
+
+@functools.partial(jax.jit, static_argnames=("ignore_index", "empty_index"))
+def classification_losses(
+    logits: jax.Array,
+    target: jax.Array,
+    class_weights: jax.Array,
+    ignore_index: int = IGNORE_INDEX,
+    empty_index: int = 0,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``(weighted_cross_entropy, sem_scal_loss, geo_scal_loss)`` of the same logits, in one pass, less memory.
+
+    Same values as the three functions (up to float summation order: CE sums per class first) and the same
+    gradients, which a custom VJP writes as one elementwise pass: every term is a function of per-class sums
+    linear in ``P = softmax(logits)`` (or ``log P`` for CE), so ``dL/dlogits = P (G - sum_c P G) + r (P - t)``
+    with ``G = dL/dP`` built from the sums' cotangents (autodiff of the small per-class functions, so
+    :func:`bce_target_one`'s and the zero-division rules are kept) and ``r`` CE's per-voxel weight. Autodiff of
+    the three separate losses keeps ~6 logits-sized temporaries alive at the peak of the backward (~1 GB at
+    ``(1,256,256,32,20)``); here the sums and the gradient are loops over chunks of :data:`VOXEL_CHUNK` voxels, so
+    only the logits and their gradient are full-sized. Hand-written for memory.
+
+    Args:
+      logits: ``(B, X, Y, Z, C)`` float logits (upcast to float32).
+      target: ``(B, X, Y, Z)`` integer labels, ``ignore_index`` = ignore.
+      class_weights: ``(C,)`` CE class weights.
+      ignore_index, empty_index: as :func:`weighted_cross_entropy` / :func:`geo_scal_loss`.
+
+    Returns:
+      Three float32 scalars. Torch counterparts: ``CE_ssc_loss``, ``sem_scal_loss``, ``geo_scal_loss`` (MonoScene).
+    """
+    _check_logits_target(logits, target)
+    num_classes = logits.shape[-1]
+    if tuple(class_weights.shape) != (num_classes,):
+        raise ValueError(f"class_weights: expected shape ({num_classes},), got {tuple(class_weights.shape)}")
+    if not 0 <= empty_index < num_classes:
+        raise ValueError(f"empty_index: expected a class in [0, {num_classes}), got {empty_index}")
+    return _classification_losses(logits, target, class_weights, ignore_index, empty_index)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -413,13 +601,10 @@ def voxdet_loss(
 def _voxdet_loss_jit(outputs, target_refined, gt_offsets_full, class_weights, *, weights, fidelity, ignore_index):
     logits = outputs["logits"]
     terms: dict[str, jax.Array] = {}
-    terms["loss_voxel_sem_scal"] = weights.sem_scal * sem_scal_loss(logits, target_refined, ignore_index=ignore_index)
-    terms["loss_voxel_geo_scal"] = weights.geo_scal * geo_scal_loss(
-        logits, target_refined, empty_index=0, ignore_index=ignore_index
-    )
-    terms["loss_voxel_ce"] = weights.ce * weighted_cross_entropy(
-        logits, target_refined, class_weights, ignore_index=ignore_index
-    )
+    ce, sem, geo = classification_losses(logits, target_refined, class_weights, ignore_index=ignore_index)
+    terms["loss_voxel_sem_scal"] = weights.sem_scal * sem
+    terms["loss_voxel_geo_scal"] = weights.geo_scal * geo
+    terms["loss_voxel_ce"] = weights.ce * ce
     if outputs.get("offsets") is not None:
         terms["loss_voxel_ctr"] = weights.reg * regression_loss(
             outputs["offsets"], gt_offsets_full, target_refined, fidelity=fidelity, ignore_index=ignore_index
@@ -427,14 +612,9 @@ def _voxdet_loss_jit(outputs, target_refined, gt_offsets_full, class_weights, *,
     aux = outputs.get("aux_logits")
     if aux is not None:
         _check_logits_target(aux, target_refined, "aux_logits", "target_refined")
-        terms["loss_aux_voxel_ce"] = weights.aux_ce * weighted_cross_entropy(
-            aux, target_refined, class_weights, ignore_index=ignore_index
-        )
-        terms["loss_aux_voxel_sem_scal"] = weights.aux_sem_scal * sem_scal_loss(
-            aux, target_refined, ignore_index=ignore_index
-        )
-        terms["loss_aux_voxel_geo_scal"] = weights.aux_geo_scal * geo_scal_loss(
-            aux, target_refined, empty_index=0, ignore_index=ignore_index
-        )
+        ce, sem, geo = classification_losses(aux, target_refined, class_weights, ignore_index=ignore_index)
+        terms["loss_aux_voxel_ce"] = weights.aux_ce * ce
+        terms["loss_aux_voxel_sem_scal"] = weights.aux_sem_scal * sem
+        terms["loss_aux_voxel_geo_scal"] = weights.aux_geo_scal * geo
     total = sum(terms.values(), jnp.zeros((), jnp.float32))
     return total, terms

@@ -45,10 +45,21 @@ def test_conv3d_matches_torch(impl, stride, padding, k):
 
 @pytest.mark.parametrize("impl", ["xla", "fold"])
 @pytest.mark.parametrize(
-    "stride,padding,k", [(1, 1, 3), (2, 1, 3), ((1, 1, 2), 1, 3), (1, 0, 1), ((2, 1, 1), (1, 0, 1), 3)]
+    "stride,padding,k",
+    [
+        (1, 1, 3),
+        (1, 0, 3),
+        (1, (1, 0, 2), 3),
+        (1, 1, 2),
+        (2, 1, 3),
+        ((1, 1, 2), 1, 3),
+        (1, 0, 1),
+        ((2, 1, 1), (1, 0, 1), 3),
+    ],
 )
 def test_conv3d_gradients_match_torch(impl, stride, padding, k):
-    """Input and weight gradients (``fold`` has a hand-written VJP: matmul weight gradient for x/y stride 1)."""
+    """Input and weight gradients (``fold`` has a hand-written VJP for stride 1: per-z-tap input gradient, matmul
+    weight gradient; the latter also for x/y stride 1)."""
     torch = torch_or_skip()
     tc = torch.nn.Conv3d(5, 7, k, stride=stride, padding=padding)
     conv = Conv3d(5, 7, k, stride=stride, padding=padding, impl=impl, rngs=nnx.Rngs(0))
@@ -70,6 +81,27 @@ def test_conv3d_gradients_match_torch(impl, stride, padding, k):
     w_t = np.transpose(np.asarray(gp["weight"][...]), (4, 3, 0, 1, 2))  # (kx,ky,kz,I,O) -> torch (O,I,kx,ky,kz)
     np.testing.assert_allclose(w_t, tc.weight.grad.numpy(), rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(np.asarray(gp["bias"][...]), tc.bias.grad.numpy(), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("stride,padding", [((1, 1, 1), (1, 1, 1)), ((1, 1, 2), (1, 0, 1)), ((1, 1, 1), (0, 1, 0))])
+@pytest.mark.parametrize("z_chunk", [1, 2, 3, 16])
+def test_folded_conv_z_chunks(stride, padding, z_chunk):
+    # the folded forward and the hand-written weight gradient, over z chunks of every size, equal the one-call
+    # forward and its autodiff
+    from voxdet_jax.nn import layers
+
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.standard_normal((1, 6, 5, 9, 4)).astype(np.float32))
+    w = jnp.asarray(rng.standard_normal((3, 3, 3, 4, 3)).astype(np.float32))
+    y, vjp = jax.vjp(lambda w_: layers._conv3d_folded_forward(x, w_, stride, padding), w)
+    dy = jnp.asarray(rng.standard_normal(y.shape).astype(np.float32))
+    with jax.default_matmul_precision("highest"):
+        (want,) = vjp(dy)
+        got = layers._conv3d_folded_weight_grad(x, dy, w.shape, stride, padding, z_chunk=z_chunk)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+    with jax.default_matmul_precision("highest"):
+        chunked = layers._conv3d_folded_forward(x, w, stride, padding, z_chunk)
+    np.testing.assert_allclose(np.asarray(chunked), np.asarray(y), rtol=1e-5, atol=1e-5)
 
 
 def test_conv2d_groups_dilation_matches_torch():

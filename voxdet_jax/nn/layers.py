@@ -200,81 +200,137 @@ def _z_stacked(x: jax.Array, kz: int, sz: int, pz: int) -> jax.Array:
     return jnp.concatenate(taps, axis=-1) if kz > 1 else taps[0]
 
 
-def _conv3d_folded_forward(x: jax.Array, w: jax.Array, stride, padding) -> jax.Array:
-    b, ci = x.shape[0], x.shape[-1]
+FOLD_Z_CHUNK = 2
+"""Output z-slices per 2-D conv call in :func:`_conv3d_folded` (forward and input gradient)."""
+
+
+def _conv3d_folded_forward(x: jax.Array, w: jax.Array, stride, padding, z_chunk: int | None = None) -> jax.Array:
+    """The folded 3-D conv, optionally ``z_chunk`` output z-slices at a time (one after the other).
+
+    Per chunk, the kz input slices of each output z are stacked into channels (``(B, X, Y, cz, kz*I)``), the
+    chunk's z folded into the batch, and one 2-D conv runs. Chunks bound the stacked copy and the padded copy
+    the 2-D conv makes of its input internally to ``cz`` slices: at (1,128,128,16,128) -> 64, 3x3x3, ``z_chunk=2``
+    measured 0.85 s and 0.18 GB of peak RSS vs 1.2 s and 1.2 GB for the whole volume in one call. ``None``: one
+    call (the form autodiff differentiates for strided convs).
+    """
+    b, nx, ny, nz, ci = x.shape
     kx, ky, kz, _, co = w.shape
-    stacked = _z_stacked(x, kz, stride[2], padding[2])
-    nx, ny, zo = stacked.shape[1], stacked.shape[2], stacked.shape[3]
-    folded = jnp.transpose(stacked, (0, 3, 1, 2, 4)).reshape(b * zo, nx, ny, kz * ci)
-    y = jax.lax.conv_general_dilated(
-        folded,
-        w.reshape(kx, ky, kz * ci, co),
-        window_strides=stride[:2],
-        padding=[(padding[0], padding[0]), (padding[1], padding[1])],
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-    )
-    xo, yo = y.shape[1], y.shape[2]
-    return jnp.transpose(y.reshape(b, zo, xo, yo, co), (0, 2, 3, 1, 4))
+    sz, pz = stride[2], padding[2]
+    zo = (nz + 2 * pz - kz) // sz + 1
+    step = zo if z_chunk is None else max(1, int(z_chunk))
+    w2 = w.reshape(kx, ky, kz * ci, co)
+    outs = []
+    for z0 in range(0, zo, step):
+        z1 = min(z0 + step, zo)
+        lo, hi = z0 * sz - pz, (z1 - 1) * sz - pz + kz  # input z range of these outputs, unpadded coordinates
+        src = x if not outs else after(x, outs[-1])  # one chunk's copies alive at a time
+        xs = jax.lax.slice_in_dim(src, max(lo, 0), min(hi, nz), axis=3)
+        if lo < 0 or hi > nz:
+            xs = jnp.pad(xs, ((0, 0), (0, 0), (0, 0), (max(-lo, 0), max(hi - nz, 0)), (0, 0)))
+        stacked = _z_stacked(xs, kz, sz, 0)  # (B, X, Y, z1 - z0, kz*I)
+        folded = jnp.transpose(stacked, (0, 3, 1, 2, 4)).reshape(b * (z1 - z0), nx, ny, kz * ci)
+        y = jax.lax.conv_general_dilated(
+            folded,
+            w2,
+            window_strides=stride[:2],
+            padding=[(padding[0], padding[0]), (padding[1], padding[1])],
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        )
+        outs.append(y.reshape(b, z1 - z0, *y.shape[1:]))
+    y = jnp.concatenate(outs, axis=1) if len(outs) > 1 else outs[0]
+    return jnp.transpose(y, (0, 2, 3, 1, 4))
 
 
-def _conv3d_folded_weight_grad(x: jax.Array, dy: jax.Array, w_shape, stride, padding) -> jax.Array:
-    """``dL/dw`` of :func:`_conv3d_folded` for x/y stride 1 as ``kx`` matmuls over the padded grid.
+def _conv3d_folded_weight_grad(x: jax.Array, dy: jax.Array, w_shape, stride, padding, z_chunk: int = 4) -> jax.Array:
+    """``dL/dw`` of :func:`_conv3d_folded` for x/y stride 1 as ``kx`` matmuls over the padded grid per z chunk.
 
     ``dw[i, j] = sum_q S[q] dy[q - (i, j)]`` with ``S`` the z-stacked, x/y-padded input ``(B, X', Y', Zo, kz*I)``
     and ``dy`` zero-padded into that grid at offset ``(i, j)``. Shifting the narrow ``dy`` (``O`` channels)
     instead of slicing ``kx*ky`` windows out of the ``kz*I``-channel ``S`` keeps the transient memory at one
     copy of ``S`` plus ``ky`` shifted ``dy``; per ``i`` one matmul ``S^T (kz*I, N') @ [dy_i0 .. dy_i(ky-1)]``.
-    Written by hand because XLA:CPU's weight gradient of the folded 2-D conv is ~2x slower (measured at
-    (1,128,128,16,128) -> 64, 3x3x3).
+    The sum runs over chunks of ``z_chunk`` output z-slices, one after the other, so ``S`` exists for one chunk
+    at a time (at (1,128,128,16,128) -> 64: ~100 MB instead of 415 MB). Written by hand because XLA:CPU's weight
+    gradient of the folded 2-D conv is ~2x slower (measured at (1,128,128,16,128) -> 64, 3x3x3).
     """
     kx, ky, kz, ci, co = w_shape
-    px, py, _ = padding
-    # pad x/y first, then z-stack: one (kz*I)-channel copy instead of a stacked copy plus its padded copy
-    xp = jnp.pad(x, ((0, 0), (px, px), (py, py), (0, 0), (0, 0)))
-    sp = _z_stacked(xp, kz, stride[2], padding[2])
-    b, gx, gy, zo, kc = sp.shape
-    xo, yo = dy.shape[1], dy.shape[2]
-    s2 = sp.reshape(-1, kc)
-    rows = []
-    for i in range(kx):
-        # each row's shifted dy waits for the previous row's matmul: one (N', ky*O) copy alive at a time
-        d_src = after(dy, rows[-1]) if rows else dy
-        shifted = [
-            jnp.pad(d_src, ((0, 0), (i, gx - xo - i), (j, gy - yo - j), (0, 0), (0, 0))).reshape(-1, co)
-            for j in range(ky)
-        ]
-        d = jnp.concatenate(shifted, axis=-1) if ky > 1 else shifted[0]  # (N', ky*O)
-        rows.append(jax.lax.dot_general(s2, d, (((0,), (0,)), ((), ()))))  # (kz*I, ky*O)
-    dw = jnp.stack(rows).reshape(kx, kz, ci, ky, co)
+    px, py, pz = padding
+    sz = stride[2]
+    nz = x.shape[3]
+    xo, yo, zo = dy.shape[1], dy.shape[2], dy.shape[3]
+    dw = None
+    for z0 in range(0, zo, z_chunk):
+        z1 = min(z0 + z_chunk, zo)
+        lo, hi = z0 * sz - pz, (z1 - 1) * sz - pz + kz  # input z range of these outputs, in unpadded coordinates
+        # each chunk starts once the previous one is summed: one chunk's S alive at a time
+        src = x if dw is None else after(x, dw)
+        xs = jax.lax.slice_in_dim(src, max(lo, 0), min(hi, nz), axis=3)
+        xs = jnp.pad(xs, ((0, 0), (px, px), (py, py), (max(-lo, 0), max(hi - nz, 0)), (0, 0)))
+        sp = _z_stacked(xs, kz, sz, 0)  # (B, X', Y', z1 - z0, kz*I)
+        b, gx, gy, _, kc = sp.shape
+        s2 = sp.reshape(-1, kc)
+        d_chunk = jax.lax.slice_in_dim(dy, z0, z1, axis=3)
+        rows = []
+        for i in range(kx):
+            # each row's shifted dy waits for the previous row's matmul: one (N', ky*O) copy alive at a time
+            d_src = after(d_chunk, rows[-1]) if rows else d_chunk
+            shifted = [
+                jnp.pad(d_src, ((0, 0), (i, gx - xo - i), (j, gy - yo - j), (0, 0), (0, 0))).reshape(-1, co)
+                for j in range(ky)
+            ]
+            d = jnp.concatenate(shifted, axis=-1) if ky > 1 else shifted[0]  # (N', ky*O)
+            rows.append(jax.lax.dot_general(s2, d, (((0,), (0,)), ((), ()))))  # (kz*I, ky*O)
+        part = jnp.stack(rows)
+        dw = part if dw is None else dw + part
+    dw = dw.reshape(kx, kz, ci, ky, co)
     return jnp.transpose(dw, (0, 3, 1, 2, 4))
+
+
+def _conv3d_folded_input_grad(dy: jax.Array, w: jax.Array, padding, z_chunk: int | None) -> jax.Array:
+    """``dL/dx`` of :func:`_conv3d_folded` for stride 1 and ``padding <= kernel - 1``: the folded forward conv of
+    ``dy`` with the flipped, in/out-swapped kernel and padding ``k - 1 - p``, ``z_chunk`` output slices at a time.
+
+    XLA's transpose of the folded conv instead writes the ``kz*I``-channel gradient of the whole z-stacked input
+    and un-stacks it (3x the memory; measured 0.97 s for per-z-tap transposed convs and more for XLA's, vs
+    0.79 s for this at (1,128,128,16,128) -> 64, 3x3x3). Written by hand for that speed and memory.
+    """
+    k = w.shape[:3]
+    w_t = jnp.flip(w, (0, 1, 2)).transpose(0, 1, 2, 4, 3)
+    return _conv3d_folded_forward(dy, w_t, (1, 1, 1), tuple(kk - 1 - p for kk, p in zip(k, padding)), z_chunk)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(2, 3))
 def _conv3d_folded(x: jax.Array, w: jax.Array, stride, padding) -> jax.Array:
-    """3-D conv as one 2-D conv: the kz input slices stacked into channels, output Z folded into the batch.
+    """3-D conv as 2-D convs: the kz input slices stacked into channels, output Z folded into the batch.
 
-    ``x (B, X, Y, Z, I)``, ``w (kx, ky, kz, I, O)``. Exact (same sums in a different order). Custom VJP: the
-    input gradient is XLA's (the transposed folded conv), the weight gradient
-    :func:`_conv3d_folded_weight_grad`; the residual is ``x`` itself, not the 3x larger z-stacked copy. (A
-    variant summing ``kz`` 2-D convs over z-slices, without the stacked copy, was faster alone -- 0.68 s vs
-    0.84 s forward at (1,128,128,16,128) -> 64 -- but slower inside the released head's train step.)
+    ``x (B, X, Y, Z, I)``, ``w (kx, ky, kz, I, O)``. Exact (same sums in a different order). Runs over chunks of
+    :data:`FOLD_Z_CHUNK` output z-slices (:func:`_conv3d_folded_forward`). Custom VJP: the input gradient
+    :func:`_conv3d_folded_input_grad` for stride 1 (XLA's transposed folded conv otherwise), the weight gradient
+    :func:`_conv3d_folded_weight_grad` (z chunks too); the residual is ``x`` itself, not the 3x larger z-stacked
+    copy. (A variant summing ``kz`` 2-D convs over z-slices without any stacked copy was slower inside the
+    released head's train step.)
     """
-    return _conv3d_folded_forward(x, w, stride, padding)
+    return _conv3d_folded_forward(x, w, stride, padding, FOLD_Z_CHUNK)
 
 
 def _conv3d_folded_fwd(x, w, stride, padding):
-    return _conv3d_folded_forward(x, w, stride, padding), (x, w)
+    return _conv3d_folded_forward(x, w, stride, padding, FOLD_Z_CHUNK), (x, w)
 
 
 def _conv3d_folded_bwd(stride, padding, res, dy):
     # Pinned after dy: otherwise XLA:CPU hoists the z-stacking and padding of x (which needs only the forward
     # input) into the forward pass and keeps that 3x larger copy alive until here.
     x, w = after(res, dy)
-    (dx,) = jax.vjp(lambda x_: _conv3d_folded_forward(x_, w, stride, padding), x)[1](dy)
     if stride[:2] == (1, 1):
         dw = _conv3d_folded_weight_grad(x, dy, w.shape, stride, padding)
     else:  # strided x/y (the ResNet3D downsampling convs): XLA's weight gradient
         (dw,) = jax.vjp(lambda w_: _conv3d_folded_forward(x, w_, stride, padding), w)[1](dy)
+    # the input gradient after the weight gradient: the rest of the backward pass waits for dx, so the weight
+    # gradient's temporaries are gone before anything upstream allocates its own
+    dy_x = after(dy, dw)
+    if stride == (1, 1, 1) and all(p <= k - 1 for p, k in zip(padding, w.shape[:3])):
+        dx = _conv3d_folded_input_grad(dy_x, w, padding, FOLD_Z_CHUNK)
+    else:  # strided (the ResNet3D downsampling convs): XLA's transposed conv
+        (dx,) = jax.vjp(lambda x_: _conv3d_folded_forward(x_, w, stride, padding), x)[1](dy_x)
     return dx, dw.astype(w.dtype)
 
 
