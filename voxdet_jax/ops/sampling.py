@@ -370,6 +370,14 @@ def _upsample2_bwd(axis, _, g):
 _upsample2_axis.defvjp(_upsample2_fwd, _upsample2_bwd)
 
 
+def _is_pair_mean_plan(plan, n_in: int) -> bool:
+    """Whether an axis' plan is exactly the mean of pairs ``(2 d, 2 d + 1)`` covering the whole (even) axis."""
+    i0, i1, _, w1 = plan
+    n_out = len(i0)
+    ar = np.arange(n_out)
+    return n_in == 2 * n_out and np.array_equal(i0, 2 * ar) and np.array_equal(i1, 2 * ar + 1) and np.all(w1 == 0.5)
+
+
 def _linear_axis(x: jax.Array, axis: int, plan) -> jax.Array:
     """Apply one axis' 2-tap plan: identity, exact pair-average, or a banded interpolation-matrix matmul."""
     i0, i1, w0, w1 = plan
@@ -446,8 +454,17 @@ def resize(
         return y
     if not jnp.issubdtype(x.dtype, jnp.floating):
         raise ValueError(f"mode={mode!r} needs a floating x, got dtype {x.dtype} (integer labels: use mode='nearest')")
-    y = x
-    for a in range(nd):
-        y = _linear_axis(y, a + 1, _linear_plan(spatial[a], out[a], scales[a]))
+    plans = [_linear_plan(spatial[a], out[a], scales[a]) for a in range(nd)]
+    if all(_is_pair_mean_plan(p, n) for p, n in zip(plans, spatial)):
+        # x0.5 on every axis (even sizes): 2x2x2 average pooling as ONE sum over the pair axes. Measured 10 ms vs
+        # 50 ms for three separable pair means at (1,128,128,16,128) (each of those a reduction kernel writing a
+        # full intermediate); same values up to the order of the 8 additions.
+        b, c = x.shape[0], x.shape[-1]
+        pairs = x.reshape((b, *[v for o in out for v in (o, 2)], c))
+        y = (jnp.sum(pairs, axis=tuple(range(2, 2 * nd + 1, 2))) * (0.5**nd)).astype(x.dtype)
+    else:
+        y = x
+        for a in range(nd):
+            y = _linear_axis(y, a + 1, plans[a])
     chex.assert_shape(y, (x.shape[0], *out, x.shape[-1]))
     return y
