@@ -15,6 +15,9 @@ Configurations (``--configs``, comma separated):
 * ``head_train`` / ``head_train_remat``: head forward + ``voxdet_loss`` (CE, sem/geo scal, regression) + backward
   w.r.t. the head parameters and both input features, labels (1,256,256,32); ``_remat`` is
   ``VoxDetHead(remat=True)``: each aggregation layer recomputed in the backward pass.
+* ``loss_train`` / ``torch_loss_train``: the three classification terms alone (CE, sem_scal, geo_scal with the LiDAR
+  weights 3 / 1 / 5) forward + backward w.r.t. random logits (1,256,256,32,20) and the same labels:
+  ``voxdet_jax.losses.classification_losses`` (one pass, hand-written VJP) vs the released torch losses.
 * ``model_train`` / ``model_train_remat``: the whole VoxDet-L train step (forward, all 7 loss terms, backward,
   AdamW update) at the released size with P LiDAR points (``--points``); ``_remat`` = ``config.remat=True``.
 * ``tiny_train_b1`` / ``tiny_train_b2`` (``tiny_synthetic``), ``tiny_train_b1_xla`` (``conv_impl="xla"``): the
@@ -46,6 +49,8 @@ ALL = (
     "torch_head_train",
     "head_train",
     "head_train_remat",
+    "torch_loss_train",
+    "loss_train",
     "tiny_train_b1",
     "tiny_train_b2",
     "tiny_train_b1_xla",
@@ -147,6 +152,60 @@ def _head_bench(name: str, repeats: int, conv_impl: str) -> dict:
         "ratio_time_vs_torch": round(med / ref, 3),
         "ref_torch_peak_rss_gb": REF["head_peak_rss_gb"],
         "ratio_rss_vs_torch": round(rss / REF["head_peak_rss_gb"], 3),
+    }
+
+
+def _loss_bench(name: str, repeats: int) -> dict:
+    """CE + sem_scal + geo_scal forward + backward at the label grid, JAX (``loss_train``) or torch."""
+    import numpy as np
+
+    from voxdet_jax.data.labels import class_weights  # NumPy only
+
+    labels = _labels((256, 256, 32))
+    logits = np.random.default_rng(0).standard_normal((1, 256, 256, 32, 20)).astype(np.float32)
+    cw = class_weights()
+    if name == "torch_loss_train":
+        import _torch_head
+        import torch
+        import torch.nn.functional as F
+
+        torch.set_num_threads(os.cpu_count() or 1)
+        lg = torch.from_numpy(np.ascontiguousarray(np.moveaxis(logits, -1, 1))).requires_grad_(True)
+        target, w = torch.from_numpy(labels).long(), torch.from_numpy(cw)
+
+        def run():
+            lg.grad = None
+            ce = F.cross_entropy(lg, target, weight=w, ignore_index=255)
+            loss = 3.0 * ce + _torch_head.sem_scal_loss(lg, target) + 5.0 * _torch_head.geo_scal_loss(lg, target)
+            loss.backward()
+            return loss.detach()
+
+        first_s, steps = _time(run, repeats, sync=lambda r: r)
+        extra = {"framework": f"torch {torch.__version__}", "first_call_s": round(first_s, 2)}
+    else:
+        import jax
+        import jax.numpy as jnp
+
+        from voxdet_jax.losses import classification_losses
+
+        lg, target, w = jnp.asarray(logits), jnp.asarray(labels), jnp.asarray(cw)
+
+        @jax.jit
+        def train(lg, target, w):
+            def loss(lg):
+                ce, sem, geo = classification_losses(lg, target, w)
+                return 3.0 * ce + sem + 5.0 * geo
+
+            return jax.value_and_grad(loss)(lg)
+
+        first_s, steps = _time(lambda: train(lg, target, w), repeats)
+        extra = {"compile_s": round(first_s, 2)}
+    return {
+        "config": name,
+        **extra,
+        "step_s": round(float(np.median(steps)), 3),
+        "steps_s": [round(t, 3) for t in steps],
+        "peak_rss_gb": round(_peak_rss_gb(), 3),
     }
 
 
@@ -283,6 +342,8 @@ def _model_bench(name: str, repeats: int, conv_impl: str, points: int) -> dict:
 def _child(name: str, repeats: int, conv_impl: str, points: int) -> None:
     if name.startswith("torch_head"):
         row = _torch_head_bench(name, repeats)
+    elif name in ("loss_train", "torch_loss_train"):
+        row = _loss_bench(name, repeats)
     elif name.startswith("head"):
         row = _head_bench(name, repeats, conv_impl)
     else:
@@ -353,12 +414,13 @@ def main(argv=None) -> int:
 
 
 def same_run_ratios(rows: dict) -> dict:
-    """JAX head rows over the live torch head measured in the same run: ``{config: {time, rss}}`` ratios."""
+    """JAX rows over the live torch rows measured in the same run: ``{config: {time, rss}}`` ratios."""
     out = {}
     for jax_name, torch_name in (
         ("head_fwd", "torch_head_fwd"),
         ("head_train", "torch_head_train"),
         ("head_train_remat", "torch_head_train"),
+        ("loss_train", "torch_loss_train"),
     ):
         j, t = rows.get(jax_name), rows.get(torch_name)
         if not j or not t or "step_s" not in j or "step_s" not in t:

@@ -86,8 +86,8 @@ def test_conv3d_gradients_match_torch(impl, stride, padding, k):
 @pytest.mark.parametrize("stride,padding", [((1, 1, 1), (1, 1, 1)), ((1, 1, 2), (1, 0, 1)), ((1, 1, 1), (0, 1, 0))])
 @pytest.mark.parametrize("z_chunk", [1, 2, 3, 16])
 def test_folded_conv_z_chunks(stride, padding, z_chunk):
-    # the folded forward and the hand-written weight gradient, over z chunks of every size, equal the one-call
-    # forward and its autodiff
+    # the folded forward and the hand-written weight / input gradients, over z chunks of every size, equal the
+    # one-call forward and its autodiff
     from voxdet_jax.nn import layers
 
     rng = np.random.default_rng(5)
@@ -102,6 +102,11 @@ def test_folded_conv_z_chunks(stride, padding, z_chunk):
     with jax.default_matmul_precision("highest"):
         chunked = layers._conv3d_folded_forward(x, w, stride, padding, z_chunk)
     np.testing.assert_allclose(np.asarray(chunked), np.asarray(y), rtol=1e-5, atol=1e-5)
+    if stride == (1, 1, 1):  # the hand-written input gradient (flipped-kernel chunked forward of dy)
+        with jax.default_matmul_precision("highest"):
+            (want_dx,) = jax.vjp(lambda x_: layers._conv3d_folded_forward(x_, w, stride, padding), x)[1](dy)
+            got_dx = layers._conv3d_folded_input_grad(dy, w, padding, z_chunk)
+        np.testing.assert_allclose(np.asarray(got_dx), np.asarray(want_dx), rtol=1e-5, atol=1e-5)
 
 
 def test_conv2d_groups_dilation_matches_torch():

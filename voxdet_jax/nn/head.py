@@ -152,8 +152,7 @@ class VoxDetHead(nnx.Module):
       conv_impl: ``"xla"`` or ``"fold"`` 3-D convs (numerically identical).
       remat: recompute each aggregation layer in the backward pass (:func:`~voxdet_jax.nn.layers.remat_call`,
         i.e. ``jax.checkpoint``; the official ``with_cp``): same numbers, less memory (released size,
-        forward+loss+backward: 2.5 GB of XLA temporaries instead of 5.5 GB, peak RSS 3.7 vs 6.4 GB, ~10% more
-        time). The two conv branches are not recomputed: their saved activations are small next to re-running a
+        forward+loss+backward, ``experiments/bench_model.py``: peak RSS 2.9 GB vs 5.9 GB, ~2-10% more time). The two conv branches are not recomputed: their saved activations are small next to re-running a
         3x3x3 conv.
       rngs: parameter RNG.
 

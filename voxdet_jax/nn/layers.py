@@ -200,23 +200,36 @@ def _z_stacked(x: jax.Array, kz: int, sz: int, pz: int) -> jax.Array:
     return jnp.concatenate(taps, axis=-1) if kz > 1 else taps[0]
 
 
-FOLD_Z_CHUNK = 2
-"""Output z-slices per 2-D conv call in :func:`_conv3d_folded` (forward and input gradient)."""
+FOLD_CHUNK_BYTES = 32 << 20
+"""Target size of one chunk's z-stacked copy in :func:`_conv3d_folded`'s forward and input gradient (the weight
+gradient takes 4x that); the number of chunks is capped at :data:`FOLD_MAX_CHUNKS`. Small volumes run in one
+chunk (one 2-D conv), the released head's 3x3x3 128 -> 64 conv at 128x128x16 in 16."""
+FOLD_MAX_CHUNKS = 16
 
 
-def _conv3d_folded_forward(x: jax.Array, w: jax.Array, stride, padding, z_chunk: int | None = None) -> jax.Array:
+def _fold_z_chunk(x_shape, kz: int, itemsize: int, zo: int, budget: int = FOLD_CHUNK_BYTES, pad_xy=(0, 0)) -> int:
+    """Output z-slices per chunk: as many as fit ``budget`` bytes of z-stacked input, at most ``FOLD_MAX_CHUNKS``
+    chunks."""
+    b, nx, ny, _, ci = x_shape
+    per_slice = b * (nx + 2 * pad_xy[0]) * (ny + 2 * pad_xy[1]) * kz * ci * itemsize
+    return max(1, budget // max(per_slice, 1), -(-zo // FOLD_MAX_CHUNKS))
+
+
+def _conv3d_folded_forward(x: jax.Array, w: jax.Array, stride, padding, z_chunk: int | str | None = None) -> jax.Array:
     """The folded 3-D conv, optionally ``z_chunk`` output z-slices at a time (one after the other).
 
     Per chunk, the kz input slices of each output z are stacked into channels (``(B, X, Y, cz, kz*I)``), the
     chunk's z folded into the batch, and one 2-D conv runs. Chunks bound the stacked copy and the padded copy
     the 2-D conv makes of its input internally to ``cz`` slices: at (1,128,128,16,128) -> 64, 3x3x3, ``z_chunk=2``
-    measured 0.85 s and 0.18 GB of peak RSS vs 1.2 s and 1.2 GB for the whole volume in one call. ``None``: one
-    call (the form autodiff differentiates for strided convs).
+    measured 0.85 s and 0.18 GB of peak RSS vs 1.2 s and 1.2 GB for the whole volume in one call. ``"auto"``:
+    from :data:`FOLD_CHUNK_BYTES`; ``None``: one call (the form autodiff differentiates for strided convs).
     """
     b, nx, ny, nz, ci = x.shape
     kx, ky, kz, _, co = w.shape
     sz, pz = stride[2], padding[2]
     zo = (nz + 2 * pz - kz) // sz + 1
+    if z_chunk == "auto":
+        z_chunk = _fold_z_chunk(x.shape, kz, x.dtype.itemsize, zo)
     step = zo if z_chunk is None else max(1, int(z_chunk))
     w2 = w.reshape(kx, ky, kz * ci, co)
     outs = []
@@ -241,15 +254,17 @@ def _conv3d_folded_forward(x: jax.Array, w: jax.Array, stride, padding, z_chunk:
     return jnp.transpose(y, (0, 2, 3, 1, 4))
 
 
-def _conv3d_folded_weight_grad(x: jax.Array, dy: jax.Array, w_shape, stride, padding, z_chunk: int = 4) -> jax.Array:
+def _conv3d_folded_weight_grad(
+    x: jax.Array, dy: jax.Array, w_shape, stride, padding, z_chunk: int | None = None
+) -> jax.Array:
     """``dL/dw`` of :func:`_conv3d_folded` for x/y stride 1 as ``kx`` matmuls over the padded grid per z chunk.
 
     ``dw[i, j] = sum_q S[q] dy[q - (i, j)]`` with ``S`` the z-stacked, x/y-padded input ``(B, X', Y', Zo, kz*I)``
     and ``dy`` zero-padded into that grid at offset ``(i, j)``. Shifting the narrow ``dy`` (``O`` channels)
     instead of slicing ``kx*ky`` windows out of the ``kz*I``-channel ``S`` keeps the transient memory at one
     copy of ``S`` plus ``ky`` shifted ``dy``; per ``i`` one matmul ``S^T (kz*I, N') @ [dy_i0 .. dy_i(ky-1)]``.
-    The sum runs over chunks of ``z_chunk`` output z-slices, one after the other, so ``S`` exists for one chunk
-    at a time (at (1,128,128,16,128) -> 64: ~100 MB instead of 415 MB). Written by hand because XLA:CPU's weight
+    The sum runs over chunks of ``z_chunk`` output z-slices (default from :data:`FOLD_CHUNK_BYTES`), one after
+    the other, so ``S`` exists for one chunk at a time (at (1,128,128,16,128) -> 64: ~100 MB instead of 415 MB). Written by hand because XLA:CPU's weight
     gradient of the folded 2-D conv is ~2x slower (measured at (1,128,128,16,128) -> 64, 3x3x3).
     """
     kx, ky, kz, ci, co = w_shape
@@ -257,6 +272,8 @@ def _conv3d_folded_weight_grad(x: jax.Array, dy: jax.Array, w_shape, stride, pad
     sz = stride[2]
     nz = x.shape[3]
     xo, yo, zo = dy.shape[1], dy.shape[2], dy.shape[3]
+    if z_chunk is None:
+        z_chunk = _fold_z_chunk(x.shape, kz, x.dtype.itemsize, zo, 4 * FOLD_CHUNK_BYTES, (px, py))
     dw = None
     for z0 in range(0, zo, z_chunk):
         z1 = min(z0 + z_chunk, zo)
@@ -285,7 +302,7 @@ def _conv3d_folded_weight_grad(x: jax.Array, dy: jax.Array, w_shape, stride, pad
     return jnp.transpose(dw, (0, 3, 1, 2, 4))
 
 
-def _conv3d_folded_input_grad(dy: jax.Array, w: jax.Array, padding, z_chunk: int | None) -> jax.Array:
+def _conv3d_folded_input_grad(dy: jax.Array, w: jax.Array, padding, z_chunk: int | str | None = "auto") -> jax.Array:
     """``dL/dx`` of :func:`_conv3d_folded` for stride 1 and ``padding <= kernel - 1``: the folded forward conv of
     ``dy`` with the flipped, in/out-swapped kernel and padding ``k - 1 - p``, ``z_chunk`` output slices at a time.
 
@@ -303,17 +320,17 @@ def _conv3d_folded(x: jax.Array, w: jax.Array, stride, padding) -> jax.Array:
     """3-D conv as 2-D convs: the kz input slices stacked into channels, output Z folded into the batch.
 
     ``x (B, X, Y, Z, I)``, ``w (kx, ky, kz, I, O)``. Exact (same sums in a different order). Runs over chunks of
-    :data:`FOLD_Z_CHUNK` output z-slices (:func:`_conv3d_folded_forward`). Custom VJP: the input gradient
+    output z-slices sized by :data:`FOLD_CHUNK_BYTES` (:func:`_conv3d_folded_forward`). Custom VJP: the input gradient
     :func:`_conv3d_folded_input_grad` for stride 1 (XLA's transposed folded conv otherwise), the weight gradient
     :func:`_conv3d_folded_weight_grad` (z chunks too); the residual is ``x`` itself, not the 3x larger z-stacked
     copy. (A variant summing ``kz`` 2-D convs over z-slices without any stacked copy was slower inside the
     released head's train step.)
     """
-    return _conv3d_folded_forward(x, w, stride, padding, FOLD_Z_CHUNK)
+    return _conv3d_folded_forward(x, w, stride, padding, "auto")
 
 
 def _conv3d_folded_fwd(x, w, stride, padding):
-    return _conv3d_folded_forward(x, w, stride, padding, FOLD_Z_CHUNK), (x, w)
+    return _conv3d_folded_forward(x, w, stride, padding, "auto"), (x, w)
 
 
 def _conv3d_folded_bwd(stride, padding, res, dy):
@@ -328,7 +345,7 @@ def _conv3d_folded_bwd(stride, padding, res, dy):
     # gradient's temporaries are gone before anything upstream allocates its own
     dy_x = after(dy, dw)
     if stride == (1, 1, 1) and all(p <= k - 1 for p, k in zip(padding, w.shape[:3])):
-        dx = _conv3d_folded_input_grad(dy_x, w, padding, FOLD_Z_CHUNK)
+        dx = _conv3d_folded_input_grad(dy_x, w, padding, "auto")
     else:  # strided (the ResNet3D downsampling convs): XLA's transposed conv
         (dx,) = jax.vjp(lambda x_: _conv3d_folded_forward(x_, w, stride, padding), x)[1](dy_x)
     return dx, dw.astype(w.dtype)
