@@ -203,7 +203,10 @@ def _z_stacked(x: jax.Array, kz: int, sz: int, pz: int) -> jax.Array:
 FOLD_CHUNK_BYTES = 32 << 20
 """Target size of one chunk's z-stacked copy in :func:`_conv3d_folded`'s forward and input gradient (the weight
 gradient takes 4x that); the number of chunks is capped at :data:`FOLD_MAX_CHUNKS`. Small volumes run in one
-chunk (one 2-D conv), the released head's 3x3x3 128 -> 64 conv at 128x128x16 in 16."""
+chunk (one 2-D conv), the released head's 3x3x3 128 -> 64 conv at 128x128x16 in 16. The cost is compile time:
+the whole VoxDet-L train step at the released size compiles in ~110 s instead of ~58 s with one chunk per conv
+(``FOLD_MAX_CHUNKS = 1``), for no measured gain in its step time or peak RSS; the head's peak RSS falls 3.9 -> 3.3
+GB with the chunks (together with the chunked losses)."""
 FOLD_MAX_CHUNKS = 16
 
 
