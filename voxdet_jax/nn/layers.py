@@ -218,6 +218,17 @@ def _fold_z_chunk(x_shape, kz: int, itemsize: int, zo: int, budget: int = FOLD_C
     return max(1, budget // max(per_slice, 1), -(-zo // FOLD_MAX_CHUNKS))
 
 
+def _z_chunk_input(x: jax.Array, z0: int, z1: int, kz: int, sz: int, pz: int) -> jax.Array:
+    """The input z-slices that output slices ``z0 .. z1 - 1`` read (stride ``sz``, padding ``pz``), zero-padded
+    where they fall outside ``x``: ``(B, X, Y, (z1 - 1 - z0) * sz + kz, I)``."""
+    nz = x.shape[3]
+    lo, hi = z0 * sz - pz, (z1 - 1) * sz - pz + kz  # unpadded coordinates
+    xs = jax.lax.slice_in_dim(x, max(lo, 0), min(hi, nz), axis=3)
+    if lo < 0 or hi > nz:
+        xs = jnp.pad(xs, ((0, 0), (0, 0), (0, 0), (max(-lo, 0), max(hi - nz, 0)), (0, 0)))
+    return xs
+
+
 def _conv3d_folded_forward(x: jax.Array, w: jax.Array, stride, padding, z_chunk: int | str | None = None) -> jax.Array:
     """The folded 3-D conv, optionally ``z_chunk`` output z-slices at a time (one after the other).
 
@@ -238,12 +249,8 @@ def _conv3d_folded_forward(x: jax.Array, w: jax.Array, stride, padding, z_chunk:
     outs = []
     for z0 in range(0, zo, step):
         z1 = min(z0 + step, zo)
-        lo, hi = z0 * sz - pz, (z1 - 1) * sz - pz + kz  # input z range of these outputs, unpadded coordinates
         src = x if not outs else after(x, outs[-1])  # one chunk's copies alive at a time
-        xs = jax.lax.slice_in_dim(src, max(lo, 0), min(hi, nz), axis=3)
-        if lo < 0 or hi > nz:
-            xs = jnp.pad(xs, ((0, 0), (0, 0), (0, 0), (max(-lo, 0), max(hi - nz, 0)), (0, 0)))
-        stacked = _z_stacked(xs, kz, sz, 0)  # (B, X, Y, z1 - z0, kz*I)
+        stacked = _z_stacked(_z_chunk_input(src, z0, z1, kz, sz, pz), kz, sz, 0)  # (B, X, Y, z1 - z0, kz*I)
         folded = jnp.transpose(stacked, (0, 3, 1, 2, 4)).reshape(b * (z1 - z0), nx, ny, kz * ci)
         y = jax.lax.conv_general_dilated(
             folded,
@@ -273,18 +280,15 @@ def _conv3d_folded_weight_grad(
     kx, ky, kz, ci, co = w_shape
     px, py, pz = padding
     sz = stride[2]
-    nz = x.shape[3]
     xo, yo, zo = dy.shape[1], dy.shape[2], dy.shape[3]
     if z_chunk is None:
         z_chunk = _fold_z_chunk(x.shape, kz, x.dtype.itemsize, zo, 4 * FOLD_CHUNK_BYTES, (px, py))
     dw = None
     for z0 in range(0, zo, z_chunk):
         z1 = min(z0 + z_chunk, zo)
-        lo, hi = z0 * sz - pz, (z1 - 1) * sz - pz + kz  # input z range of these outputs, in unpadded coordinates
         # each chunk starts once the previous one is summed: one chunk's S alive at a time
         src = x if dw is None else after(x, dw)
-        xs = jax.lax.slice_in_dim(src, max(lo, 0), min(hi, nz), axis=3)
-        xs = jnp.pad(xs, ((0, 0), (px, px), (py, py), (max(-lo, 0), max(hi - nz, 0)), (0, 0)))
+        xs = jnp.pad(_z_chunk_input(src, z0, z1, kz, sz, pz), ((0, 0), (px, px), (py, py), (0, 0), (0, 0)))
         sp = _z_stacked(xs, kz, sz, 0)  # (B, X', Y', z1 - z0, kz*I)
         b, gx, gy, _, kc = sp.shape
         s2 = sp.reshape(-1, kc)
