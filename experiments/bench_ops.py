@@ -14,6 +14,11 @@ Cases (issue 3), float32, CPU unless JAX finds an accelerator:
   128) [B, X, Y, Z, C] at 6 grids of (1, 64, 64, 8, 3) (the head's aggregation size), zeros padding,
   align_corners=False, vs ``torch.nn.functional.grid_sample`` (6 calls each). Uses ``voxdet_jax.ops.sampling``;
   skipped with a JSON line saying so if that module is not there yet.
+* ``official_sampler``: the head's key/value sampling, ``sample_directions(f, offsets, sampler="official")`` at
+  f (1, 64, 64, 8, 128) and sigmoid offsets (1, 64, 64, 8, 6), forward+backward (grads w.r.t. f and the
+  offsets): ``jax_separable`` (the default impl: fixed axes as matmuls, 2-4 tap gather) and ``jax_grid_sample``
+  (the literal 8-tap grid_sample on the released grids) vs torch (``generate_grid`` + 6 ``F.grid_sample`` calls,
+  ``experiments/_torch_head.py``).
 * ``tpv``: ``tpv_project`` forward+backward at (1, 128, 128, 16, 128) vs a torch port of the official
   ``DensePooling`` (channel-first, as released).
 
@@ -27,7 +32,8 @@ warm-up/compile done); ``maxrss_mb`` is the process's lifetime peak RSS. Times: 
 which is far less sensitive than wall time to other processes sharing the CPUs. ``ratio_vs_live_ref`` = wall
 median / the live reference's wall median in the same run, ``cpu_ratio_vs_live_ref`` the same for CPU time.
 
-Usage: ``python experiments/bench_ops.py [--cases deform_fwd,deform_fwdbwd,grid_sample,tpv] [--repeats 7]``.
+Usage: ``python experiments/bench_ops.py [--cases deform_fwd,deform_fwdbwd,grid_sample,official_sampler,tpv]
+[--repeats 7]``.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ import time
 import numpy as np
 
 STATED_TORCHVISION = {"deform_fwd": 0.34, "deform_fwdbwd": 2.7}
-CASES = ("deform_fwd", "deform_fwdbwd", "grid_sample", "tpv")
+CASES = ("deform_fwd", "deform_fwdbwd", "grid_sample", "official_sampler", "tpv")
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -310,6 +316,63 @@ def run_grid_sample(impl: str, warmup: int, repeats: int) -> dict:
 
 
 # --------------------------------------------------------------------------------------------------------------------
+# official sampler (the head's direction sampling)
+
+
+def sampler_inputs(seed: int = 3):
+    rng = np.random.default_rng(seed)
+    f = rng.standard_normal((1, 64, 64, 8, 128), np.float32)  # (B, X, Y, Z, C)
+    off = (1.0 / (1.0 + np.exp(-rng.standard_normal((1, 64, 64, 8, 6))))).astype(np.float32)
+    r = rng.standard_normal((1, 6, 64, 64, 8, 128)).astype(np.float32)
+    return f, off, r
+
+
+def run_official_sampler(impl: str, warmup: int, repeats: int) -> dict:
+    f, off, r = sampler_inputs()
+    info: dict = {}
+    if impl.startswith("jax"):
+        jax = _jax_setup()
+        import jax.numpy as jnp
+
+        from voxdet_jax.ops.aggregation import sample_directions
+
+        fj, oj, rj = jnp.asarray(f), jnp.asarray(off), jnp.asarray(r)
+        which = impl.split("_", 1)[1]
+
+        def loss(f, o):
+            return jnp.sum(sample_directions(f, o, sampler="official", impl=which) * rj)
+
+        g = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+        fn = lambda: jax.block_until_ready(g(fj, oj))  # noqa: E731
+        info["device"] = str(jax.devices()[0])
+    else:
+        import torch
+        import torch.nn.functional as F
+
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        from _torch_head import generate_grid
+
+        ft = torch.from_numpy(f.transpose(0, 4, 1, 2, 3).copy()).requires_grad_(True)  # (N, C, X, Y, Z)
+        ot = torch.from_numpy(off.transpose(0, 4, 1, 2, 3).copy()).requires_grad_(True)  # (N, 6, X, Y, Z)
+        rt = torch.from_numpy(r.transpose(0, 1, 5, 2, 3, 4).copy())  # (N, 6, C, X, Y, Z)
+
+        def fn():
+            ft.grad = None
+            ot.grad = None
+            grids = generate_grid(ot)
+            tot = 0.0
+            for d in range(6):
+                s = F.grid_sample(ft, grids[d], mode="bilinear", padding_mode="zeros", align_corners=False)
+                tot = tot + (s * rt[:, d]).sum()
+            tot.backward()
+
+        info["torch_threads"] = torch.get_num_threads()
+    res = measure(fn, warmup, repeats)
+    res.update(info)
+    return res
+
+
+# --------------------------------------------------------------------------------------------------------------------
 # TPV projection
 
 
@@ -395,6 +458,8 @@ def plan(cases):
                 impls.insert(0, "torchvision")
         elif case == "grid_sample":
             impls = ["torch", "jax"]
+        elif case == "official_sampler":
+            impls = ["torch", "jax_separable", "jax_grid_sample"]
         elif case == "tpv":
             impls = ["torch", "jax"]
         else:
@@ -410,6 +475,8 @@ def run_one(case: str, impl: str, warmup: int, repeats: int) -> dict:
         if impl == "jax" and not _available("voxdet_jax.ops.sampling"):
             return {"skipped": "voxdet_jax.ops.sampling is not available yet"}
         res = run_grid_sample(impl, warmup, repeats)
+    elif case == "official_sampler":
+        res = run_official_sampler(impl, warmup, repeats)
     else:
         res = run_tpv(impl, warmup, repeats)
     return res

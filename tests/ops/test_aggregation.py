@@ -13,6 +13,7 @@ from conftest import torch_or_skip
 
 from voxdet_jax.ops.aggregation import (
     DIRECTIONS,
+    OFFICIAL_IMPLS,
     direction_attention,
     official_sampling_grids,
     sample_directions,
@@ -88,10 +89,11 @@ def test_official_grids_match_generate_grid(official):
     np.testing.assert_allclose(np.asarray(zero), fx["mid/grids_zero_offsets"], rtol=0, atol=1e-6)
 
 
-def test_official_sampler_matches_key_conv_input(official):
+@pytest.mark.parametrize("impl", OFFICIAL_IMPLS)
+def test_official_sampler_matches_key_conv_input(official, impl):
     fx = official("voxel_attention")
     x, off = cl(fx["in/x"]), cl(fx["in/offsets"])
-    s = jax.jit(lambda x, o: sample_directions(resize(x, scale_factor=0.5), o, sampler="official"))(x, off)
+    s = jax.jit(lambda x, o: sample_directions(resize(x, scale_factor=0.5), o, sampler="official", impl=impl))(x, off)
     b = x.shape[0]
     ref = fx["mid/key_conv:in"].reshape(b, 6, *fx["mid/key_conv:in"].shape[1:])  # index b * 6 + d
     np.testing.assert_allclose(np.moveaxis(np.asarray(s), -1, 2), ref, rtol=RTOL, atol=ATOL)
@@ -168,14 +170,18 @@ def test_full_voxel_attention_offset_gradient_float64(official):
 # --------------------------------------------------------------------------------------------------------------
 
 
-def test_official_sampler_axis_swap_quirk():
+@pytest.mark.parametrize("impl", OFFICIAL_IMPLS)
+def test_official_sampler_axis_swap_quirk(impl):
     """Zero offsets: voxel (i, j, k) samples (X, Y, Z) = (X*k/(Z-1) - .5, Y*j/(Y-1) - .5, Z*i/(X-1) - .5)."""
     rng = np.random.default_rng(0)
     nx, ny, nz = 5, 4, 3
     f = rng.standard_normal((1, nx, ny, nz, 2)).astype(np.float32)
-    s = np.asarray(sample_jit(f, np.zeros((1, nx, ny, nz, 6), np.float32)))
-    for d in range(6):  # zero offsets: every direction samples the same place
-        np.testing.assert_allclose(s[:, d], s[:, 0], atol=0)
+    s = np.asarray(sample_jit(f, np.zeros((1, nx, ny, nz, 6), np.float32), impl=impl))
+    # zero offsets: every direction samples the same place (bit-identical for the one 8-tap gather; the separable
+    # impl factors each axis group in its own order, so only up to float32 rounding)
+    tol = dict(atol=0) if impl == "grid_sample" else dict(rtol=1e-5, atol=1e-7)
+    for d in range(6):
+        np.testing.assert_allclose(s[:, d], s[:, 0], **tol)
     # (i, j, k) = (4, 3, 2) samples X = 5*2/2 - .5 = 4.5 (half outside), Y = 4*3/3 - .5 = 3.5, Z = 3*4/4 - .5 = 2.5
     want = 0.5 * 0.5 * 0.5 * f[0, 4, 3, 2]
     np.testing.assert_allclose(s[0, 0, 4, 3, 2], want, rtol=1e-5, atol=1e-6)
@@ -194,6 +200,38 @@ def test_official_grids_clamp_and_order():
     np.testing.assert_allclose(g[3, ..., 1], np.broadcast_to(want_y, (1, 3, 4, 5)), atol=1e-6)
     kk = np.arange(5)[None, None, None, :]
     np.testing.assert_allclose(g[3, ..., 2], np.broadcast_to(2 * kk / 4 - 1, (1, 3, 4, 5)), atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "shape,lo,hi",
+    [
+        ((1, 6, 5, 4, 3), 0.0, 1.0),
+        ((2, 4, 7, 2, 5), -0.3, 1.3),
+        ((1, 8, 8, 4, 16), 0.0, 1.0),
+        ((3, 2, 3, 5, 2), 0.0, 1.0),
+    ],
+)
+def test_official_separable_matches_grid_sample_with_gradients(shape, lo, hi):
+    """The factorised official sampler is grid_sample on the released grids: values, d/dfeatures, d/doffsets
+    (batch > 1, odd and unequal axes, offsets beyond [0, 1] that the grids clamp)."""
+    rng = np.random.default_rng(7)
+    f = rng.standard_normal(shape).astype(np.float32)
+    off = rng.uniform(lo, hi, shape[:4] + (6,)).astype(np.float32)
+    ct = rng.standard_normal((shape[0], 6) + shape[1:]).astype(np.float32)
+
+    def run(impl):
+        def loss(f, o):
+            return (sample_directions(f, o, sampler="official", impl=impl) * ct).sum()
+
+        out = jax.jit(lambda f, o: sample_directions(f, o, sampler="official", impl=impl))(f, off)
+        return out, jax.jit(jax.grad(loss, argnums=(0, 1)))(f, off)
+
+    (sa, (gfa, goa)), (sb, (gfb, gob)) = run("grid_sample"), run("separable")
+    np.testing.assert_allclose(np.asarray(sb), np.asarray(sa), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(gfb), np.asarray(gfa), rtol=1e-5, atol=1e-5)
+    scale = float(np.abs(np.asarray(goa)).max())
+    np.testing.assert_allclose(np.asarray(gob), np.asarray(goa), rtol=1e-4, atol=1e-5 * scale)
+    assert np.abs(np.asarray(goa)).max() > 0  # the offsets gradient is exercised, not all clamped away
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -266,7 +304,9 @@ def test_paper_sampler_size_one_axis():
         np.testing.assert_allclose(np.asarray(s), np_paper_sampler(f, off), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("sampler,impl", [("official", None), ("paper", "gather"), ("paper", "matrix")])
+@pytest.mark.parametrize(
+    "sampler,impl", [("official", "separable"), ("official", "grid_sample"), ("paper", "gather"), ("paper", "matrix")]
+)
 def test_bfloat16_features_keep_float32_positions(sampler, impl):
     rng = np.random.default_rng(6)
     f = rng.standard_normal((1, 6, 5, 4, 8)).astype(np.float32)
@@ -327,8 +367,12 @@ def test_errors():
         sample_directions(f, o, sampler="nearest")
     with pytest.raises(ValueError, match="impl must be"):
         sample_directions(f, o, sampler="paper", impl="scatter")
-    with pytest.raises(ValueError, match="only used by sampler='paper'"):
+    with pytest.raises(ValueError, match="impl must be one of .* for sampler='official'"):
         sample_directions(f, o, impl="gather")
+    with pytest.raises(ValueError, match="impl must be one of .* for sampler='paper'"):
+        sample_directions(f, o, sampler="paper", impl="separable")
+    with pytest.raises(ValueError, match=">= 2"):
+        sample_directions(np.zeros((1, 4, 1, 2, 3), np.float32), np.zeros((1, 4, 1, 2, 6), np.float32))
     with pytest.raises(ValueError, match="features must be floating"):
         sample_directions(f.astype(np.int32), o)
     q = np.zeros((1, 4, 4, 2, 3), np.float32)

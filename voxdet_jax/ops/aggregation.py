@@ -21,10 +21,11 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from voxdet_jax.ops.sampling import gather_combine, grid_sample
+from voxdet_jax.ops.sampling import gather_combine, grid_sample, linear_taps, source_coordinate
 
 __all__ = [
     "DIRECTIONS",
+    "OFFICIAL_IMPLS",
     "PAPER_IMPLS",
     "SAMPLERS",
     "direction_attention",
@@ -35,8 +36,10 @@ __all__ = [
 DIRECTIONS = ("x+", "x-", "y+", "y-", "z+", "z-")
 SAMPLERS = ("official", "paper")
 PAPER_IMPLS = ("gather", "matrix")
-# Default `paper` implementation, chosen by measured forward+backward time (see sample_directions' docstring).
+OFFICIAL_IMPLS = ("separable", "grid_sample")
+# Default implementations, chosen by measured forward+backward time (see sample_directions' docstring).
 DEFAULT_PAPER_IMPL = "gather"
+DEFAULT_OFFICIAL_IMPL = "separable"
 
 
 def _torch_clamp(v: jax.Array, lo: float, hi: float) -> jax.Array:
@@ -92,6 +95,91 @@ def official_sampling_grids(offsets: jax.Array) -> jax.Array:
     out = jnp.stack(grids, axis=0)
     chex.assert_shape(out, (6, b, nx, ny, nz, 3))
     return out
+
+
+def _fixed_axis_matrix(n_out: int, n_src: int, dtype) -> jax.Array:
+    """``(n_out, n_src)`` interpolation matrix of a released grid's NON-moving component.
+
+    Output voxel ``i`` on an axis of ``n_out`` voxels has the normalised coordinate ``2 i / (n_out - 1) - 1``
+    (``generate_grid``), which ``grid_sample(align_corners=False)`` reads on a source axis of ``n_src`` voxels --
+    a fixed fractional position (the ``N - 1`` vs ``N`` mismatch, and ``n_src != n_out`` for the swapped x / z).
+    Row ``i`` holds its two linear taps (zeros padding), computed with the same float ops as the grids.
+    """
+    c = jnp.arange(n_out, dtype=dtype)
+    g = 2.0 * c / float(n_out - 1) - 1.0
+    taps = linear_taps(source_coordinate(g, n_src, "zeros", False), n_src)
+    cols = jnp.arange(n_src, dtype=jnp.int32)
+    return sum(w[:, None] * (i[:, None] == cols).astype(dtype) for i, w in taps)
+
+
+def _official_separable(features: jax.Array, offsets: jax.Array, precision) -> jax.Array:
+    """``official`` sampler, factorised per axis (same numbers as ``grid_sample`` on the released grids).
+
+    Each released grid moves ONE component (direction ``d`` moves output axis ``a = d // 2``); the other two are
+    the voxel's own index, so their source positions are data-independent (:func:`_fixed_axis_matrix`). The
+    trilinear weight is a product over source axes, so ``grid_sample``'s 8-tap gather factors into
+
+    1. the fixed axes applied to the features as small dense matrices (``dot_general``; their VJP is matmuls),
+       giving one table per moving axis, and
+    2. a gather along the moving source axis (``2 - a``, the x / z swap): 2 taps for the x and y directions;
+       4 taps for the z directions, whose fixed out-x -> src-z taps stay in the gather (applying them to the
+       table would make it 8x the features).
+
+    So the VJP scatters 2 / 2 / 4 taps per sampled row instead of 8 (:func:`gather_combine`). Hand-written for
+    speed: features (1, 64, 64, 8, 128), value and gradients w.r.t. features and offsets on the 2-core CPU
+    (``experiments/bench_ops.py --cases official_sampler``, one run): 0.23 s vs 0.85 s for the literal
+    ``grid_sample`` (``impl="grid_sample"``, kept as the reference; the tests check that both agree, gradients
+    included) and 1.06 s for torch (``generate_grid`` + ``F.grid_sample``); peak RSS +0.43 GB vs +1.67 GB.
+    The tables are ``dot_general`` outputs in their natural layout, and the gather rows are indexed to match: XLA
+    fuses a transposed table into the gather that reads it, which is several times slower.
+    """
+    grids = official_sampling_grids(offsets)  # (6, B, X, Y, Z, 3); raises for an axis of size 1
+    b, nx, ny, nz, c = features.shape
+    sizes = (nx, ny, nz)
+    cdt = offsets.dtype  # coordinates in the grids' dtype (>= float32), values in the common dtype (grid_sample's)
+    dt = jnp.result_type(features.dtype, cdt)
+    f = features.astype(dt)
+    # Output axis a is read as source axis 2 - a (torch's grid component order): m[a] is (N_a, N_{2-a}).
+    m = [_fixed_axis_matrix(sizes[a], sizes[2 - a], cdt).astype(dt) for a in range(3)]
+
+    def resample(mat, t, axis):  # contract t's `axis` with mat's columns; output (mat rows, t's other axes)
+        return jax.lax.dot_general(mat, t, (((1,), (axis,)), ((), ())), precision=precision)
+
+    zx = resample(m[2], f, 1)  # (Z, B, Ys, Zs, C): out z -> src x
+    tables = (
+        resample(m[1], zx, 2),  # (Y, Z, B, Zs, C): x+/x- move along src z
+        resample(m[0], zx, 3),  # (X, Z, B, Ys, C): y+/y- move along src y
+        resample(m[1], f, 2),  # (Y, B, Xs, Zs, C): z+/z- move along src x; out x -> src z is gathered
+    )
+    shape = (b, nx, ny, nz)
+    bi, ii, jj, kk = (
+        jnp.arange(n, dtype=jnp.int32).reshape([n if q == a else 1 for q in range(4)]) for a, n in enumerate(shape)
+    )
+    # out x -> src z taps of the z directions (the rows of m[0]), as index / weight pairs
+    gx = 2.0 * jnp.arange(nx, dtype=cdt) / float(nx - 1) - 1.0
+    x_to_z = [
+        (i.reshape(1, nx, 1, 1), w.reshape(1, nx, 1, 1))
+        for i, w in linear_taps(source_coordinate(gx, nz, "zeros", False), nz)
+    ]
+    outs = []
+    for ax, table in enumerate(tables):
+        n_src = sizes[2 - ax]
+        idx_d, w_d = [], []
+        for d in (2 * ax, 2 * ax + 1):
+            moving = linear_taps(source_coordinate(grids[d, ..., ax], n_src, "zeros", False), n_src)
+            if ax == 0:
+                taps = [(((jj * nz + kk) * b + bi) * nz + i, w) for i, w in moving]
+            elif ax == 1:
+                taps = [(((ii * nz + kk) * b + bi) * ny + i, w) for i, w in moving]
+            else:
+                taps = [((((jj * b + bi) * nx + i) * nz + zi), w * zw) for zi, zw in x_to_z for i, w in moving]
+            idx_d.append(jnp.stack([jnp.broadcast_to(i, shape) for i, _ in taps], -1))
+            w_d.append(jnp.stack([jnp.broadcast_to(w, shape) for _, w in taps], -1))
+        k = idx_d[0].shape[-1]
+        idx = jnp.stack(idx_d, axis=1).reshape(-1, k)  # rows (b, d, x, y, z)
+        w = jnp.stack(w_d, axis=1).reshape(-1, k).astype(dt)
+        outs.append(gather_combine(table.reshape(-1, c), idx, w).reshape(b, 2, nx, ny, nz, c))
+    return jnp.concatenate(outs, axis=1).astype(features.dtype)
 
 
 def _paper_taps(offsets: jax.Array, sizes: tuple[int, int, int]):
@@ -180,13 +268,19 @@ def sample_directions(
           of the grid minus one (the same de-normalisation as ``generate_grid``, so ``s = 1`` spans the axis) --
           with linear interpolation between the two neighbouring voxels along ``a`` and zeros for taps outside
           ``[0, N_a - 1]`` (no clamping, no renormalisation).
-      impl: only for ``paper``: ``"gather"`` (2-tap row gather; its VJP is a scatter-add) or ``"matrix"`` (a
+      impl: for ``official``: ``"separable"`` (default; the fixed axes as small matmuls, then a 2-4 tap gather
+        along the moving axis -- see :func:`_official_separable`) or ``"grid_sample"`` (the literal
+        :func:`~voxdet_jax.ops.sampling.grid_sample` on :func:`official_sampling_grids`, 8-tap gather). Same
+        numbers up to float rounding; the separable one is ~4x faster forward+backward at the head's size
+        (``experiments/bench_ops.py --cases official_sampler``).
+        For ``paper``: ``"gather"`` (2-tap row gather; its VJP is a scatter-add) or ``"matrix"`` (a
         banded ``N_a × N_a`` interpolation matrix per line, applied with einsum; its VJP is matmuls -- no scatter,
         which should matter on GPU with jaxlib < 0.11.1, whose f32 scatter-add is a CAS loop; not measured on a
         GPU here). ``None`` picks ``DEFAULT_PAPER_IMPL = "gather"``, chosen by CPU numbers at features
         (1,64,64,8,128), medians of 7 on a loaded 2-core CPU: forward 0.26 s (gather) vs 0.63 s (matrix),
         forward+backward 0.93 s vs 0.93 s. Both are tested to agree, gradients included.
-      precision: matmul precision of the ``matrix`` impl (HIGHEST keeps the f32 weights exact).
+      precision: matmul precision of the ``matrix`` and ``separable`` impls (HIGHEST keeps the f32 weights
+        exact on accelerators; no effect on CPU).
 
     Returns:
       ``(B, 6, X, Y, Z, C)`` in ``features.dtype``, direction-major in DIRECTIONS order (torch's
@@ -206,21 +300,22 @@ def sample_directions(
         )
     if sampler not in SAMPLERS:
         raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
-    if impl is not None and sampler != "paper":
-        raise ValueError(f"impl is only used by sampler='paper', got impl={impl!r} with sampler={sampler!r}")
+    impls = OFFICIAL_IMPLS if sampler == "official" else PAPER_IMPLS
+    if impl is not None and impl not in impls:
+        raise ValueError(f"impl must be one of {impls} for sampler={sampler!r}, got impl={impl!r}")
     # Sampling positions are computed in at least float32 whatever the feature dtype (a bfloat16 coordinate on a
     # 64-voxel axis would be off by up to a quarter voxel); the sampled values come back in features.dtype.
     offsets = offsets.astype(jnp.promote_types(offsets.dtype, jnp.float32))
     b, nx, ny, nz, c = features.shape
     if sampler == "official":
+        if (DEFAULT_OFFICIAL_IMPL if impl is None else impl) == "separable":
+            return _official_separable(features, offsets, precision)
         grids = official_sampling_grids(offsets)  # (6, B, X, Y, Z, 3)
         # One grid_sample over the 6 grids stacked along the first output axis (same maths, one gather).
         g = jnp.moveaxis(grids, 0, 1).reshape(b, 6 * nx, ny, nz, 3)
         out = grid_sample(features, g, mode="bilinear", padding_mode="zeros", align_corners=False)
         return out.reshape(b, 6, nx, ny, nz, c)
     impl = DEFAULT_PAPER_IMPL if impl is None else impl
-    if impl not in PAPER_IMPLS:
-        raise ValueError(f"impl must be one of {PAPER_IMPLS}, got {impl!r}")
     if impl == "gather":
         return _paper_gather(features, offsets)
     return _paper_matrix(features, offsets, precision)

@@ -25,7 +25,7 @@ import numpy as np
 
 from voxdet_jax.ops.schedule import after
 
-__all__ = ["gather_combine", "grid_sample", "resize"]
+__all__ = ["gather_combine", "grid_sample", "linear_taps", "resize", "source_coordinate"]
 
 GRID_SAMPLE_MODES = ("bilinear", "nearest")
 PADDING_MODES = ("zeros", "border", "reflection")
@@ -118,8 +118,12 @@ def _reflect_coordinates(c: jax.Array, twice_low: int, twice_high: int) -> jax.A
     return jnp.where(even, extra + lo, span - extra + lo)
 
 
-def _source_coordinate(g: jax.Array, size: int, padding_mode: str, align_corners: bool) -> jax.Array:
-    """torch ``grid_sampler_compute_source_index``: unnormalise, then apply the padding's coordinate map."""
+def source_coordinate(g: jax.Array, size: int, padding_mode: str, align_corners: bool) -> jax.Array:
+    """torch ``grid_sampler_compute_source_index``: unnormalise, then apply the padding's coordinate map.
+
+    ``g``: normalised coordinates (any shape, float) along an axis of ``size`` voxels; returns the source voxel
+    coordinates (same shape and dtype) that :func:`linear_taps` turns into interpolation taps.
+    """
     if align_corners:
         c = (g + 1.0) / 2.0 * (size - 1)
     else:
@@ -140,6 +144,24 @@ def _check_float(name: str, a: jax.Array) -> None:
         raise ValueError(f"{name} must be a floating array, got dtype {a.dtype}")
 
 
+def linear_taps(c: jax.Array, size: int) -> list[tuple[jax.Array, jax.Array]]:
+    """The two linear-interpolation taps of source coordinates ``c`` on an axis of ``size`` voxels.
+
+    Returns ``[(i0, 1 - f), (i0 + 1, f)]`` with ``i0 = floor(c)``, ``f = c - i0``: int32 indices clipped into
+    ``[0, size - 1]`` and float weights that are 0 for a tap outside the axis (torch's zeros padding, no
+    renormalisation). The weights are differentiable w.r.t. ``c`` (``floor`` is not), as in torch's
+    ``grid_sampler`` backward.
+    """
+    i0 = jnp.floor(jax.lax.stop_gradient(c))
+    f = c - i0
+    taps = []
+    for off, wt in ((0, 1.0 - f), (1, f)):
+        i = i0 + off
+        ok = (i >= 0) & (i <= size - 1)
+        taps.append((jnp.clip(i, 0, size - 1).astype(jnp.int32), jnp.where(ok, wt, jnp.zeros_like(wt))))
+    return taps
+
+
 def _grid_sample_taps(grid, spatial, *, mode, padding_mode, align_corners):
     """Flat row indices ``(B, N, K)`` into ``(B*P, C)`` and weights ``(B, N, K)`` for every grid point."""
     b = grid.shape[0]
@@ -147,7 +169,7 @@ def _grid_sample_taps(grid, spatial, *, mode, padding_mode, align_corners):
     g = grid.reshape(b, -1, nd)
     n = g.shape[1]
     # torch: grid component 0 indexes the LAST spatial axis.
-    coords = [_source_coordinate(g[..., nd - 1 - a], spatial[a], padding_mode, align_corners) for a in range(nd)]
+    coords = [source_coordinate(g[..., nd - 1 - a], spatial[a], padding_mode, align_corners) for a in range(nd)]
     strides = [int(np.prod(spatial[a + 1 :], dtype=np.int64)) for a in range(nd)]
     p = int(np.prod(spatial, dtype=np.int64))
     base = (jnp.arange(b, dtype=jnp.int32) * p)[:, None]
@@ -164,17 +186,7 @@ def _grid_sample_taps(grid, spatial, *, mode, padding_mode, align_corners):
         return flat[..., None], w[..., None], n
 
     # (bi/tri)linear: per axis the two taps floor(c), floor(c) + 1 with weights 1 - f and f.
-    per_axis = []
-    for a in range(nd):
-        c = coords[a]
-        i0 = jnp.floor(jax.lax.stop_gradient(c))
-        f = c - i0
-        taps = []
-        for off, wt in ((0, 1.0 - f), (1, f)):
-            i = i0 + off
-            ok = (i >= 0) & (i <= spatial[a] - 1)
-            taps.append((jnp.clip(i, 0, spatial[a] - 1).astype(jnp.int32) * strides[a], jnp.where(ok, wt, 0.0)))
-        per_axis.append(taps)
+    per_axis = [[(i * strides[a], w) for i, w in linear_taps(coords[a], spatial[a])] for a in range(nd)]
     idx_list, w_list = [], []
     for corner in np.ndindex(*([2] * nd)):
         flat = base
