@@ -109,6 +109,34 @@ def test_folded_conv_z_chunks(stride, padding, z_chunk):
         np.testing.assert_allclose(np.asarray(got_dx), np.asarray(want_dx), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("n", [6, 4095, 5000, 5001])
+def test_matmul_tn_row_halves(n):
+    # a^T b as the batch of two row halves (even n >= 4096) or one GEMM, against float64
+    from voxdet_jax.nn.layers import _matmul_tn
+
+    rng = np.random.default_rng(6)
+    a = rng.standard_normal((n, 12)).astype(np.float32)
+    b = rng.standard_normal((n, 5)).astype(np.float32)
+    with jax.default_matmul_precision("highest"):
+        got = np.asarray(jax.jit(_matmul_tn)(a, b))
+    np.testing.assert_allclose(got, a.astype(np.float64).T @ b, rtol=1e-4, atol=1e-3)
+
+
+def test_folded_conv_weight_grad_with_row_halves():
+    # a chunk of >= 4096 padded-grid rows takes the two-halves GEMM in the weight gradient
+    from voxdet_jax.nn import layers
+
+    rng = np.random.default_rng(9)
+    x = jnp.asarray(rng.standard_normal((1, 40, 40, 4, 3)).astype(np.float32))
+    w = jnp.asarray(rng.standard_normal((3, 3, 3, 3, 2)).astype(np.float32))
+    y, vjp = jax.vjp(lambda w_: layers._conv3d_folded_forward(x, w_, (1, 1, 1), (1, 1, 1)), w)
+    dy = jnp.asarray(rng.standard_normal(y.shape).astype(np.float32))
+    with jax.default_matmul_precision("highest"):
+        (want,) = vjp(dy)
+        got = layers._conv3d_folded_weight_grad(x, dy, w.shape, (1, 1, 1), (1, 1, 1), z_chunk=4)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-3)
+
+
 def test_conv2d_groups_dilation_matches_torch():
     torch = torch_or_skip()
     tc = torch.nn.Conv2d(8, 4, 3, stride=2, padding=2, dilation=2, groups=4)

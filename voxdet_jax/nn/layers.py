@@ -264,6 +264,22 @@ def _conv3d_folded_forward(x: jax.Array, w: jax.Array, stride, padding, z_chunk:
     return jnp.transpose(y, (0, 2, 3, 1, 4))
 
 
+def _matmul_tn(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``a^T @ b`` for tall ``a (N, K)``, ``b (N, M)``: with an even ``N``, as a batch of the two row halves, summed.
+
+    Hand-written for speed: XLA:CPU runs the single GEMM with its small ``(K, M)`` output on few tiles and keeps
+    one of the 2 cores mostly idle; as a batch of 2, each core takes one half (the folded conv's weight gradient,
+    ``(84500, 384)^T @ (84500, 192)``: 68 ms vs 97 ms here). Same sums in two partial sums.
+    """
+    n = a.shape[0]
+    if n % 2 or n < 4096:
+        return jax.lax.dot_general(a, b, (((0,), (0,)), ((), ())))
+    halves = jax.lax.dot_general(
+        a.reshape(2, n // 2, a.shape[1]), b.reshape(2, n // 2, b.shape[1]), (((1,), (1,)), ((0,), (0,)))
+    )
+    return halves[0] + halves[1]
+
+
 def _conv3d_folded_weight_grad(
     x: jax.Array, dy: jax.Array, w_shape, stride, padding, z_chunk: int | None = None
 ) -> jax.Array:
@@ -302,7 +318,7 @@ def _conv3d_folded_weight_grad(
                 for j in range(ky)
             ]
             d = jnp.concatenate(shifted, axis=-1) if ky > 1 else shifted[0]  # (N', ky*O)
-            rows.append(jax.lax.dot_general(s2, d, (((0,), (0,)), ((), ()))))  # (kz*I, ky*O)
+            rows.append(_matmul_tn(s2, d))  # (kz*I, ky*O)
         part = jnp.stack(rows)
         dw = part if dw is None else dw + part
     dw = dw.reshape(kx, kz, ci, ky, co)
