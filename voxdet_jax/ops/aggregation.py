@@ -97,19 +97,22 @@ def official_sampling_grids(offsets: jax.Array) -> jax.Array:
     return out
 
 
-def _fixed_axis_matrix(n_out: int, n_src: int, dtype) -> jax.Array:
-    """``(n_out, n_src)`` interpolation matrix of a released grid's NON-moving component.
+def _fixed_axis_taps(n_out: int, n_src: int, dtype) -> list[tuple[jax.Array, jax.Array]]:
+    """The two linear taps ``(index (n_out,), weight (n_out,))`` of a released grid's NON-moving component.
 
     Output voxel ``i`` on an axis of ``n_out`` voxels has the normalised coordinate ``2 i / (n_out - 1) - 1``
     (``generate_grid``), which ``grid_sample(align_corners=False)`` reads on a source axis of ``n_src`` voxels --
-    a fixed fractional position (the ``N - 1`` vs ``N`` mismatch, and ``n_src != n_out`` for the swapped x / z).
-    Row ``i`` holds its two linear taps (zeros padding), computed with the same float ops as the grids.
+    a fixed fractional position (the ``N - 1`` vs ``N`` mismatch, and ``n_src != n_out`` for the swapped x / z),
+    computed with the same float ops as the grids; zeros padding.
     """
-    c = jnp.arange(n_out, dtype=dtype)
-    g = 2.0 * c / float(n_out - 1) - 1.0
-    taps = linear_taps(source_coordinate(g, n_src, "zeros", False), n_src)
+    g = 2.0 * jnp.arange(n_out, dtype=dtype) / float(n_out - 1) - 1.0
+    return linear_taps(source_coordinate(g, n_src, "zeros", False), n_src)
+
+
+def _fixed_axis_matrix(n_out: int, n_src: int, dtype) -> jax.Array:
+    """:func:`_fixed_axis_taps` as an ``(n_out, n_src)`` interpolation matrix (row ``i``: its two taps)."""
     cols = jnp.arange(n_src, dtype=jnp.int32)
-    return sum(w[:, None] * (i[:, None] == cols).astype(dtype) for i, w in taps)
+    return sum(w[:, None] * (i[:, None] == cols).astype(dtype) for i, w in _fixed_axis_taps(n_out, n_src, dtype))
 
 
 def _official_separable(features: jax.Array, offsets: jax.Array, precision) -> jax.Array:
@@ -156,11 +159,7 @@ def _official_separable(features: jax.Array, offsets: jax.Array, precision) -> j
         jnp.arange(n, dtype=jnp.int32).reshape([n if q == a else 1 for q in range(4)]) for a, n in enumerate(shape)
     )
     # out x -> src z taps of the z directions (the rows of m[0]), as index / weight pairs
-    gx = 2.0 * jnp.arange(nx, dtype=cdt) / float(nx - 1) - 1.0
-    x_to_z = [
-        (i.reshape(1, nx, 1, 1), w.reshape(1, nx, 1, 1))
-        for i, w in linear_taps(source_coordinate(gx, nz, "zeros", False), nz)
-    ]
+    x_to_z = [(i.reshape(1, nx, 1, 1), w.reshape(1, nx, 1, 1)) for i, w in _fixed_axis_taps(nx, nz, cdt)]
     outs = []
     for ax, table in enumerate(tables):
         n_src = sizes[2 - ax]
