@@ -23,6 +23,9 @@ Configurations (``--configs``, comma separated):
 * ``tiny_train_b1`` / ``tiny_train_b2`` (``tiny_synthetic``), ``tiny_train_b1_xla`` (``conv_impl="xla"``): the
   CPU preset's train step.
 
+``--conv-impl`` (default ``preset``: each preset's own, the released one's for the head rows) sets the 3-D conv
+implementation of every JAX configuration but ``tiny_train_b1_xla``.
+
 Each line: ``{"config", "conv_impl", "compile_s", "step_s" (median of --repeats), "steps_s", "peak_rss_gb",
 "ref_*", "ratio_*"}``; ``ref_*`` are the figures issue 4 gives for the released torch head on this CPU (forward
 ~6.6 s, forward+loss+backward ~25 s, 6.8 GB peak RSS), kept for comparison with that issue; the live torch rows are
@@ -108,6 +111,10 @@ def _head_bench(name: str, repeats: int, conv_impl: str) -> dict:
     from voxdet_jax.ops.voxnt import official_offsets, refine_labels_official, run_lengths
 
     remat = name.endswith("_remat")
+    if conv_impl == "preset":
+        from voxdet_jax.models.presets import get_preset
+
+        conv_impl = get_preset("voxdet_l_semantickitti").conv_impl
     head = VoxDetHead(128, 20, out_shape=(256, 256, 32), conv_impl=conv_impl, remat=remat, rngs=nnx.Rngs(0))
     head.eval()
     k1, k2 = jax.random.split(jax.random.key(0))
@@ -281,7 +288,9 @@ def _model_bench(name: str, repeats: int, conv_impl: str, points: int) -> dict:
         if name.endswith("_xla"):
             cfg = cfg.replace(conv_impl="xla")
     else:
-        cfg = get_preset("voxdet_l_semantickitti").replace(conv_impl=conv_impl, remat=name.endswith("_remat"))
+        cfg = get_preset("voxdet_l_semantickitti").replace(remat=name.endswith("_remat"))
+    if conv_impl != "preset" and not name.endswith("_xla"):
+        cfg = cfg.replace(conv_impl=conv_impl)
         batch = 1
     model = build_model(cfg)
     model.train()
@@ -390,7 +399,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--configs", default=",".join(ALL[:5]), help=f"comma separated, from {ALL + ('model_train',)}")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--conv-impl", default="fold", choices=("xla", "fold"))
+    ap.add_argument(
+        "--conv-impl",
+        default="preset",
+        choices=("preset", "xla", "fold", "winograd"),  # voxdet_jax.nn.layers.CONV_IMPLS (no jax import here)
+        help="3-D conv implementation of every configuration (preset: the preset's own; for the head rows, the "
+        "released preset's)",
+    )
     ap.add_argument("--points", type=int, default=100_000, help="LiDAR points of the released-size model step")
     ap.add_argument("--tiny-points", type=int, default=20_000, help="points per sample of the tiny preset")
     ap.add_argument("--max-rss-gb", type=float, default=18.0)

@@ -29,7 +29,7 @@ def _c2t(a):
     return np.transpose(np.asarray(a), (0, 4, 1, 2, 3))
 
 
-def _e2e_config(fx) -> VoxDetLiDARConfig:
+def _e2e_config(fx, conv_impl: str = "xla") -> VoxDetLiDARConfig:
     mc = fx["meta"]["model_cfg"]
     head = mc["pts_bbox_head"]
     c = mc["lidar_tokenizer"]["out_channels"]
@@ -42,14 +42,16 @@ def _e2e_config(fx) -> VoxDetLiDARConfig:
         occ_encoder_layers=tuple(mc["occ_encoder_backbone"]["local_aggregator"]["local_encoder_backbone"]["num_layer"]),
         num_inst_layer=head["num_inst_layer"],
         drop_path_rate=0.0,  # the fixture ran with DropPath disabled (deterministic train mode)
+        conv_impl=conv_impl,
     )
 
 
-@pytest.fixture(scope="module")
-def e2e():
-    """The fixture and the official-weights model, built abstractly (no random init) then filled strictly."""
+@pytest.fixture(scope="module", params=["xla", "winograd"])
+def e2e(request):
+    """The fixture and the official-weights model, built abstractly (no random init) then filled strictly; with the
+    plain 3-D convs and with the Winograd ones (``conv_impl="winograd"``, the released preset's)."""
     fx = load_fixture("voxdet_lidar_e2e")
-    m = nnx.eval_shape(lambda: build_model(_e2e_config(fx)))
+    m = nnx.eval_shape(lambda: build_model(_e2e_config(fx, request.param)))
     assert count_params(m) == fx["meta"]["n_params"] == 421_076
     load_torch_state_dict(m, state_dict_from_fixture(fx))  # strict: every key of the official tree, no extra
     pts = jnp.asarray(fx["in/points"][0])  # (1, 1, P, 6) -> (1, P, 6)

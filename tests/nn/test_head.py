@@ -43,7 +43,7 @@ def _check_param_grads(module, grads, fx, rtol=1e-4, rel_atol=1e-4):
             assert float(np.max(np.abs(gsd[k]))) < 1e-5 * max(floor, 1.0), k
 
 
-def _head_from_fixture(fx):
+def _head_from_fixture(fx, conv_impl="xla"):
     kw = fx["meta"]["kwargs"]
     m = VoxDetHead(
         kw["in_channels"][0],
@@ -51,6 +51,7 @@ def _head_from_fixture(fx):
         num_inst_layer=kw["num_inst_layer"],
         num_groups=kw["num_groups"],
         out_shape=kw["occ_size"],
+        conv_impl=conv_impl,
         rngs=nnx.Rngs(0),
     )
     load_torch_state_dict(m, state_dict_from_fixture(fx))
@@ -191,11 +192,13 @@ def test_vaa_parity_official(official):
     _check_param_grads(m, grads, fx)
 
 
+@pytest.mark.parametrize("conv_impl", ["xla", "winograd"])
 @pytest.mark.parametrize("name", ["voxdet_head", "voxdet_head_b2"])
-def test_head_parity_official(official, name):
-    """Batch 1 (all outputs, grads of every input and parameter) and batch 2 (offsets, losses, grad/reg_feat)."""
+def test_head_parity_official(official, name, conv_impl):
+    """Batch 1 (all outputs, grads of every input and parameter) and batch 2 (offsets, losses, grad/reg_feat), with
+    the plain 3-D convs and with the Winograd ones (the released-size benchmark's)."""
     fx = official(name)
-    m = _head_from_fixture(fx)
+    m = _head_from_fixture(fx, conv_impl)
     cls_feat = jnp.asarray(_t2c(fx["in/cls_feat"]))
     reg_feat = jnp.asarray(_t2c(fx["in/reg_feat"]))
     loss_fn = _head_loss(fx)
@@ -224,10 +227,18 @@ def test_head_parity_official(official, name):
         _check_param_grads(m, grads, fx)
 
 
-def test_occ_head_parity_official(official):
+@pytest.mark.parametrize("conv_impl", ["xla", "winograd"])
+def test_occ_head_parity_official(official, conv_impl):
     fx = official("occ_head")
     kw = fx["meta"]["kwargs"]
-    m = OccHead(kw["in_channels"][0], kw["out_channel"], num_groups=8, out_shape=kw["occ_size"], rngs=nnx.Rngs(0))
+    m = OccHead(
+        kw["in_channels"][0],
+        kw["out_channel"],
+        num_groups=8,
+        out_shape=kw["occ_size"],
+        conv_impl=conv_impl,
+        rngs=nnx.Rngs(0),
+    )
     load_torch_state_dict(m, state_dict_from_fixture(fx))
     x = jnp.asarray(_t2c(fx["in/x"]))
     target = jnp.asarray(fx["in/target"])

@@ -43,6 +43,30 @@ def test_conv3d_matches_torch(impl, stride, padding, k):
     np.testing.assert_allclose(y, _from_t(tc(_to_t(torch, x))), rtol=1e-5, atol=1e-5)
 
 
+def _conv3d_and_torch_grads(impl, shape, k, stride, padding, seed):
+    """A 5 -> 7 Conv3d with torch's weights: ``(conv, (y, dL/dx, dL/dparams), (torch y, torch x, torch conv))`` for
+    ``L = sum(y * g)`` with the same random ``g`` on both sides (torch's ``.grad`` filled)."""
+    torch = torch_or_skip()
+    tc = torch.nn.Conv3d(5, 7, k, stride=stride, padding=padding)
+    conv = Conv3d(5, 7, k, stride=stride, padding=padding, impl=impl, rngs=nnx.Rngs(0))
+    load_torch_state_dict(conv, tc.state_dict())
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal(shape).astype(np.float32)
+    xt = _to_t(torch, x).requires_grad_(True)
+    yt = tc(xt)
+    gt = rng.standard_normal(yt.shape).astype(np.float32)
+    (yt * torch.from_numpy(gt)).sum().backward()
+    graphdef, params = nnx.split(conv)
+
+    def loss(p, x):
+        y = nnx.merge(graphdef, p)(x)
+        return jnp.sum(y * jnp.asarray(np.moveaxis(gt, 1, -1))), y
+
+    with jax.default_matmul_precision("highest"):
+        (gp, gx), y = jax.jit(jax.grad(loss, argnums=(0, 1), has_aux=True))(params, jnp.asarray(x))
+    return conv, (y, gx, gp), (yt, xt, tc)
+
+
 @pytest.mark.parametrize("impl", ["xla", "fold"])
 @pytest.mark.parametrize(
     "stride,padding,k",
@@ -60,27 +84,69 @@ def test_conv3d_matches_torch(impl, stride, padding, k):
 def test_conv3d_gradients_match_torch(impl, stride, padding, k):
     """Input and weight gradients (``fold`` has a hand-written VJP for stride 1: per-z-tap input gradient, matmul
     weight gradient; the latter also for x/y stride 1)."""
-    torch = torch_or_skip()
-    tc = torch.nn.Conv3d(5, 7, k, stride=stride, padding=padding)
-    conv = Conv3d(5, 7, k, stride=stride, padding=padding, impl=impl, rngs=nnx.Rngs(0))
-    load_torch_state_dict(conv, tc.state_dict())
-    rng = np.random.default_rng(4)
-    x = rng.standard_normal((2, 9, 6, 5, 5)).astype(np.float32)
-    xt = _to_t(torch, x).requires_grad_(True)
-    yt = tc(xt)
-    gt = rng.standard_normal(yt.shape).astype(np.float32)
-    (yt * torch.from_numpy(gt)).sum().backward()
-    graphdef, params = nnx.split(conv)
-
-    def loss(p, x):
-        return jnp.sum(nnx.merge(graphdef, p)(x) * jnp.asarray(np.moveaxis(gt, 1, -1)))
-
-    with jax.default_matmul_precision("highest"):
-        gp, gx = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, jnp.asarray(x))
+    conv, (y, gx, gp), (yt, xt, tc) = _conv3d_and_torch_grads(impl, (2, 9, 6, 5, 5), k, stride, padding, seed=4)
     np.testing.assert_allclose(np.asarray(gx), _from_t(xt.grad), rtol=1e-4, atol=1e-4)
     w_t = np.transpose(np.asarray(gp["weight"][...]), (4, 3, 0, 1, 2))  # (kx,ky,kz,I,O) -> torch (O,I,kx,ky,kz)
     np.testing.assert_allclose(w_t, tc.weight.grad.numpy(), rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(np.asarray(gp["bias"][...]), tc.bias.grad.numpy(), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "shape,k,stride,padding,applies",
+    [
+        ((2, 7, 6, 8, 5), 3, 1, 1, True),
+        ((1, 5, 6, 4, 5), (1, 3, 3), 1, (0, 1, 1), True),
+        ((1, 6, 5, 6, 5), (3, 1, 3), 1, (1, 0, 1), True),
+        ((1, 6, 6, 2, 5), 3, 1, (2, 0, 1), True),  # x/y padding 0 .. k - 1
+        ((2, 7, 6, 5, 5), 3, 1, 1, False),  # odd Z: folded conv
+        ((1, 6, 6, 8, 5), 3, 2, 1, False),  # strided
+        ((1, 6, 6, 8, 5), 3, 1, (1, 1, 0), False),  # z padding 0
+    ],
+)
+def test_winograd_conv3d_matches_torch(shape, k, stride, padding, applies):
+    """``impl="winograd"``: output, input and weight gradients against torch; the shapes it does not cover fall
+    back to the folded conv."""
+    from voxdet_jax.nn.layers import winograd_z_applies
+
+    conv, (y, gx, gp), (yt, xt, tc) = _conv3d_and_torch_grads("winograd", shape, k, stride, padding, seed=7)
+    assert winograd_z_applies(shape, conv.kernel_size, conv.stride, conv.padding) is applies
+    np.testing.assert_allclose(np.asarray(y), _from_t(yt), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(gx), _from_t(xt.grad), rtol=1e-4, atol=1e-4)
+    w_t = np.transpose(np.asarray(gp["weight"][...]), (4, 3, 0, 1, 2))
+    np.testing.assert_allclose(w_t, tc.weight.grad.numpy(), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("nz", [8, 6])  # F(4, 3) and F(2, 3)
+def test_winograd_conv3d_float32_error(nz):
+    # float32 Winograd against a float64 direct sum: the transforms' reassociation stays at a few 1e-6 relative
+    from voxdet_jax.nn.layers import _conv3d_winograd_z, winograd_z_tile
+
+    assert winograd_z_tile(nz) == (4 if nz == 8 else 2)
+    rng = np.random.default_rng(10)
+    x = rng.standard_normal((1, 6, 5, nz, 48))
+    w = rng.standard_normal((3, 3, 3, 48, 8)) * 0.05
+    xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (1, 1), (0, 0)))
+    want = sum(
+        np.einsum("bxyzi,io->bxyzo", xp[:, i : i + 6, j : j + 5, k : k + nz], w[i, j, k])
+        for i in range(3)
+        for j in range(3)
+        for k in range(3)
+    )
+    got = np.asarray(_conv3d_winograd_z(jnp.asarray(x, jnp.float32), jnp.asarray(w, jnp.float32), (1, 1, 1)))
+    assert np.abs(got - want).max() <= 5e-6 * np.abs(want).max()
+
+
+def test_winograd_conv3d_bfloat16_and_errors():
+    # bfloat16 in, bfloat16 out, close to the float32 result at bfloat16 precision; an unknown impl is refused
+    rng = np.random.default_rng(8)
+    x = jnp.asarray(rng.standard_normal((1, 6, 6, 8, 16)).astype(np.float32))
+    conv = Conv3d(16, 8, 3, padding=1, impl="winograd", rngs=nnx.Rngs(0))
+    want = np.asarray(Conv3d(16, 8, 3, padding=1, impl="xla", rngs=nnx.Rngs(0))(x))
+    got = conv(x.astype(jnp.bfloat16))
+    assert got.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(got.astype(jnp.float32)), want, rtol=0, atol=0.05 * np.abs(want).max())
+    with pytest.raises(ValueError, match="impl must be one of"):
+        Conv3d(4, 4, 3, impl="winograd_xy", rngs=nnx.Rngs(0))
 
 
 @pytest.mark.parametrize("stride,padding", [((1, 1, 1), (1, 1, 1)), ((1, 1, 2), (1, 0, 1)), ((1, 1, 1), (0, 1, 0))])
@@ -250,6 +316,24 @@ def test_after_is_exact_and_keeps_dtypes():
         for k in tree:
             np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(tree[k]))
     assert after(tree, jnp.arange(3)) is tree  # integer cotangent: nothing to depend on
+
+
+def test_materialized_is_exact_and_differentiable():
+    from voxdet_jax.ops.schedule import materialized
+
+    tree = {
+        "a": jnp.array([1.0, jnp.nan, jnp.inf, -jnp.inf]),
+        "i": jnp.arange(3),
+        "b": jnp.full((2,), -1.5, jnp.bfloat16),
+    }
+    for t in (tree, {**tree, "a": jnp.arange(4.0)}):  # a non-finite first element takes the other branch
+        out = jax.jit(materialized)(t)
+        for k in t:
+            assert out[k].dtype == t[k].dtype
+            np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(t[k]))
+    g = jax.grad(lambda v: jnp.sum(materialized(v * v)))(jnp.arange(3.0))
+    np.testing.assert_array_equal(np.asarray(g), [0.0, 2.0, 4.0])
+    assert materialized({"i": jnp.arange(3)})["i"] is not None  # no floating leaf: returned as is
 
 
 def test_batch_norm_train_eval_and_running_stats():

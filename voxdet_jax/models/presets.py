@@ -20,6 +20,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from voxdet_jax.nn.layers import CONV_IMPLS
+
 __all__ = [
     "ABLATION_ROWS",
     "PRESETS",
@@ -31,7 +33,7 @@ __all__ = [
 
 SVE_MODES = ("decoupled", "shared", "reg", "cls", "none")
 _SAMPLERS = ("official", "paper")
-_CONV_IMPLS = ("xla", "fold")
+_CONV_IMPLS = CONV_IMPLS
 _DTYPES = ("float32", "bfloat16")
 
 
@@ -66,7 +68,8 @@ class VoxDetLiDARConfig:
       sampler: ``"official"`` / ``"paper"`` aggregation sampling.
       use_reg_branch, use_cls_aggregation, sve: ablation switches (module docstring).
       aux_head: build the auxiliary OccHead on the LSS-FPN output (training only).
-      conv_impl: ``"xla"`` / ``"fold"`` 3-D convolutions (same numbers; "fold" is faster on XLA:CPU).
+      conv_impl: ``"xla"`` / ``"fold"`` / ``"winograd"`` 3-D convolutions (the same numbers up to float32
+        rounding; "fold" and "winograd" are faster on XLA:CPU, see :class:`voxdet_jax.nn.layers.Conv`).
       dtype: compute dtype ``"float32"`` / ``"bfloat16"`` (parameters stay float32).
       remat: recompute activations in the backward pass (``jax.checkpoint``) per residual block and per head
         stage: less memory, more compute.
@@ -169,7 +172,9 @@ class VoxDetLiDARConfig:
         return dataclasses.replace(self, **overrides)
 
 
-_RELEASED = VoxDetLiDARConfig()
+# The released configuration, with the Winograd 3-D convs: the whole VoxDet-L train step (100k points, remat,
+# huge pages) measured step 105.6 s / compile 80 s / 15.3 GB vs 130 s / 117 s / 16.0 GB with "fold".
+_RELEASED = VoxDetLiDARConfig(conv_impl="winograd")
 
 # Ablation rows of the paper's table, as overrides of a base config (our reading; see the module docstring).
 ABLATION_ROWS: dict[str, dict[str, Any]] = {

@@ -28,7 +28,7 @@ class GeneralizedLSSFPN(nnx.Module):
       in_channels: channels of the input levels (released ``(128, 128, 128)``).
       out_channels: output channels (128).
       num_groups: GroupNorm groups (32 released).
-      conv_impl: ``"xla"`` / ``"fold"``.
+      conv_impl: ``"xla"`` / ``"fold"`` / ``"winograd"`` (see :class:`voxdet_jax.nn.layers.Conv`).
 
     ``__call__(feats)``: a list of ``(B, X_i, Y_i, Z_i, in_channels[i])`` from fine to coarse ->
     list ``[L_0, ..., L_{n-2}]`` of ``(B, X_i, Y_i, Z_i, out_channels)`` (VoxDetLiDAR keeps ``L_0``).

@@ -149,7 +149,10 @@ class VoxDetHead(nnx.Module):
         classification aggregation; the offsets are still regressed and returned).
       out_shape: label grid ``(X, Y, Z)`` the logits are trilinearly upsampled to (torch ``occ_size``).
       kernel_size, use_bias: of the VAA ``out_conv`` / convs (released 1, False).
-      conv_impl: ``"xla"`` or ``"fold"`` 3-D convs (numerically identical).
+      conv_impl: ``"xla"``, ``"fold"`` or ``"winograd"`` 3-D convs (the same numbers up to float32
+        rounding; :class:`voxdet_jax.nn.layers.Conv`). ``"winograd"`` (Winograd F(4, 3) along z for the 3x3x3
+        convs of both branches) is the released preset's: at the released size, forward+loss+backward with
+        remat 8.8 s vs 10.9 s with ``"fold"`` (one process, medians of 3).
       remat: recompute each aggregation layer in the backward pass (:func:`~voxdet_jax.nn.layers.remat_call`,
         i.e. ``jax.checkpoint``; the official ``with_cp``): same numbers, less memory (released size,
         forward+loss+backward, ``experiments/bench_model.py``: peak RSS 2.9 GB vs 5.9 GB, ~2-10% more time). The two conv branches are not recomputed: their saved activations are small next to re-running a

@@ -10,7 +10,7 @@ Weights are stored in the channel-last layout JAX wants: conv ``(k..., I // grou
 
 Hand-written rather than ``nnx.Conv`` / ``nnx.GroupNorm`` / ``nnx.BatchNorm`` for fidelity: torch's parameter
 names and init, GroupNorm's two-pass variance, BatchNorm's unbiased running variance with momentum 0.1, masked
-BatchNorm statistics over padded points, and a faster 3-D convolution on CPU (``impl="fold"``).
+BatchNorm statistics over padded points, and faster 3-D convolutions on CPU (``impl="fold"``, ``impl="winograd"``).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from voxdet_jax.ops.schedule import after
+from voxdet_jax.ops.schedule import after, materialized
 
 # ----------------------------------------------------------------------------------------------------------
 # layout transforms between torch and channel-last (used by porting)
@@ -84,6 +84,9 @@ def _tuple(v, n: int, name: str) -> tuple[int, ...]:
 # convolutions
 
 
+CONV_IMPLS = ("xla", "fold", "winograd")
+
+
 class Conv(nnx.Module):
     """N-d convolution, channel-last, torch ``nn.ConvNd`` semantics (zero padding, groups, dilation).
 
@@ -96,7 +99,10 @@ class Conv(nnx.Module):
         (mmcv ConvModule: normal with std sqrt(2/fan_out), bias 0).
       impl: 3-D only. ``"xla"`` = ``lax.conv_general_dilated`` on the 5-D input; ``"fold"`` = the kz taps
         stacked into channels and Z folded into the batch, one 2-D convolution (same numbers; on XLA:CPU its
-        backward pass is much faster than the 3-D one). Groups and dilation need ``"xla"``.
+        backward pass is much faster than the 3-D one); ``"winograd"`` = Winograd F(2, 3) along z for the convs
+        with a z kernel of 3 (stride 1, z padding 1, even Z; :func:`_conv3d_winograd_z`: 2/3 of the multiply-adds,
+        the same numbers up to float32 reassociation), ``"fold"`` for the others. Groups and dilation run as
+        ``"xla"`` whatever the impl.
 
     Input ``(B, *spatial, in_channels)`` -> ``(B, *spatial_out, out_channels)``.
     torch counterpart: ``nn.Conv2d`` / ``nn.Conv3d`` (weight ``(O, I/groups, k...)`` there).
@@ -127,8 +133,8 @@ class Conv(nnx.Module):
             raise ValueError(
                 f"in_channels ({in_channels}) and out_channels ({out_channels}) must be divisible by groups ({groups})"
             )
-        if impl not in ("xla", "fold"):
-            raise ValueError(f"impl must be 'xla' or 'fold', got {impl!r}")
+        if impl not in CONV_IMPLS:
+            raise ValueError(f"impl must be one of {CONV_IMPLS}, got {impl!r}")
         self.ndim = ndim
         self.in_channels = in_channels
         self.out_channels = out_channels
@@ -166,7 +172,13 @@ class Conv(nnx.Module):
             y = (x.reshape(-1, self.in_channels) @ w.reshape(self.in_channels, self.out_channels)).reshape(
                 x.shape[:-1] + (self.out_channels,)
             )
-        elif self.impl == "fold" and self.ndim == 3 and self.groups == 1 and self.dilation == (1, 1, 1):
+        elif (
+            self.impl == "winograd"
+            and self.ndim == 3
+            and winograd_z_applies(x.shape, self.kernel_size, self.stride, self.padding, self.groups, self.dilation)
+        ):
+            y = _conv3d_winograd_z(x, w, self.padding)
+        elif self.impl in ("fold", "winograd") and self.ndim == 3 and self.groups == 1 and self.dilation == (1, 1, 1):
             y = _conv3d_folded(x, w, self.stride, self.padding)
         else:
             spec = {2: ("NHWC", "HWIO", "NHWC"), 3: ("NDHWC", "DHWIO", "NDHWC"), 1: ("NWC", "WIO", "NWC")}
@@ -375,6 +387,172 @@ def _conv3d_folded_bwd(stride, padding, res, dy):
 
 
 _conv3d_folded.defvjp(_conv3d_folded_fwd, _conv3d_folded_bwd)
+
+
+# Winograd F(m, 3) transforms (Lavin & Gray 2016; interpolation points 0, 1, -1, infinity, plus 2, -2 for m = 4):
+# input B^T (m+2, m+2), kernel G (m+2, 3), output A^T (m, m+2).
+_WINOGRAD = {
+    2: (
+        ((1, 0, -1, 0), (0, 1, 1, 0), (0, -1, 1, 0), (0, 1, 0, -1)),
+        ((1, 0, 0), (1 / 2, 1 / 2, 1 / 2), (1 / 2, -1 / 2, 1 / 2), (0, 0, 1)),
+        ((1, 1, 1, 0), (0, 1, -1, -1)),
+    ),
+    4: (
+        (
+            (4, 0, -5, 0, 1, 0),
+            (0, -4, -4, 1, 1, 0),
+            (0, 4, -4, -1, 1, 0),
+            (0, -2, -1, 2, 1, 0),
+            (0, 2, -1, -2, 1, 0),
+            (0, 4, 0, -5, 0, 1),
+        ),
+        (
+            (1 / 4, 0, 0),
+            (-1 / 6, -1 / 6, -1 / 6),
+            (-1 / 6, 1 / 6, -1 / 6),
+            (1 / 24, 1 / 12, 1 / 6),
+            (1 / 24, -1 / 12, 1 / 6),
+            (0, 0, 1),
+        ),
+        ((1, 1, 1, 1, 1, 0), (0, 1, -1, 2, -2, 0), (0, 1, 1, 4, 4, 0), (0, 1, -1, 8, -8, 1)),
+    ),
+}
+
+
+def winograd_z_tile(nz: int) -> int | None:
+    """Output z-slices per Winograd tile for a Z of ``nz``: 4 (F(4, 3)) when ``nz % 4 == 0``, 2 (F(2, 3)) when
+    ``nz`` is even, else ``None`` (no Winograd)."""
+    return 4 if nz % 4 == 0 else 2 if nz % 2 == 0 else None
+
+
+def winograd_z_applies(x_shape, kernel_size, stride, padding, groups=1, dilation=(1, 1, 1)) -> bool:
+    """Whether :func:`_conv3d_winograd_z` computes this 3-D conv: z kernel 3 with z padding 1, stride 1, even Z,
+    x/y padding at most kernel - 1, no groups or dilation (``Conv(impl="winograd")`` uses ``"fold"`` otherwise)."""
+    return (
+        len(kernel_size) == 3
+        and kernel_size[2] == 3
+        and padding[2] == 1
+        and tuple(stride) == (1, 1, 1)
+        and winograd_z_tile(x_shape[3]) is not None
+        and all(p <= k - 1 for p, k in zip(padding[:2], kernel_size[:2]))
+        and groups == 1
+        and tuple(dilation) == (1, 1, 1)
+    )
+
+
+def _combine(coefs, terms: list[jax.Array]) -> jax.Array:
+    """``sum_i coefs[i] * terms[i]``, skipping zero coefficients and multiplying only where ``|c| != 1``."""
+    out = None
+    for c, t in zip(coefs, terms):
+        if c == 0:
+            continue
+        v = t if c == 1 else -t if c == -1 else t * jnp.asarray(c, t.dtype)
+        out = v if out is None else out + v
+    return out
+
+
+def _winograd_input_tiles(x: jax.Array, m: int) -> list[jax.Array]:
+    """Winograd F(m, 3) input transform along z: ``(B, X, Y, Z, I)`` -> ``m + 2`` tiles ``(B, Z/m, X, Y, I)``.
+
+    Tile ``i`` is ``sum_k B^T[i, k] d_k`` with ``d_k`` the z-padded input at ``m t + k`` (``t`` the output tile).
+    z moves to the front so each tile is a batch of (X, Y) planes for a 2-D conv.
+    """
+    bt = _WINOGRAD[m][0]
+    nz = x.shape[3]
+    xp = jnp.pad(jnp.transpose(x, (0, 3, 1, 2, 4)), ((0, 0), (1, 1), (0, 0), (0, 0), (0, 0)))
+    d = [jax.lax.slice_in_dim(xp, k, k + nz - m + 1, stride=m, axis=1) for k in range(m + 2)]
+    return [_combine(row, d) for row in bt]
+
+
+def _winograd_weight_tiles(w: jax.Array, m: int) -> list[jax.Array]:
+    """Winograd F(m, 3) kernel transform along z: ``(kx, ky, 3, I, O)`` -> ``m + 2`` kernels ``G g``
+    ``(kx, ky, I, O)``."""
+    g = [w[:, :, k] for k in range(3)]
+    return [_combine(row, g) for row in _WINOGRAD[m][1]]
+
+
+def _conv3d_winograd_z_forward(x: jax.Array, w: jax.Array, padding) -> jax.Array:
+    """``x (B, X, Y, Z, I)``, ``w (kx, ky, 3, I, O)``, stride 1, z padding 1 -> ``(B, X', Y', Z, O)``.
+
+    ``m + 2`` 2-D convs over (X, Y) (the tiles' z in the batch), ``p_i = conv(u_i, G g)_i``, then the output
+    transform: output z ``m t + j`` is ``sum_i A^T[j, i] p_i``.
+    """
+    b, nx, ny, nz, _ = x.shape
+    m = winograd_z_tile(nz)
+    p = []
+    for u, g in zip(_winograd_input_tiles(x, m), _winograd_weight_tiles(w, m)):
+        y = jax.lax.conv_general_dilated(
+            u.reshape(b * (nz // m), nx, ny, u.shape[-1]),
+            g,
+            window_strides=(1, 1),
+            padding=[(padding[0], padding[0]), (padding[1], padding[1])],
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        )
+        p.append(y.reshape(b, nz // m, *y.shape[1:]))
+    y = jnp.stack([_combine(row, p) for row in _WINOGRAD[m][2]], axis=2)  # (B, Z/m, m, X', Y', O)
+    return jnp.transpose(y.reshape(b, nz, *y.shape[3:]), (0, 2, 3, 1, 4))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _conv3d_winograd_z(x: jax.Array, w: jax.Array, padding) -> jax.Array:
+    """3-D conv with a z kernel of 3 (stride 1, z padding 1, even Z) by Winograd F(m, 3) along z.
+
+    Every tile of ``m`` output z-slices (``m = 4`` when 4 divides Z, else 2; :func:`winograd_z_tile`) takes
+    ``m + 2`` 2-D (kx x ky) convs of transformed inputs instead of the ``3 m`` of the direct sum over the z
+    taps: 1/2 of the multiply-adds of :func:`_conv3d_folded` for F(4, 3), 2/3 for F(2, 3). Exact in exact
+    arithmetic; in float32 the transforms reassociate the sums (F(4, 3) with coefficients up to 8 and 1/24):
+    at (1,16,16,16,64) -> 32 against a float64 reference, max / rms error 2.0e-5 / 2.0e-6 for F(4, 3), 4.9e-6 /
+    7.7e-7 for F(2, 3), 9.0e-6 / 7.2e-7 for the folded conv (outputs up to 10). The tests compare it with torch,
+    gradients included, at the parity tolerances of the fold and XLA convs.
+
+    Hand-written for speed: at (1,128,128,16,128) -> 64, 3x3x3, conv + GroupNorm + ReLU forward and backward
+    measured 1.64 s with F(4, 3), 2.05 s with F(2, 3), 3.08 s with ``"fold"`` on the 2-core CPU (one process,
+    medians of 4; the VoxDet head's conv branches).
+
+    Custom VJP: the input gradient is the same Winograd conv of ``dy`` with the flipped, in/out-swapped kernel
+    (padding ``k - 1 - p``); the weight gradient is Winograd too: the ``m + 2`` weight gradients of the 2-D convs
+    (:func:`_conv3d_folded_weight_grad` with a z kernel of 1) against ``A dy`` (the transposed output
+    transform), mapped back through ``G^T``. The residual is ``x``; its tiles are recomputed in the backward pass.
+    """
+    return _conv3d_winograd_z_forward(x, w, padding)
+
+
+def _conv3d_winograd_z_fwd(x, w, padding):
+    return _conv3d_winograd_z_forward(x, w, padding), (x, w)
+
+
+def _conv3d_winograd_z_bwd(padding, res, dy):
+    x, w = after(res, dy)  # as in _conv3d_folded_bwd: the tiles of x are recomputed here, not kept from the forward
+    b, nx, ny, nz, ci = x.shape
+    kx, ky, _, _, co = w.shape
+    m = winograd_z_tile(nz)
+    bt, g, at = _WINOGRAD[m]
+    xo, yo = dy.shape[1], dy.shape[2]
+    # dy once into its own buffer: the (m + 2) x kx x ky shifted copies below would each recompute its producer
+    # (typically a GroupNorm backward) otherwise
+    dyt = materialized(jnp.transpose(dy, (0, 3, 1, 2, 4)).reshape(b, nz // m, m, xo, yo, co))
+    dys = [dyt[:, :, j] for j in range(m)]
+    dp = [_combine(col, dys) for col in zip(*at)]  # A dy: the cotangent of each 2-D conv's output
+    dg = []
+    for u, dpi in zip(_winograd_input_tiles(x, m), dp):
+        u = after(u, dg[-1]) if dg else u  # one tile's copies alive at a time
+        grad = _conv3d_folded_weight_grad(
+            u.reshape(b * (nz // m), nx, ny, 1, ci),
+            dpi.reshape(b * (nz // m), xo, yo, 1, co),
+            (kx, ky, 1, ci, co),
+            (1, 1, 1),
+            (padding[0], padding[1], 0),
+            z_chunk=1,
+        )
+        dg.append(grad[:, :, 0])
+    dw = jnp.stack([_combine(col, dg) for col in zip(*g)], axis=2)  # G^T: back to the 3 z taps
+    w_t = jnp.flip(w, (0, 1, 2)).transpose(0, 1, 2, 4, 3)
+    pad_t = (kx - 1 - padding[0], ky - 1 - padding[1], 1)
+    dx = _conv3d_winograd_z_forward(after(dy, dw), w_t, pad_t)
+    return dx, dw.astype(w.dtype)
+
+
+_conv3d_winograd_z.defvjp(_conv3d_winograd_z_fwd, _conv3d_winograd_z_bwd)
 
 
 class Conv2d(Conv):

@@ -49,7 +49,7 @@ class BasicBlock3D(nnx.Module):
         else ``"bn"`` / ``"gn"``: a ``ConvModule(Conv3d 3x3x3, stride, norm, act=None)`` shortcut.
       num_groups: GroupNorm groups of a ``"gn"`` downsample.
       drop_path: drop-path rate of the residual branch (0 = identity).
-      conv_impl: ``"xla"`` / ``"fold"`` (see :class:`voxdet_jax.nn.layers.Conv`).
+      conv_impl: ``"xla"`` / ``"fold"`` / ``"winograd"`` (see :class:`voxdet_jax.nn.layers.Conv`).
 
     Input ``(B, X, Y, Z, in_channels)`` -> ``(B, ceil(X/s), ceil(Y/s), ceil(Z/s), out_channels)``.
     Torch keys: ``conv1.conv.weight``, ``conv1.bn.*``, ``conv2.conv.weight``, ``conv2.bn.*``,
@@ -103,7 +103,7 @@ class ResNet3D(nnx.Module):
       drop_path_rate: max drop-path rate (``0.3``), schedule :func:`drop_path_rates`.
       norm: the stage-downsample norm, ``"bn"`` (``voxel_backbone``) or ``"gn"`` (``local_encoder_backbone``).
       num_groups: GroupNorm groups for ``norm="gn"`` (32 released).
-      conv_impl: ``"xla"`` / ``"fold"``.
+      conv_impl: ``"xla"`` / ``"fold"`` / ``"winograd"``.
       remat: wrap each block in ``jax.checkpoint`` (recompute activations in the backward pass: less memory).
 
     ``x (B, X, Y, Z, in_channels)`` -> list of stage outputs, e.g. released at 128x128x16:

@@ -53,7 +53,8 @@ class SpatiallyDecoupledFPN(nnx.Module):
         ``tpv_reg`` must equal it). ``tpv_cls=tpv_reg=False`` with ``share_fpn=True`` is a plain LSS-FPN.
       tpv_kernel_size: ``kernel_size`` of the TPV plane 1x1 convs (released 1).
       tpv_down_ratio: TPV ``mid_channels = int(out_channels // tpv_down_ratio)`` (released 1.0).
-      conv_impl: ``"xla"`` or ``"fold"`` 3-D conv implementation (numerically identical).
+      conv_impl: ``"xla"``, ``"fold"`` or ``"winograd"`` 3-D conv implementation (see
+        :class:`voxdet_jax.nn.layers.Conv`).
       remat: recompute each TPV module and each lateral and fpn conv in the backward pass
         (:func:`~voxdet_jax.nn.layers.remat_call`): less activation memory, same numbers.
       rngs: parameter RNG.

@@ -104,7 +104,8 @@ class TPVDecoupleModule(nnx.Module):
       num_groups: GroupNorm groups of ``gn_*`` and ``fuse_gn`` (torch ``gn_groups``).
       use_bias: bias of ``weights_conv`` (torch ``use_bias``; False in every released config).
       adaptive_pooling: softmax-weighted projection (True, released) or plain means (no ``weights_conv``).
-      conv_impl: ``"xla"`` or ``"fold"`` for the 3-D convs (numerically identical; see ``Conv``).
+      conv_impl: ``"xla"``, ``"fold"`` or ``"winograd"`` for the 3-D convs (the same numbers up to float
+        rounding; see :class:`voxdet_jax.nn.layers.Conv`).
       rngs: parameter RNG.
 
     ``__call__(x (B, X, Y, Z, C)) -> (B, X, Y, Z, C)`` in ``x.dtype``.
