@@ -173,7 +173,8 @@ class VoxDetLiDARConfig:
 
 
 # The released configuration, with the Winograd 3-D convs: the whole VoxDet-L train step (100k points, remat,
-# huge pages) measured step 105.6 s / compile 80 s / 15.3 GB vs 130 s / 117 s / 16.0 GB with "fold".
+# huge pages, experiments/bench_model.py) measured step 84.1 s / compile 92 s / peak RSS 15.7 GB vs 132.0 s /
+# 105 s / 15.8 GB with "fold" (one session, back to back).
 _RELEASED = VoxDetLiDARConfig(conv_impl="winograd")
 
 # Ablation rows of the paper's table, as overrides of a base config (our reading; see the module docstring).
