@@ -23,8 +23,8 @@ Configurations (``--configs``, comma separated):
 * ``tiny_train_b1`` / ``tiny_train_b2`` (``tiny_synthetic``), ``tiny_train_b1_xla`` (``conv_impl="xla"``): the
   CPU preset's train step.
 
-``--conv-impl`` (default ``preset``: each preset's own, the released one's for the head rows) sets the 3-D conv
-implementation of every JAX configuration but ``tiny_train_b1_xla``.
+``--conv-impl`` (default ``winograd``, the fastest here; ``preset``: each preset's own, the released one's for the
+head rows) sets the 3-D conv implementation of every JAX configuration but ``tiny_train_b1_xla``.
 
 Each line: ``{"config", "conv_impl", "compile_s", "step_s" (median of --repeats), "steps_s", "peak_rss_gb",
 "ref_*", "ratio_*"}``; ``ref_*`` are the figures issue 4 gives for the released torch head on this CPU (forward
@@ -401,10 +401,10 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument(
         "--conv-impl",
-        default="preset",
+        default="winograd",
         choices=("preset", "xla", "fold", "winograd"),  # voxdet_jax.nn.layers.CONV_IMPLS (no jax import here)
-        help="3-D conv implementation of every configuration (preset: the preset's own; for the head rows, the "
-        "released preset's)",
+        help="3-D conv implementation of every JAX configuration but tiny_train_b1_xla (preset: the preset's own; "
+        "for the head rows, the released preset's)",
     )
     ap.add_argument("--points", type=int, default=100_000, help="LiDAR points of the released-size model step")
     ap.add_argument("--tiny-points", type=int, default=20_000, help="points per sample of the tiny preset")

@@ -16,7 +16,7 @@ def _abstract_params(cfg):
 def test_released_param_counts():
     """Spec §4.8: 22,084,900 trainable parameters with the aux head, 21,862,308 without."""
     cfg = get_preset("voxdet_l_semantickitti")
-    assert cfg == VoxDetLiDARConfig(conv_impl="winograd")  # the defaults, with the faster convs
+    assert cfg == VoxDetLiDARConfig()
     assert cfg.feature_shape == (128, 128, 16) and cfg.offset_shape == (64, 64, 8)
     assert _abstract_params(cfg) == 22_084_900
     assert _abstract_params(cfg.replace(aux_head=False)) == 21_862_308

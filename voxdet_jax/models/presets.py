@@ -69,7 +69,8 @@ class VoxDetLiDARConfig:
       use_reg_branch, use_cls_aggregation, sve: ablation switches (module docstring).
       aux_head: build the auxiliary OccHead on the LSS-FPN output (training only).
       conv_impl: ``"xla"`` / ``"fold"`` / ``"winograd"`` 3-D convolutions (the same numbers up to float32
-        rounding; "fold" and "winograd" are faster on XLA:CPU, see :class:`voxdet_jax.nn.layers.Conv`).
+        rounding; "fold" and "winograd" are written for XLA:CPU, where "winograd" is the fastest for the
+        released model, see :class:`voxdet_jax.nn.layers.Conv`).
       dtype: compute dtype ``"float32"`` / ``"bfloat16"`` (parameters stay float32).
       remat: recompute activations in the backward pass (``jax.checkpoint``) per residual block and per head
         stage: less memory, more compute.
@@ -172,10 +173,11 @@ class VoxDetLiDARConfig:
         return dataclasses.replace(self, **overrides)
 
 
-# The released configuration, with the Winograd 3-D convs: the whole VoxDet-L train step (100k points, remat,
-# huge pages, experiments/bench_model.py) measured step 84.1 s / compile 92 s / peak RSS 15.7 GB vs 132.0 s /
-# 105 s / 15.8 GB with "fold" (one session, back to back).
-_RELEASED = VoxDetLiDARConfig(conv_impl="winograd")
+# The released configuration. Its convs stay "xla" (portable; cuDNN on a GPU): on a CPU pass
+# conv_impl="winograd" -- the whole VoxDet-L train step (100k points, remat, huge pages,
+# experiments/bench_model.py) measured step 84.1 s / compile 92 s / peak RSS 15.7 GB with it vs 132.0 s / 105 s /
+# 15.8 GB with "fold" (one session, back to back); not measured on a GPU.
+_RELEASED = VoxDetLiDARConfig()
 
 # Ablation rows of the paper's table, as overrides of a base config (our reading; see the module docstring).
 ABLATION_ROWS: dict[str, dict[str, Any]] = {

@@ -151,7 +151,7 @@ class VoxDetHead(nnx.Module):
       kernel_size, use_bias: of the VAA ``out_conv`` / convs (released 1, False).
       conv_impl: ``"xla"``, ``"fold"`` or ``"winograd"`` 3-D convs (the same numbers up to float32
         rounding; :class:`voxdet_jax.nn.layers.Conv`). ``"winograd"`` (Winograd F(4, 3) along z for the 3x3x3
-        convs of both branches) is the released preset's: at the released size, forward+loss+backward with
+        convs of both branches) is the fastest on a CPU: at the released size, forward+loss+backward with
         remat 8.8 s vs 10.9 s with ``"fold"`` (one process, medians of 3).
       remat: recompute each aggregation layer in the backward pass (:func:`~voxdet_jax.nn.layers.remat_call`,
         i.e. ``jax.checkpoint``; the official ``with_cp``): same numbers, less memory (released size,
