@@ -99,9 +99,10 @@ class Conv(nnx.Module):
         (mmcv ConvModule: normal with std sqrt(2/fan_out), bias 0).
       impl: 3-D only. ``"xla"`` = ``lax.conv_general_dilated`` on the 5-D input; ``"fold"`` = the kz taps
         stacked into channels and Z folded into the batch, one 2-D convolution (same numbers; on XLA:CPU its
-        backward pass is much faster than the 3-D one); ``"winograd"`` = Winograd F(2, 3) along z for the convs
-        with a z kernel of 3 (stride 1, z padding 1, even Z; :func:`_conv3d_winograd_z`: 2/3 of the multiply-adds,
-        the same numbers up to float32 reassociation), ``"fold"`` for the others. Groups and dilation run as
+        backward pass is much faster than the 3-D one); ``"winograd"`` = Winograd along z for the convs with a z
+        kernel of 3 (stride 1, z padding 1, even Z; :func:`_conv3d_winograd_z`: F(4, 3) with 1/2 of the
+        multiply-adds where 4 divides Z, else F(2, 3) with 2/3; the same numbers up to float32 reassociation),
+        ``"fold"`` for the others. Groups and dilation run as
         ``"xla"`` whatever the impl.
 
     Input ``(B, *spatial, in_channels)`` -> ``(B, *spatial_out, out_channels)``.
