@@ -289,9 +289,9 @@ def _model_bench(name: str, repeats: int, conv_impl: str, points: int) -> dict:
             cfg = cfg.replace(conv_impl="xla")
     else:
         cfg = get_preset("voxdet_l_semantickitti").replace(remat=name.endswith("_remat"))
+        batch = 1
     if conv_impl != "preset" and not name.endswith("_xla"):
         cfg = cfg.replace(conv_impl=conv_impl)
-        batch = 1
     model = build_model(cfg)
     model.train()
     rng = np.random.default_rng(0)

@@ -527,7 +527,7 @@ def _conv3d_winograd_z_bwd(padding, res, dy):
     b, nx, ny, nz, ci = x.shape
     kx, ky, _, _, co = w.shape
     m = winograd_z_tile(nz)
-    bt, g, at = _WINOGRAD[m]
+    _, g, at = _WINOGRAD[m]
     xo, yo = dy.shape[1], dy.shape[2]
     # dy once into its own buffer: the (m + 2) x kx x ky shifted copies below would each recompute its producer
     # (typically a GroupNorm backward) otherwise
