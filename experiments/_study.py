@@ -1,6 +1,6 @@
 """Shared plumbing of the paper-analysis studies (``ablation.py``, ``alpha_sweep.py``, ``fidelity.py``).
 
-Every study trains the ``synthetic_study`` experiment preset (:mod:`voxdet_jax.train.config`: 16 channels,
+Every study trains the ``synthetic_study`` experiment preset (:mod:`voxdet_jax.configs.presets`: 16 channels,
 64x64x8 labels, 800 batch-1 steps) with the library's own :func:`voxdet_jax.train.loop.train`, on the same
 synthetic train split (``data.seed`` fixed) and evaluates on the same held-out split; a run's seed
 (``train.seed``) sets the initialisation, drop-path and the point subsampling only. Results go to
@@ -26,21 +26,19 @@ HEADLINE_CLASSES = ("road", "sidewalk", "terrain", "building", "car", "vegetatio
 
 def study_config(*, model_preset: str = "synthetic_study", seed: int = 0, steps: int | None = None, overrides=()):
     """The ``synthetic_study`` experiment with another model preset, seed, step count and ``--set`` overrides."""
-    from voxdet_jax.models.presets import get_preset
-    from voxdet_jax.train.config import apply_overrides, get_experiment
+    from voxdet_jax.configs import apply_overrides, get_experiment
 
-    cfg = get_experiment("synthetic_study")
-    model = get_preset(model_preset).replace(aux_head=cfg.model.aux_head)
+    cfg = get_experiment(model_preset)
     train = dataclasses.replace(cfg.train, seed=seed, **({"steps": steps} if steps else {}))
     if steps:
         train = dataclasses.replace(train, eval_every=max(1, steps // 4), checkpoint_every=steps)
-    cfg = dataclasses.replace(cfg, model=model, train=train, name=f"{cfg.name}:{model_preset}:seed{seed}")
+    cfg = dataclasses.replace(cfg, train=train, name=f"synthetic_study:{model_preset}:seed{seed}")
     return apply_overrides(cfg, list(overrides))
 
 
 def train_and_score(cfg, workdir: str | None = None) -> dict:
     """Train ``cfg`` from scratch (in ``workdir`` or a temporary directory) -> scores and bookkeeping."""
-    from voxdet_jax.models.presets import build_model
+    from voxdet_jax.models import build_model
     from voxdet_jax.nn.layers import count_params
     from voxdet_jax.train import loop
 

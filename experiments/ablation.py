@@ -1,6 +1,6 @@
 """The paper's ablation table, rows (a)-(f), at small scale on the synthetic benchmark.
 
-Rows (:data:`voxdet_jax.models.presets.ABLATION_ROWS`, our reading of the paper's table):
+Rows (:data:`voxdet_jax.configs.ABLATION_ROWS`, our reading of the paper's table):
 
 * (a) baseline: no regression branch, no offset-guided aggregation, one plain FPN neck (no TPV / SVE);
 * (b) + REG: the regression branch (VoxNT offset targets, L1 loss);
@@ -43,7 +43,7 @@ def main(argv=None) -> dict:
     p.add_argument("--steps", type=int, default=None, help="train steps per run (default: the preset's 800)")
     p.add_argument("--out", default=None, help="results directory (default: experiments/results)")
     args = p.parse_args(argv)
-    from voxdet_jax.models.presets import ABLATION_ROWS
+    from voxdet_jax.configs import ABLATION_ROWS
 
     t0 = time.time()
     study.log(f"ablation: rows {args.rows} x seeds {args.seeds}")

@@ -22,7 +22,8 @@ from pathlib import Path
 import jax
 from flax import nnx
 
-from voxdet_jax.models.presets import build_model, get_preset
+from voxdet_jax.configs import get_model_config
+from voxdet_jax.models import build_model
 from voxdet_jax.porting.checkpoints import read_state_dict, write_state_dict
 from voxdet_jax.porting.convert import from_torch, to_torch
 from voxdet_jax.porting.torch_state import load_torch_state_dict
@@ -44,7 +45,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    cfg = get_preset("voxdet_l_semantickitti")
+    cfg = get_model_config("voxdet_l_semantickitti")
     sd = to_torch(from_torch(to_torch(build_model(cfg), prefix=""), cfg), prefix="")
     mb = sum(v.nbytes for v in sd.values()) / 2**20
 

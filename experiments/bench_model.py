@@ -112,9 +112,9 @@ def _head_bench(name: str, repeats: int, conv_impl: str) -> dict:
 
     remat = name.endswith("_remat")
     if conv_impl == "preset":
-        from voxdet_jax.models.presets import get_preset
+        from voxdet_jax.configs import get_model_config
 
-        conv_impl = get_preset("voxdet_l_semantickitti").conv_impl
+        conv_impl = get_model_config("voxdet_l_semantickitti").conv_impl
     head = VoxDetHead(128, 20, out_shape=(256, 256, 32), conv_impl=conv_impl, remat=remat, rngs=nnx.Rngs(0))
     head.eval()
     k1, k2 = jax.random.split(jax.random.key(0))
@@ -277,18 +277,19 @@ def _model_bench(name: str, repeats: int, conv_impl: str, points: int) -> dict:
     import optax
     from flax import nnx
 
+    from voxdet_jax.configs import get_model_config
     from voxdet_jax.data.labels import class_weights
     from voxdet_jax.losses import voxdet_loss
-    from voxdet_jax.models.presets import build_model, get_preset
+    from voxdet_jax.models import build_model
     from voxdet_jax.ops.voxnt import official_offsets, refine_labels_official, run_lengths
 
     if name.startswith("tiny"):
-        cfg = get_preset("tiny_synthetic")
+        cfg = get_model_config("tiny_synthetic")
         batch = 2 if "_b2" in name else 1
         if name.endswith("_xla"):
             cfg = cfg.replace(conv_impl="xla")
     else:
-        cfg = get_preset("voxdet_l_semantickitti").replace(remat=name.endswith("_remat"))
+        cfg = get_model_config("voxdet_l_semantickitti").replace(remat=name.endswith("_remat"))
         batch = 1
     if conv_impl != "preset" and not name.endswith("_xla"):
         cfg = cfg.replace(conv_impl=conv_impl)

@@ -90,11 +90,12 @@ def main(argv=None) -> dict:
 
     import _study as study
 
-    from voxdet_jax.models.presets import build_model, get_preset
+    from voxdet_jax.configs import get_model_config
+    from voxdet_jax.models import build_model
     from voxdet_jax.nn.layers import count_params
 
     t_all = time.time()
-    cfg = get_preset(args.preset)
+    cfg = get_model_config(args.preset)
     model = build_model(cfg, seed=0)
     model.eval()
     total = count_params(model)

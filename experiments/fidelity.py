@@ -88,9 +88,14 @@ def reuse_ablation_row_f(args) -> dict | None:
 
     ab = json.loads(path.read_text())
     row = ab.get("rows", {}).get("f")
-    # compared as JSON (the file holds lists where the config holds tuples)
-    want = json.loads(json.dumps(study.study_config(model_preset="synthetic_study_f", steps=args.steps).to_dict()))
-    got = dict(ab.get("config", {}))
+    # compared as configs (files of earlier releases spell some keys differently, see ExperimentConfig.from_dict)
+    from voxdet_jax.configs import ExperimentConfig
+
+    want = study.study_config(model_preset="synthetic_study_f", steps=args.steps)
+    try:
+        got = ExperimentConfig.from_dict(ab.get("config", {}))
+    except ValueError:
+        got = None
     if row is None or got != want or not set(args.seeds) <= set(ab.get("seeds", [])):
         return None
     runs = [r for r in row["runs"] if r["seed"] in args.seeds]

@@ -35,13 +35,13 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
+from voxdet_jax.configs import apply_overrides, get_experiment
 from voxdet_jax.data import render
 from voxdet_jax.data.labels import SEMANTIC_KITTI
 from voxdet_jax.ops import voxnt
 from voxdet_jax.ops.sampling import resize
 from voxdet_jax.train import checkpoint as ckpt_lib
 from voxdet_jax.train import data as data_lib
-from voxdet_jax.train.config import apply_overrides, get_experiment
 from voxdet_jax.train.loop import build_run, train
 from voxdet_jax.train.state import merge_model
 

@@ -4,7 +4,8 @@ Layers (dependencies point down only; see ``shared/design.md``):
 
 * ``voxdet_jax.ops``      pure array functions (VoxNT, sampling, deformable conv, TPV, aggregation)
 * ``voxdet_jax.nn``       Flax NNX modules that own parameters and call ops
-* ``voxdet_jax.models``   whole networks and their presets
+* ``voxdet_jax.configs``  model / experiment configs and the named presets (JAX-free)
+* ``voxdet_jax.models``   whole networks, built from their configs
 * ``voxdet_jax.losses`` / ``voxdet_jax.metrics``  pure objectives
 * ``voxdet_jax.data``     file formats, synthetic scenes, preprocessing, input pipeline (NumPy)
 * ``voxdet_jax.train``    pure train/eval steps, sharding, optimiser, checkpoints, the loop

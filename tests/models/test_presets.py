@@ -1,11 +1,12 @@
-"""Presets of VoxDet-L: released parameter counts (on abstract models), validation, overrides."""
+"""Models built from the presets: released parameter counts (on abstract models)."""
 
 from __future__ import annotations
 
 import pytest
 from flax import nnx
 
-from voxdet_jax.models.presets import ABLATION_ROWS, PRESETS, VoxDetLiDARConfig, build_model, get_preset
+from voxdet_jax.configs import ABLATION_ROWS, VoxDetLiDARConfig, get_model_config
+from voxdet_jax.models import build_model
 from voxdet_jax.nn.layers import count_params
 
 
@@ -15,7 +16,7 @@ def _abstract_params(cfg):
 
 def test_released_param_counts():
     """Spec §4.8: 22,084,900 trainable parameters with the aux head, 21,862,308 without."""
-    cfg = get_preset("voxdet_l_semantickitti")
+    cfg = get_model_config("voxdet_l_semantickitti")
     assert cfg == VoxDetLiDARConfig()
     assert cfg.feature_shape == (128, 128, 16) and cfg.offset_shape == (64, 64, 8)
     assert _abstract_params(cfg) == 22_084_900
@@ -24,7 +25,7 @@ def test_released_param_counts():
 
 def test_released_ablation_param_deltas():
     """Switching components off removes exactly their released parameter counts (spec §4.8 building blocks)."""
-    base = get_preset("voxdet_l_semantickitti").replace(aux_head=False)
+    base = get_model_config("voxdet_l_semantickitti").replace(aux_head=False)
     full = 21_862_308
     vaa = 4 * (4 * 16_384 + 4 * 256)
     assert _abstract_params(base.replace(use_cls_aggregation=False)) == full - vaa
@@ -40,38 +41,6 @@ def test_released_ablation_param_deltas():
     assert _abstract_params(row_a) == full - branch - 4 * tpv - vaa - bbox
 
 
-def test_get_preset_and_replace():
-    assert set(PRESETS) >= {"voxdet_l_semantickitti", "tiny_synthetic"}
-    tiny = get_preset("tiny_synthetic")
-    assert tiny.label_shape == (128, 128, 16) and tiny.feature_shape == (64, 64, 8)
-    assert tiny.channels == 32 and tiny.num_groups == 8
-    with pytest.raises(ValueError, match="tiny_synthetic"):
-        get_preset("nope")
-    with pytest.raises(ValueError, match="unknown VoxDetLiDARConfig field"):
-        tiny.replace(chanels=3)
-    assert tiny.replace(label_shape=[64, 64, 8]).label_shape == (64, 64, 8)
-    assert VoxDetLiDARConfig().voxel_size == pytest.approx((0.2, 0.2, 0.2))
-
-
-@pytest.mark.parametrize(
-    "overrides, match",
-    [
-        (dict(label_shape=(100, 128, 16)), "multiples of 8"),
-        (dict(label_shape=(128, 128)), "3 entries"),
-        (dict(channels=30), "num_groups"),
-        (dict(head_channels=12), "head_channels"),
-        (dict(sampler="nearest"), "sampler"),
-        (dict(sve="both"), "sve"),
-        (dict(conv_impl="cudnn"), "conv_impl"),
-        (dict(dtype="float16"), "dtype"),
-        (dict(use_reg_branch=False), "use_reg_branch"),
-        (dict(use_reg_branch=False, use_cls_aggregation=False), "regression FPN branch"),
-        (dict(drop_path_rate=1.0), "drop_path_rate"),
-        (dict(num_inst_layer=-1), "num_inst_layer"),
-        (dict(backbone_layers=(2, 0, 2)), "block"),
-        (dict(point_cloud_range=(0, 0, 0, -1, 1, 1)), "point_cloud_range"),
-    ],
-)
-def test_validation(overrides, match):
-    with pytest.raises(ValueError, match=match):
-        VoxDetLiDARConfig(**overrides)
+def test_build_model_rejects_what_is_not_a_model_config():
+    with pytest.raises(ValueError, match="registered model config"):
+        build_model({"channels": 8})

@@ -11,9 +11,10 @@ import pytest
 from conftest import load_fixture
 from flax import nnx
 
+from voxdet_jax.configs import ABLATION_ROWS, VoxDetLiDARConfig
 from voxdet_jax.data.labels import class_weights
 from voxdet_jax.losses import voxdet_loss
-from voxdet_jax.models.presets import ABLATION_ROWS, VoxDetLiDARConfig, build_model
+from voxdet_jax.models import build_model
 from voxdet_jax.nn.layers import count_params
 from voxdet_jax.ops.voxnt import official_offsets, refine_labels_official, run_lengths
 from voxdet_jax.porting.torch_state import (

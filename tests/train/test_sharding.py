@@ -23,7 +23,7 @@ COMMON = textwrap.dedent(
     import json, sys
     import numpy as np
     import jax
-    from voxdet_jax.train.config import apply_overrides, get_experiment
+    from voxdet_jax.configs import apply_overrides, get_experiment
     from voxdet_jax.train.loop import build_run
     from voxdet_jax.train.step import put_batch
 
@@ -117,7 +117,7 @@ def test_spatial_sharding_gives_the_same_outputs():
         batch = make_batch(b=2)
         sharded = build_run(cfg)                               # mesh data=2 x spatial=2
         assert dict(sharded.mesh.shape) == {"data": 2, "spatial": 2}
-        from voxdet_jax.train.config import apply_overrides as ao
+        from voxdet_jax.configs import apply_overrides as ao
         single = build_run(ao(cfg, ["train.mesh_spatial=1"]), devices=jax.devices()[:1])
         dev_s = put_batch(batch, sharded.mesh)
         assert len(dev_s["labels"].sharding.device_set) == 4

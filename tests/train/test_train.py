@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from voxdet_jax.cli import main
-from voxdet_jax.train.config import apply_overrides, get_experiment
+from voxdet_jax.configs import apply_overrides, get_experiment
 from voxdet_jax.train.loop import train
 
 # 32x32x16 labels (64x64x32 synthetic files downsampled 2x), 8 channels: compiles and runs in seconds.
@@ -37,8 +37,8 @@ def _log(workdir: Path, kind: str) -> list[dict]:
 
 
 def _params(workdir: Path):
+    from voxdet_jax.configs import ExperimentConfig
     from voxdet_jax.train import checkpoint as ckpt_lib
-    from voxdet_jax.train.config import ExperimentConfig
     from voxdet_jax.train.loop import build_run
 
     cfg = ExperimentConfig.from_dict(ckpt_lib.read_config(workdir))

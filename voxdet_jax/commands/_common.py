@@ -48,8 +48,8 @@ def init_distributed(args: argparse.Namespace) -> None:
 
 def warn_if_converted_paper(workdir: str) -> None:
     """Warn when ``workdir`` holds converted official weights configured with the ``paper`` fidelity."""
+    from voxdet_jax.configs import ExperimentConfig
     from voxdet_jax.porting.convert import warn_if_converted_not_official
     from voxdet_jax.train.checkpoint import read_config
-    from voxdet_jax.train.config import ExperimentConfig
 
     warn_if_converted_not_official(workdir, ExperimentConfig.from_dict(read_config(workdir)))

@@ -74,16 +74,16 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"out": str(path), "keys": len(sd), "step": int(meta.get("step", -1)), "config": exp.name}))
         return 0
 
+    from voxdet_jax.configs import apply_overrides
     from voxdet_jax.porting.convert import config_from_official, converted_experiment, from_torch, save_converted
-    from voxdet_jax.train.config import apply_overrides
 
     if args.official_config:
         exp = converted_experiment(config_from_official(_official_model_cfg(args.official_config)), None)
         preset_name = None
     elif args.preset:
-        from voxdet_jax.models.presets import get_preset
+        from voxdet_jax.configs import get_model_config
 
-        exp = converted_experiment(get_preset(args.preset), args.preset)
+        exp = converted_experiment(get_model_config(args.preset), args.preset)
         preset_name = args.preset
     else:
         raise ValueError("--from-torch needs --preset NAME or --official-config FILE")

@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     init_distributed(args)
-    from voxdet_jax.train.config import apply_overrides, get_experiment
+    from voxdet_jax.configs import apply_overrides, get_experiment
     from voxdet_jax.train.loop import train
 
     cfg = apply_overrides(get_experiment(args.config), args.overrides)

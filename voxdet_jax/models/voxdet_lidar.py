@@ -23,20 +23,20 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from voxdet_jax.models.presets import VoxDetLiDARConfig
+from voxdet_jax.configs.model import VoxDetLiDARConfig
 from voxdet_jax.nn.fpn import GeneralizedLSSFPN
 from voxdet_jax.nn.head import OccHead, VoxDetHead
 from voxdet_jax.nn.lidar_encoder import LidarEncoder
 from voxdet_jax.nn.resnet3d import ResNet3D
 from voxdet_jax.nn.sdfpn import SpatiallyDecoupledFPN
 
-__all__ = ["OccEncoder", "VoxDetLiDAR", "VoxelAggregatorDual", "build_model", "sdfpn_kwargs"]
+__all__ = ["OccEncoder", "VoxDetLiDAR", "VoxelAggregatorDual", "sdfpn_kwargs"]
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
 
 def sdfpn_kwargs(sve: str) -> dict:
-    """:class:`SpatiallyDecoupledFPN` switches for a config's ``sve`` mode (see :mod:`voxdet_jax.models.presets`)."""
+    """:class:`SpatiallyDecoupledFPN` switches for a config's ``sve`` mode (see :mod:`voxdet_jax.configs.model`)."""
     table = {
         "decoupled": dict(share_fpn=False, tpv_cls=True, tpv_reg=True),
         "shared": dict(share_fpn=True, tpv_cls=True, tpv_reg=True),
@@ -200,11 +200,3 @@ class VoxDetLiDAR(nnx.Module):
             mid["voxel_neck:out0"] = lidar_voxel_feats
             out["mid"] = mid
         return out
-
-
-def build_model(config: VoxDetLiDARConfig, *, seed: int = 0) -> VoxDetLiDAR:
-    """A freshly initialised :class:`VoxDetLiDAR` (``params`` RNG ``seed``, ``dropout`` RNG ``seed + 1``).
-
-    For a parameter count without materialising the weights: ``nnx.eval_shape(lambda: build_model(cfg))``.
-    """
-    return VoxDetLiDAR(config, rngs=nnx.Rngs(params=seed, dropout=seed + 1))

@@ -34,7 +34,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from voxdet_jax.models.presets import VoxDetLiDARConfig, get_preset
+from voxdet_jax.configs import VoxDetLiDARConfig, get_model_config
 from voxdet_jax.porting.checkpoints import MODEL_PREFIX, normalize_state_dict, read_state_dict
 from voxdet_jax.porting.torch_state import (
     StateDictReport,
@@ -82,7 +82,7 @@ def _as_config(preset: str | VoxDetLiDARConfig) -> VoxDetLiDARConfig:
     if isinstance(preset, VoxDetLiDARConfig):
         return preset
     if isinstance(preset, str):
-        return get_preset(preset)
+        return get_model_config(preset)
     raise ValueError(f"preset must be a preset name or a VoxDetLiDARConfig, got {type(preset).__name__}")
 
 
@@ -185,7 +185,7 @@ def abstract_model(config: VoxDetLiDARConfig):
 
 @functools.lru_cache(maxsize=8)
 def _abstract_parts(config: VoxDetLiDARConfig):
-    from voxdet_jax.models.voxdet_lidar import build_model
+    from voxdet_jax.models import build_model
 
     return nnx.split(nnx.eval_shape(lambda: build_model(config)))
 
@@ -197,7 +197,7 @@ def _fresh_other_state(config: VoxDetLiDARConfig, seed: int = 0) -> nnx.State:
     Computed under ``jax.jit`` so XLA drops the (unused) parameter initialisers: cheap even at full size. Cached
     per config (immutable arrays; :func:`from_torch` copies the tree before ``nnx.update``).
     """
-    from voxdet_jax.models.voxdet_lidar import build_model
+    from voxdet_jax.models import build_model
 
     def other():
         return nnx.split(build_model(config, seed=seed), nnx.Param, nnx.BatchStat, ...)[3]
@@ -321,9 +321,9 @@ def converted_experiment(config: VoxDetLiDARConfig, preset_name: str | None = No
     """
     import dataclasses
 
-    from voxdet_jax.train.config import EXPERIMENTS, ExperimentConfig, TrainConfig, get_experiment
+    from voxdet_jax.configs import PRESETS, ExperimentConfig, TrainConfig, get_experiment
 
-    if preset_name in EXPERIMENTS:
+    if preset_name in PRESETS:
         exp = get_experiment(preset_name)
         train = dataclasses.replace(exp.train, loss_fidelity="official")
         return dataclasses.replace(exp, name=f"converted_{preset_name}", model=config, train=train)
@@ -397,8 +397,8 @@ def load_workdir_model(workdir: str | os.PathLike, *, which: str = "latest"):
     """
     import jax
 
+    from voxdet_jax.configs import ExperimentConfig
     from voxdet_jax.train import checkpoint as ckpt_lib
-    from voxdet_jax.train.config import ExperimentConfig
     from voxdet_jax.train.state import create_train_state, merge_model
 
     workdir = Path(workdir)

@@ -1,7 +1,7 @@
 """The training loop: progress bar, periodic validation, TensorBoard + JSON-lines logs, checkpoints, report.
 
 :func:`train` is what ``voxdet-jax train`` runs; :func:`evaluate` what ``voxdet-jax evaluate`` runs. Both build
-the model from an :class:`~voxdet_jax.train.config.ExperimentConfig`, place the state on a ``(data, spatial)``
+the model from an :class:`~voxdet_jax.configs.ExperimentConfig`, place the state on a ``(data, spatial)``
 mesh and call the jitted pure steps of :mod:`voxdet_jax.train.step`.
 """
 
@@ -20,12 +20,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from voxdet_jax import losses, metrics
+from voxdet_jax.configs import ExperimentConfig
 from voxdet_jax.data import labels as label_tables
 from voxdet_jax.io_utils import atomic_write_text
-from voxdet_jax.models.presets import build_model
+from voxdet_jax.models import build_model
 from voxdet_jax.train import checkpoint as ckpt_lib
 from voxdet_jax.train import data as data_lib
-from voxdet_jax.train.config import ExperimentConfig
 from voxdet_jax.train.optim import make_optimizer
 from voxdet_jax.train.state import TrainState, create_train_state
 from voxdet_jax.train.step import StepConfig, jit_eval_step, jit_train_step, make_mesh, put_batch, state_shardings
@@ -73,7 +73,7 @@ def build_run(cfg: ExperimentConfig, devices=None) -> Run:
             class_weights=tuple(float(w) for w in label_tables.class_weights(labelset)),
             loss_weights=losses.LossWeights.preset(cfg.train.loss_weights),
             loss_fidelity=cfg.train.loss_fidelity,
-            gt_refine=cfg.data.gt_refine,
+            gt_refine=cfg.train.gt_refine,
         )
         _STEP_CACHE[key] = (
             defs,

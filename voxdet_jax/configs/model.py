@@ -1,55 +1,37 @@
-"""Configurations of the LiDAR VoxDet model (VoxDet-L): a frozen dataclass, named presets, ablation switches.
+"""Model configurations, one frozen dataclass per model, tagged by ``kind``; JAX-free.
 
-Spec: ``official_voxdet.md`` §1 (the released ``configs/voxdet-semnatickitti-lidar.py``), §4.8 (parameter counts),
-§10.15. ``build_model`` lives in :mod:`voxdet_jax.models.voxdet_lidar` (re-exported here for convenience).
-
-Ablation switches, after the paper's ablation table (rows (a)-(f); the released code only contains the full model,
-so the row mapping in :data:`ABLATION_ROWS` is our reading of the table, see spec §4.8 / open question 6):
+:class:`VoxDetLiDARConfig` (``kind = "voxdet_l"``): VoxDet-L, spec §1 (the released
+``configs/voxdet-semnatickitti-lidar.py``), §4.8 (parameter counts), §10.15. Its ablation switches, after the
+paper's ablation table (rows (a)-(f), :data:`ABLATION_ROWS`; the released code only contains the full model, so
+the row mapping is our reading of the table, spec §4.8 / open question 6):
 
 * ``use_reg_branch=False`` -- no regression branch (no ``bbox_convs``, no ``offsets`` output, no aggregation);
 * ``use_cls_aggregation=False`` -- no offset-guided classification aggregation (no ``refine_conv``);
-* ``sve`` -- the occupancy-encoder neck: ``"decoupled"`` (released: separate cls/reg FPN branches, each with TPV
-  modules), ``"shared"`` (task-shared SVE: one FPN branch with TPV modules feeding both tasks), ``"cls"`` /
-  ``"reg"`` (decoupled branches, TPV modules only in that one), ``"none"`` (one plain FPN branch without TPV);
-* ``sampler`` (``"official"`` axis-scrambled released sampling / ``"paper"``) and ``num_inst_layer``.
+* ``sve`` -- the occupancy-encoder neck, one of :data:`voxdet_jax.choices.SVE_MODES`: ``"decoupled"`` (released:
+  separate cls/reg FPN branches, each with TPV modules), ``"shared"`` (one FPN branch with TPV modules feeding
+  both tasks), ``"cls"`` / ``"reg"`` (TPV modules only in that branch), ``"none"`` (one plain FPN branch).
+
+:data:`MODEL_CONFIGS` maps each ``kind`` to its class; :func:`model_config_from_dict` reads a ``config.json``
+model section (files written before the tag existed have no ``kind`` and are VoxDet-L).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
-from voxdet_jax.nn.layers import CONV_IMPLS
+from voxdet_jax.choices import CONV_IMPLS, DTYPES, SAMPLERS, SVE_MODES, check_choice
+from voxdet_jax.configs._fields import from_fields, int_tuple
 
-__all__ = [
-    "ABLATION_ROWS",
-    "PRESETS",
-    "SVE_MODES",
-    "VoxDetLiDARConfig",
-    "build_model",
-    "get_preset",
-]
-
-SVE_MODES = ("decoupled", "shared", "reg", "cls", "none")
-_SAMPLERS = ("official", "paper")
-_CONV_IMPLS = CONV_IMPLS
-_DTYPES = ("float32", "bfloat16")
-
-
-def _int_tuple(v: Any, n: int | None, name: str) -> tuple[int, ...]:
-    try:
-        t = tuple(int(i) for i in v)
-    except TypeError as e:
-        raise ValueError(f"{name} must be a sequence of ints, got {v!r}") from e
-    if n is not None and len(t) != n:
-        raise ValueError(f"{name} must have {n} entries, got {t}")
-    return t
+__all__ = ["ABLATION_ROWS", "MODEL_CONFIGS", "VoxDetLiDARConfig", "model_config_from_dict", "model_config_to_dict"]
 
 
 @dataclass(frozen=True)
 class VoxDetLiDARConfig:
     """Hyper-parameters of :class:`voxdet_jax.models.voxdet_lidar.VoxDetLiDAR` (released values as defaults).
+
+    ``kind = "voxdet_l"`` tags it in ``config.json`` and :data:`MODEL_CONFIGS`.
 
     Fields:
       num_classes: semantic classes incl. empty (20 for SemanticKITTI).
@@ -65,16 +47,17 @@ class VoxDetLiDARConfig:
       head_channels: hidden width of the head / aux head conv branches; ``None`` = ``channels // 2`` (the
         official rule, 64 at 128).
       num_inst_layer: offset-guided aggregation layers (4).
-      sampler: ``"official"`` / ``"paper"`` aggregation sampling.
-      use_reg_branch, use_cls_aggregation, sve: ablation switches (module docstring).
+      sampler: ``"official"`` / ``"paper"`` aggregation sampling (spec §10).
+      use_reg_branch, use_cls_aggregation, sve: ablation switches (module docstring, :data:`ABLATION_ROWS`).
       aux_head: build the auxiliary OccHead on the LSS-FPN output (training only).
-      conv_impl: ``"xla"`` / ``"fold"`` / ``"winograd"`` 3-D convolutions (the same numbers up to float32
-        rounding; "fold" and "winograd" are written for XLA:CPU, where "winograd" is the fastest for the
-        released model, see :class:`voxdet_jax.nn.layers.Conv`).
+      conv_impl: one of :data:`voxdet_jax.choices.CONV_IMPLS` (``"xla"`` portable; ``"fold"`` / ``"winograd"``
+        written for XLA:CPU, same numbers up to float32 rounding; ``docs/performance.md`` compares them).
       dtype: compute dtype ``"float32"`` / ``"bfloat16"`` (parameters stay float32).
       remat: recompute activations in the backward pass (``jax.checkpoint``) per residual block and per head
         stage: less memory, more compute.
     """
+
+    kind: ClassVar[str] = "voxdet_l"
 
     num_classes: int = 20
     channels: int = 128
@@ -98,9 +81,9 @@ class VoxDetLiDARConfig:
 
     def __post_init__(self):
         set_ = object.__setattr__  # frozen: normalise lists to tuples in place
-        set_(self, "label_shape", _int_tuple(self.label_shape, 3, "label_shape"))
-        set_(self, "backbone_layers", _int_tuple(self.backbone_layers, 3, "backbone_layers"))
-        set_(self, "occ_encoder_layers", _int_tuple(self.occ_encoder_layers, 3, "occ_encoder_layers"))
+        set_(self, "label_shape", int_tuple(self.label_shape, 3, "label_shape"))
+        set_(self, "backbone_layers", int_tuple(self.backbone_layers, 3, "backbone_layers"))
+        set_(self, "occ_encoder_layers", int_tuple(self.occ_encoder_layers, 3, "occ_encoder_layers"))
         pcr = tuple(float(v) for v in self.point_cloud_range)
         if len(pcr) != 6 or any(pcr[i] >= pcr[i + 3] for i in range(3)):
             raise ValueError(f"point_cloud_range must be (xmin, ymin, zmin, xmax, ymax, zmax), got {pcr}")
@@ -127,13 +110,12 @@ class VoxDetLiDARConfig:
         if self.point_in_channels < 1:
             raise ValueError(f"point_in_channels must be >= 1, got {self.point_in_channels}")
         for name, value, allowed in (
-            ("sampler", self.sampler, _SAMPLERS),
+            ("sampler", self.sampler, SAMPLERS),
             ("sve", self.sve, SVE_MODES),
-            ("conv_impl", self.conv_impl, _CONV_IMPLS),
-            ("dtype", self.dtype, _DTYPES),
+            ("conv_impl", self.conv_impl, CONV_IMPLS),
+            ("dtype", self.dtype, DTYPES),
         ):
-            if value not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+            check_choice(name, value, allowed)
         if self.use_cls_aggregation and not self.use_reg_branch:
             raise ValueError("use_cls_aggregation=True needs use_reg_branch=True (it samples at the regressed offsets)")
         if not self.use_reg_branch and self.sve not in ("shared", "none"):
@@ -173,12 +155,6 @@ class VoxDetLiDARConfig:
         return dataclasses.replace(self, **overrides)
 
 
-# The released configuration. Its convs stay "xla" (portable; cuDNN on a GPU): on a CPU pass
-# conv_impl="winograd" -- the whole VoxDet-L train step (100k points, remat, huge pages,
-# experiments/bench_model.py) measured step 84.1 s / compile 92 s / peak RSS 15.7 GB with it vs 132.0 s / 105 s /
-# 15.8 GB with "fold" (one session, back to back); not measured on a GPU.
-_RELEASED = VoxDetLiDARConfig()
-
 # Ablation rows of the paper's table, as overrides of a base config (our reading; see the module docstring).
 ABLATION_ROWS: dict[str, dict[str, Any]] = {
     "a": dict(use_reg_branch=False, use_cls_aggregation=False, sve="none"),  # baseline, plain FPN
@@ -189,45 +165,22 @@ ABLATION_ROWS: dict[str, dict[str, Any]] = {
     "f": dict(use_reg_branch=True, use_cls_aggregation=True, sve="decoupled"),  # full VoxDet
 }
 
-_TINY = VoxDetLiDARConfig(
-    channels=32,
-    label_shape=(128, 128, 16),
-    backbone_layers=(1, 1, 1),
-    occ_encoder_layers=(1, 1, 1),
-    drop_path_rate=0.1,
-    num_groups=8,
-    head_channels=16,
-    num_inst_layer=2,
-    conv_impl="fold",
-)
 
-# The paper-analysis studies (experiments/ablation.py, alpha_sweep.py, fidelity.py, notebook 02): the tiny
-# network at half its width on 64x64x8 labels (0.8 m voxels), ~0.2 s per batch-1 train step on 2 CPU cores.
-_STUDY = _TINY.replace(label_shape=(64, 64, 8), channels=16, head_channels=8, num_groups=4)
-
-PRESETS: dict[str, VoxDetLiDARConfig] = {
-    # the released configs/voxdet-semnatickitti-lidar.py: 22,084,900 params (21,862,308 without the aux head)
-    "voxdet_l_semantickitti": _RELEASED,
-    # CPU preset for tests, notebooks and the main job: 32 channels, 64x64x8 features, 128x128x16 labels
-    "tiny_synthetic": _TINY,
-    # tiny ablation rows (a)-(f)
-    **{f"tiny_ablation_{row}": _TINY.replace(**ov) for row, ov in ABLATION_ROWS.items()},
-    # the studies' model: 16 channels, 32x32x4 features, 64x64x8 labels; and its ablation rows (a)-(f)
-    "synthetic_study": _STUDY,
-    **{f"synthetic_study_{row}": _STUDY.replace(**ov) for row, ov in ABLATION_ROWS.items()},
-}
+# kind -> config class; a new model registers its config here (and its module in voxdet_jax.models.MODELS)
+MODEL_CONFIGS: dict[str, type] = {VoxDetLiDARConfig.kind: VoxDetLiDARConfig}
 
 
-def get_preset(name: str) -> VoxDetLiDARConfig:
-    """The named preset; ``ValueError`` listing the valid names for an unknown one."""
-    try:
-        return PRESETS[name]
-    except KeyError:
-        raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(sorted(PRESETS))}") from None
+def model_config_from_dict(d: dict, where: str = "model"):
+    """The model config of a ``config.json`` model section: ``d["kind"]`` picks the class (absent: VoxDet-L)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where} config must be a mapping, got {type(d).__name__}")
+    d = dict(d)
+    kind = d.pop("kind", VoxDetLiDARConfig.kind)
+    if kind not in MODEL_CONFIGS:
+        raise ValueError(f"{where}.kind must be one of {tuple(MODEL_CONFIGS)}, got {kind!r}")
+    return from_fields(MODEL_CONFIGS[kind], d, where)
 
 
-def build_model(config: VoxDetLiDARConfig, *, seed: int = 0):
-    """``VoxDetLiDAR(config, rngs=nnx.Rngs(params=seed, dropout=seed + 1))`` (see :mod:`.voxdet_lidar`)."""
-    from voxdet_jax.models.voxdet_lidar import build_model as _build
-
-    return _build(config, seed=seed)
+def model_config_to_dict(config) -> dict:
+    """``config`` as a JSON-ready dict with its ``kind`` first (inverse of :func:`model_config_from_dict`)."""
+    return {"kind": type(config).kind, **dataclasses.asdict(config)}

@@ -1,0 +1,104 @@
+"""Experiment configs: presets, JSON round trips (old config.json files included), --set overrides."""
+
+import json
+
+import pytest
+
+from voxdet_jax.configs import PRESETS, ExperimentConfig, apply_overrides, get_experiment, override_keys
+
+
+def test_presets_build_and_roundtrip_json():
+    for name in PRESETS:
+        cfg = get_experiment(name)
+        assert cfg.name == name
+        d = json.loads(cfg.to_json())
+        assert d["model"]["kind"] == "voxdet_l"
+        assert ExperimentConfig.from_dict(d) == cfg
+
+
+def test_released_training_setup():
+    cfg = get_experiment("voxdet_l_semantickitti")
+    assert cfg.train.total_steps == 25010
+    assert (cfg.train.b1, cfg.train.b2, cfg.train.weight_decay, cfg.train.clip_norm) == (0.9, 0.999, 0.01, None)
+    assert cfg.train.max_lr == 3e-4 and cfg.data.batch_size == 4
+
+
+def test_overrides_parse_types():
+    cfg = apply_overrides(
+        get_experiment("tiny_synthetic"),
+        [
+            "train.steps=7",
+            "train.max_lr=1e-3",
+            "train.clip_norm=none",
+            "train.gt_refine=false",
+            "model.dtype=bfloat16",
+            "model.num_inst_layer=1",
+        ],
+    )
+    assert cfg.train.steps == 7 and cfg.train.max_lr == 1e-3 and cfg.train.clip_norm is None
+    assert cfg.train.gt_refine is False and cfg.model.dtype == "bfloat16" and cfg.model.num_inst_layer == 1
+
+
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        ("train.nope=1", "unknown key"),
+        ("nosection.steps=1", "keys look like"),
+        ("train.steps=abc", "cannot parse"),
+        ("train.steps", "key=value"),
+        ("train.steps=0", "train.steps must be > 0"),
+        ("model.dtype=float16", "dtype"),
+        ("model.label_shape=(10,10,10)", "multiples of 8"),
+    ],
+)
+def test_bad_overrides_name_the_key(override, match):
+    with pytest.raises(ValueError, match=match):
+        apply_overrides(get_experiment("tiny_synthetic"), [override])
+
+
+def test_unknown_preset_lists_valid_names():
+    with pytest.raises(ValueError, match="tiny_synthetic"):
+        get_experiment("nope")
+
+
+def test_old_spelling_of_gt_refine_is_an_alias():
+    cfg = apply_overrides(get_experiment("tiny_synthetic"), ["data.gt_refine=false"])
+    assert cfg.train.gt_refine is False and not hasattr(cfg.data, "gt_refine")
+
+
+def test_config_json_of_the_previous_release_loads():
+    """``config.json`` as the previous release wrote it: no ``model.kind``, ``gt_refine`` under ``data``."""
+    d = json.loads(get_experiment("tiny_synthetic").to_json())
+    del d["model"]["kind"]
+    d["train"].pop("gt_refine")
+    d["data"]["gt_refine"] = False
+    cfg = ExperimentConfig.from_dict(d)
+    assert cfg.model == get_experiment("tiny_synthetic").model and cfg.train.gt_refine is False
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda d: d["model"].update(kind="camera_v9"), "model.kind must be one of"),
+        (lambda d: d["model"].update(chanels=3), "unknown model config keys: chanels"),
+        (lambda d: d["data"].update(nope=1), "unknown data config keys: nope"),
+        (lambda d: d.pop("model"), "missing the key 'model'"),
+        (lambda d: d.update(train=[1]), "train config must be a mapping"),
+    ],
+)
+def test_bad_config_json_names_the_key(edit, match):
+    d = json.loads(get_experiment("tiny_synthetic").to_json())
+    edit(d)
+    with pytest.raises(ValueError, match=match):
+        ExperimentConfig.from_dict(d)
+
+
+def test_override_keys_list_every_field():
+    keys = override_keys(get_experiment("tiny_synthetic"))
+    assert {"channels", "conv_impl", "remat"} <= set(keys["model"]) and "kind" not in keys["model"]
+    assert "gt_refine" in keys["train"] and "gt_refine" not in keys["data"]
+    for section, names in keys.items():
+        for name in names:  # every listed key is accepted by --set with its current value
+            value = getattr(getattr(get_experiment("tiny_synthetic"), section), name)
+            raw = str(list(value)) if isinstance(value, tuple) else str(value)
+            apply_overrides(get_experiment("tiny_synthetic"), [f"{section}.{name}={raw}"])

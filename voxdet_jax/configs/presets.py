@@ -1,0 +1,112 @@
+"""The named presets, one registry: each name is a whole experiment (model + data + optimisation).
+
+Named after the paper setting they reproduce or the CPU job they serve:
+
+* ``voxdet_l_semantickitti`` -- the released VoxDet-L (``configs/voxdet-semnatickitti-lidar.py``, spec §1, §7):
+  22,084,900 parameters (21,862,308 without the aux head);
+* ``tiny_synthetic`` -- the README's main job on the built-in synthetic benchmark (CPU, minutes); its ablation
+  rows ``tiny_ablation_a`` ... ``_f``;
+* ``synthetic_study`` -- the paper-analysis studies (``experiments/``) and notebook 02; its ablation rows
+  ``synthetic_study_a`` ... ``_f``.
+
+:func:`get_experiment` returns a preset, :func:`get_model_config` just its model (``voxdet-jax convert
+--preset``), and a name's default work directory is ``runs/<name>``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from voxdet_jax.configs.experiment import DataConfig, ExperimentConfig, TrainConfig
+from voxdet_jax.configs.model import ABLATION_ROWS, VoxDetLiDARConfig
+
+__all__ = ["PRESETS", "get_experiment", "get_model_config", "preset_names"]
+
+# The released model. Its convs stay "xla" (portable, cuDNN on a GPU); on a CPU "winograd" is faster (see
+# docs/performance.md and experiments/bench_model.py).
+_RELEASED_MODEL = VoxDetLiDARConfig()
+
+# The main job's network: 32 channels, 64x64x8 features, 128x128x16 labels. The auxiliary OccHead is off: its
+# three full-resolution losses double the step time of this small model.
+_TINY_MODEL = VoxDetLiDARConfig(
+    channels=32,
+    label_shape=(128, 128, 16),
+    backbone_layers=(1, 1, 1),
+    occ_encoder_layers=(1, 1, 1),
+    drop_path_rate=0.1,
+    num_groups=8,
+    head_channels=16,
+    num_inst_layer=2,
+    aux_head=False,
+    conv_impl="fold",
+)
+
+# The studies' network: the tiny one at half its width on 64x64x8 labels (0.8 m voxels).
+_STUDY_MODEL = _TINY_MODEL.replace(label_shape=(64, 64, 8), channels=16, head_channels=8, num_groups=4)
+
+
+def _voxdet_l_semantickitti(model: VoxDetLiDARConfig = _RELEASED_MODEL, name: str = "voxdet_l_semantickitti"):
+    return ExperimentConfig(
+        name=name,
+        model=model,
+        data=DataConfig(batch_size=4, max_points=130_000, worker_count=4),
+        train=TrainConfig(steps=25_000, max_lr=3e-4, eval_every=958, checkpoint_every=958, seed=42),
+    )
+
+
+def _tiny_synthetic(model: VoxDetLiDARConfig = _TINY_MODEL, name: str = "tiny_synthetic"):
+    # fits 10 minutes on a 2-core CPU including scene generation and compilation
+    return ExperimentConfig(
+        name=name,
+        model=model,
+        data=DataConfig(num_train_scenes=32, num_val_scenes=4, label_downsample=2, max_points=16_384, batch_size=1),
+        train=TrainConfig(
+            steps=200, max_lr=3e-3, pct_start=0.1, eval_every=100, checkpoint_every=100, log_every=10, seed=0
+        ),
+    )
+
+
+def _synthetic_study(model: VoxDetLiDARConfig = _STUDY_MODEL, name: str = "synthetic_study"):
+    # 64x64x8 labels (the synthetic 256x256x32 scenes downsampled 4x), 800 batch-1 steps: long enough to learn
+    # the large classes (road, sidewalk, terrain, car, building)
+    return ExperimentConfig(
+        name=name,
+        model=model,
+        data=DataConfig(num_train_scenes=32, num_val_scenes=8, label_downsample=4, max_points=8192, batch_size=1),
+        train=TrainConfig(
+            steps=800, max_lr=3e-3, pct_start=0.1, eval_every=200, checkpoint_every=400, log_every=20, seed=0
+        ),
+    )
+
+
+def _rows(prefix: str, make: Callable, base: VoxDetLiDARConfig) -> dict[str, Callable[[], ExperimentConfig]]:
+    return {
+        f"{prefix}_{row}": (lambda ov=ov, n=f"{prefix}_{row}": make(base.replace(**ov), n))
+        for row, ov in ABLATION_ROWS.items()
+    }
+
+
+PRESETS: dict[str, Callable[[], ExperimentConfig]] = {
+    "voxdet_l_semantickitti": _voxdet_l_semantickitti,
+    "tiny_synthetic": _tiny_synthetic,
+    **_rows("tiny_ablation", _tiny_synthetic, _TINY_MODEL),
+    "synthetic_study": _synthetic_study,
+    **_rows("synthetic_study", _synthetic_study, _STUDY_MODEL),
+}
+
+
+def preset_names() -> list[str]:
+    """Every preset name, sorted."""
+    return sorted(PRESETS)
+
+
+def get_experiment(name: str) -> ExperimentConfig:
+    """The named preset; ``ValueError`` listing the valid names for an unknown one."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(preset_names())}")
+    return PRESETS[name]()
+
+
+def get_model_config(name: str) -> VoxDetLiDARConfig:
+    """The model config of the named preset (``get_experiment(name).model``)."""
+    return get_experiment(name).model
