@@ -391,8 +391,7 @@ def classification_losses(
     linear in ``P = softmax(logits)`` (or ``log P`` for CE), so ``dL/dlogits = P (G - sum_c P G) + r (P - t)``
     with ``G = dL/dP`` built from the sums' cotangents (autodiff of the small per-class functions, so
     :func:`bce_target_one`'s and the zero-division rules are kept) and ``r`` CE's per-voxel weight. Autodiff of
-    the three separate losses keeps ~6 logits-sized temporaries alive at the peak of the backward (~1 GB at
-    ``(1,256,256,32,20)``); here the sums and the gradient are loops over chunks of :data:`VOXEL_CHUNK` voxels, so
+    the three separate losses keeps ~6 logits-sized temporaries alive at the peak of the backward; here the sums and the gradient are loops over chunks of :data:`VOXEL_CHUNK` voxels, so
     only the logits and their gradient are full-sized. Hand-written for memory.
 
     Args:

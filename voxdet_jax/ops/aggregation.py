@@ -129,10 +129,9 @@ def _official_separable(features: jax.Array, offsets: jax.Array, precision) -> j
        table would make it 8x the features).
 
     So the VJP scatters 2 / 2 / 4 taps per sampled row instead of 8 (:func:`gather_combine`). Hand-written for
-    speed: features (1, 64, 64, 8, 128), value and gradients w.r.t. features and offsets on the 2-core CPU
-    (``experiments/bench_ops.py --cases official_sampler``, one run): 0.23 s vs 0.85 s for the literal
-    ``grid_sample`` (``impl="grid_sample"``, kept as the reference; the tests check that both agree, gradients
-    included) and 1.06 s for torch (``generate_grid`` + ``F.grid_sample``); peak RSS +0.43 GB vs +1.67 GB.
+    speed and memory (``docs/performance.md``, ``experiments/bench_ops.py --cases official_sampler``); the literal
+    ``grid_sample`` (``impl="grid_sample"``) is kept as the reference, and the tests check that both agree,
+    gradients included.
     The tables are ``dot_general`` outputs in their natural layout, and the gather rows are indexed to match: XLA
     fuses a transposed table into the gather that reads it, which is several times slower.
     """
@@ -270,14 +269,12 @@ def sample_directions(
       impl: for ``official``: ``"separable"`` (default; the fixed axes as small matmuls, then a 2-4 tap gather
         along the moving axis -- see :func:`_official_separable`) or ``"grid_sample"`` (the literal
         :func:`~voxdet_jax.ops.sampling.grid_sample` on :func:`official_sampling_grids`, 8-tap gather). Same
-        numbers up to float rounding; the separable one is ~4x faster forward+backward at the head's size
-        (``experiments/bench_ops.py --cases official_sampler``).
+        numbers up to float rounding; the separable one is faster (``docs/performance.md``).
         For ``paper``: ``"gather"`` (2-tap row gather; its VJP is a scatter-add) or ``"matrix"`` (a
         banded ``N_a × N_a`` interpolation matrix per line, applied with einsum; its VJP is matmuls -- no scatter,
         which should matter on GPU with jaxlib < 0.11.1, whose f32 scatter-add is a CAS loop; not measured on a
-        GPU here). ``None`` picks ``DEFAULT_PAPER_IMPL = "gather"``, chosen by CPU numbers at features
-        (1,64,64,8,128), medians of 7 on a loaded 2-core CPU: forward 0.26 s (gather) vs 0.63 s (matrix),
-        forward+backward 0.93 s vs 0.93 s. Both are tested to agree, gradients included.
+        GPU here). ``None`` picks ``DEFAULT_PAPER_IMPL = "gather"``, the faster one on CPU
+        (``docs/performance.md``). Both are tested to agree, gradients included.
       precision: matmul precision of the ``matrix`` and ``separable`` impls (HIGHEST keeps the f32 weights
         exact on accelerators; no effect on CPU).
 

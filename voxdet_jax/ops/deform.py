@@ -25,9 +25,7 @@ The default ``impl="vjp"`` runs this as a ``lax.scan`` over blocks of ``block_pi
 ``jax.custom_vjp`` whose backward, per block, re-gathers the corners, forms ``d_cols = g @ W^T`` once, accumulates
 ``d_weight += cols^T @ g``, scatter-adds the 4 weighted copies of ``d_cols`` into ``d_x`` (``.at[].add``) and
 takes ``d_offset`` / ``d_mask`` from the per-corner row dots ``<d_cols, x[corner]>``. Nothing image-sized beyond
-``x``, ``d_x`` and per-sample scalars is ever materialised: on the 2-core benchmark VM each fresh 75 MB buffer
-cost ~0.1 s of page faults, and XLA:CPU's reductions over 6-D views were >10x slower than the 2-D row form used
-here. ``impl="autodiff"`` differentiates the unblocked forward with plain JAX autodiff (tested to agree; it keeps
+``x``, ``d_x`` and per-sample scalars is ever materialised (why: ``docs/performance.md``). ``impl="autodiff"`` differentiates the unblocked forward with plain JAX autodiff (tested to agree; it keeps
 the 4 gathered corner tensors as residuals, so it is slower and uses ~10x the memory on CPU).
 
 GPU note (not measured here, no device was available): jaxlib 0.10.2-0.11.0 lowers f32 scatter-add on GPU to a

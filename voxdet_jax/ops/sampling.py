@@ -336,7 +336,7 @@ def _upsample2_axis(x: jax.Array, axis: int) -> jax.Array:
     Custom VJP, the exact transpose written out (``dx[i] = .75 (g[2i] + g[2i+1]) + .25 g[2i+2] + .25 g[2i-1]``,
     edge taps folded back; on the leading spatial axis a matmul with the banded matrix, whose output XLA must
     materialise): autodiff's transpose is a chain of pads that XLA:CPU fused into, and re-evaluated inside, every
-    consumer of the gradient (measured ~0.4-0.6 s per aggregation layer of the released head's backward pass).
+    consumer of the gradient (``docs/performance.md``).
     """
     return _upsample2_forward(x, axis)
 
@@ -361,7 +361,7 @@ def _upsample2_bwd(axis, _, g):
         # The leading spatial axis (the last one the backward pass reaches): one exact matmul M^T (n, 2n) @ g.
         # A dot's output is always materialised, so the transposes of the later axes are computed once instead of
         # being fused into -- and re-evaluated inside -- every consumer of the gradient (XLA:CPU strips
-        # optimization barriers; measured ~0.4 s per aggregation layer of the released head's backward pass).
+        # optimization barriers; docs/performance.md).
         mt = jnp.asarray(_plan_matrix(_linear_plan(n, 2 * n, None), n).T, g.dtype)
         dx = jax.lax.dot_general(mt, g, (((1,), (1,)), ((), ())), precision=jax.lax.Precision.HIGHEST)
         return (jnp.moveaxis(dx, 0, 1),)
@@ -468,9 +468,9 @@ def resize(
         raise ValueError(f"mode={mode!r} needs a floating x, got dtype {x.dtype} (integer labels: use mode='nearest')")
     plans = [_linear_plan(spatial[a], out[a], scales[a]) for a in range(nd)]
     if all(_is_pair_mean_plan(p, n) for p, n in zip(plans, spatial)):
-        # x0.5 on every axis (even sizes): 2x2x2 average pooling as ONE sum over the pair axes. Measured 10 ms vs
-        # 50 ms for three separable pair means at (1,128,128,16,128) (each of those a reduction kernel writing a
-        # full intermediate); same values up to the order of the 8 additions.
+        # x0.5 on every axis (even sizes): 2x2x2 average pooling as ONE sum over the pair axes instead of three
+        # separable pair means, each a reduction kernel writing a full intermediate (docs/performance.md); same
+        # values up to the order of the 8 additions.
         b, c = x.shape[0], x.shape[-1]
         pairs = x.reshape((b, *[v for o in out for v in (o, 2)], c))
         y = (jnp.sum(pairs, axis=tuple(range(2, 2 * nd + 1, 2))) * (0.5**nd)).astype(x.dtype)

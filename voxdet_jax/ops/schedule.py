@@ -46,8 +46,7 @@ def materialized(tree):
 
     XLA:CPU fuses an elementwise producer into every consumer that reads it. When a value is read by many
     consumers -- the shifted copies of a weight gradient, each reading a GroupNorm backward's output -- the
-    producer's arithmetic runs once per consumer (measured: 2.3 s of recomputation in the released head's
-    backward pass). The operands of a conditional are buffers, so routing ``tree`` through a ``lax.cond`` on a
+    producer's arithmetic runs once per consumer (``docs/performance.md``). The operands of a conditional are buffers, so routing ``tree`` through a ``lax.cond`` on a
     data-dependent predicate makes XLA compute it once. Both branches return the values unchanged (``v * 1``
     keeps NaN and inf, so the result is exact whichever branch runs); the cost is at most one copy.
     """
