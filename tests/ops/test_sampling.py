@@ -218,6 +218,24 @@ def test_resize_live_torch(sp, mode, kw):
     np.testing.assert_allclose(cf(gx), xt.grad.numpy(), rtol=RTOL, atol=ATOL)
 
 
+def _edge_resize_cases():
+    """Odd sizes x scale factors whose output size is the input size or twice it (torch's copy / shift rules)."""
+    cases = []
+    for nd in (1, 2, 3):
+        for n, s in ((5, 1.1), (3, 1.3), (5, 2.1), (3, 2.2), (7, 0.99), (5, 1.0), (4, 2.0), (5, 1.9)):
+            for mode in ("linear", "nearest"):
+                sp = (n,) + (3,) * (nd - 1)
+                cases.append((sp, mode, {"scale_factor": (s,) + (1.6,) * (nd - 1)}))
+    return cases
+
+
+@pytest.mark.parametrize("sp,mode,kw", _edge_resize_cases())
+def test_resize_edge_scale_factors_live_torch(sp, mode, kw):
+    """torch copies a linear axis whose size does not change, and its nearest kernels use different index rules
+    in the 1-D/3-D forward than in the 2-D forward and the backward: values and gradients match it anyway."""
+    test_resize_live_torch(sp, mode, kw)
+
+
 def test_resize_head_shapes_live_torch():
     """The head's resizes: x0.5 (= avg pool) and the upsampling back, channel count > 1, batch 2."""
     torch = torch_or_skip()

@@ -278,7 +278,14 @@ def _as_tuple(v, n: int, name: str):
 
 
 def _linear_plan(n_in: int, n_out: int, scale: float | None):
-    """torch ``upsample_linear`` taps for one axis (align_corners=False): (i0, i1, w0, w1) as float32 NumPy."""
+    """torch ``upsample_linear`` taps for one axis (align_corners=False): (i0, i1, w0, w1) as float32 NumPy.
+
+    An axis whose output size equals its input size is copied, whatever the given scale (torch's kernels copy
+    there, forward and backward).
+    """
+    if n_out == n_in:
+        ar = np.arange(n_in)
+        return ar, ar, np.ones(n_in, np.float32), np.zeros(n_in, np.float32)
     # compute_scales_value: (float)(1.0 / scale) if a scale_factor was given, else (float)in / out.
     if scale is not None and scale > 0:
         s = np.float32(1.0 / scale)
@@ -294,11 +301,15 @@ def _linear_plan(n_in: int, n_out: int, scale: float | None):
     return i0, i1, w0, w1
 
 
-def _nearest_plan(n_in: int, n_out: int, scale: float | None) -> np.ndarray:
-    """torch ``nearest_idx``: source index per output index."""
-    if n_out == n_in:
+def _nearest_plan(n_in: int, n_out: int, scale: float | None, shortcuts: bool = True) -> np.ndarray:
+    """Source index per output index of torch's legacy nearest: ``min(floor(dst * s), in - 1)`` in float32 with
+    ``s = 1 / scale_factor`` (or ``in / out``); with ``shortcuts``, torch's ``nearest_idx``, which copies when
+    ``out == in`` and takes ``dst >> 1`` when ``out == 2 * in`` whatever the given scale. torch's kernels use the
+    shortcuts in the 2-D forward and in every backward, not in the 1-D and 3-D forwards.
+    """
+    if shortcuts and n_out == n_in:
         return np.arange(n_out)
-    if n_out == 2 * n_in:
+    if shortcuts and n_out == 2 * n_in:
         return np.arange(n_out) >> 1
     s = np.float32(1.0 / scale) if scale is not None and scale > 0 else np.float32(n_in) / np.float32(n_out)
     src = np.floor(np.arange(n_out, dtype=np.float32) * s).astype(np.int64)
@@ -410,6 +421,32 @@ def _linear_axis(x: jax.Array, axis: int, plan) -> jax.Array:
     return jnp.moveaxis(y, 0, axis)
 
 
+def _nearest_axis(x: jax.Array, axis: int, fwd: np.ndarray, bwd: np.ndarray) -> jax.Array:
+    """Gather ``fwd`` along ``axis``; the gradient scatters with ``bwd`` (torch's index rule of the backward)."""
+    if np.array_equal(fwd, bwd) or not jnp.issubdtype(x.dtype, jnp.floating):
+        if np.array_equal(fwd, np.arange(x.shape[axis])):
+            return x
+        return jnp.take(x, jnp.asarray(fwd, jnp.int32), axis=axis)
+    return _take_with_other_transpose(x, axis, x.shape[axis], tuple(int(i) for i in fwd), tuple(int(i) for i in bwd))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3, 4))
+def _take_with_other_transpose(x, axis: int, n_in: int, fwd: tuple, bwd: tuple):
+    return jnp.take(x, jnp.asarray(fwd, jnp.int32), axis=axis)
+
+
+def _take_with_other_transpose_fwd(x, axis, n_in, fwd, bwd):
+    return _take_with_other_transpose(x, axis, n_in, fwd, bwd), None
+
+
+def _take_with_other_transpose_bwd(axis, n_in, fwd, bwd, _, g):
+    dx = jax.ops.segment_sum(jnp.moveaxis(g, axis, 0), jnp.asarray(bwd, jnp.int32), num_segments=n_in)
+    return (jnp.moveaxis(dx, 0, axis).astype(g.dtype),)
+
+
+_take_with_other_transpose.defvjp(_take_with_other_transpose_fwd, _take_with_other_transpose_bwd)
+
+
 def resize(
     x: jax.Array,
     size: int | Sequence[int] | None = None,
@@ -428,6 +465,9 @@ def resize(
         for linear, ``floor(dst / s)`` for nearest), not ``in / out``.
       mode: ``"linear"`` (separable linear over all spatial axes; ``"bilinear"`` / ``"trilinear"`` are accepted
         aliases, whatever the rank) or ``"nearest"`` (torch's legacy nearest: ``min(floor(dst * in / out), in - 1)``).
+        Edge rules as torch's CPU kernels: a linear axis whose output size equals its input size is copied; nearest
+        copies / halves the index where ``out`` is ``in`` / ``2 in`` in the 2-D forward and in every backward, but
+        not in the 1-D and 3-D forwards (:func:`_nearest_plan`).
 
     Returns:
       ``(B, *out_spatial, C)`` in ``x.dtype``.
@@ -460,9 +500,9 @@ def resize(
     if mode == "nearest":
         y = x
         for a in range(nd):
-            src = _nearest_plan(spatial[a], out[a], scales[a])
-            if not np.array_equal(src, np.arange(spatial[a])):
-                y = jnp.take(y, jnp.asarray(src, jnp.int32), axis=a + 1)
+            fwd = _nearest_plan(spatial[a], out[a], scales[a], shortcuts=nd == 2)
+            bwd = _nearest_plan(spatial[a], out[a], scales[a], shortcuts=True)
+            y = _nearest_axis(y, a + 1, fwd, bwd)
         return y
     if not jnp.issubdtype(x.dtype, jnp.floating):
         raise ValueError(f"mode={mode!r} needs a floating x, got dtype {x.dtype} (integer labels: use mode='nearest')")
