@@ -66,6 +66,17 @@ def torch_or_skip():
     return torch
 
 
+def optional_import(name: str, reason: str):
+    """Import an optional module for a live check, or skip with ``reason`` and the error -- on ANY import failure
+    (a torchvision built for another torch raises ``RuntimeError`` at import, not ``ImportError``)."""
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except Exception as err:  # noqa: BLE001 - whatever stops the import, the optional check cannot run
+        pytest.skip(f"{reason} ({type(err).__name__}: {err})")
+
+
 def to_channels_last(a):
     """torch ``(N, C, ...)`` -> ``(N, ..., C)`` as NumPy."""
     return np.moveaxis(np.asarray(a), 1, -1)

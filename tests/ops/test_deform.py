@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import optional_import
 from jax import lax
 
 from voxdet_jax.ops.deform import deform_conv2d, deform_conv2d_output_size
@@ -128,8 +129,16 @@ def test_fixture_parity(official, case, impl):
         np.testing.assert_allclose(np.asarray(g), r, rtol=1e-4, atol=1e-4, err_msg=names[n])
 
 
+def test_optional_import_skips_on_any_import_error(tmp_path, monkeypatch):
+    """A torchvision that does not match torch raises RuntimeError at import: the live check skips, with the reason."""
+    (tmp_path / "broken_tv.py").write_text("raise RuntimeError('operator torchvision::nms does not exist')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(pytest.skip.Exception, match="RuntimeError: operator torchvision::nms does not exist"):
+        optional_import("broken_tv", "torchvision is not importable")
+
+
 def test_live_torchvision_parity():
-    tv = pytest.importorskip("torchvision.ops", reason="torchvision is not installed (optional live check)")
+    tv = optional_import("torchvision.ops", "torchvision is not importable (optional live check)")
     import torch
 
     rng = np.random.default_rng(5)
