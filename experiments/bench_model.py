@@ -45,6 +45,8 @@ import subprocess
 import sys
 import time
 
+from voxdet_jax.choices import CONV_IMPLS  # imports no JAX
+
 REF = {"head_fwd_s": 6.6, "head_train_s": 25.0, "head_peak_rss_gb": 6.8}
 ALL = (
     "torch_head_fwd",
@@ -403,7 +405,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--conv-impl",
         default="winograd",
-        choices=("preset", "xla", "fold", "winograd"),  # voxdet_jax.nn.layers.CONV_IMPLS (no jax import here)
+        choices=("preset", *CONV_IMPLS),
         help="3-D conv implementation of every JAX configuration but tiny_train_b1_xla (preset: the preset's own; "
         "for the head rows, the released preset's)",
     )

@@ -1,4 +1,7 @@
-"""Basic layers against live torch (conv, GN, BN incl. running stats, Linear, DropPath)."""
+"""Basic layers against live torch (conv per impl, GN, BN incl. running stats, Linear, DropPath), remat_call.
+
+The kernels themselves (folded / Winograd internals, GroupNorm's VJP) are tested in ``tests/ops/``.
+"""
 
 import jax
 import jax.numpy as jnp
@@ -15,10 +18,10 @@ from voxdet_jax.nn.layers import (
     DropPath,
     GroupNorm,
     Linear,
-    after,
     count_params,
     remat_call,
 )
+from voxdet_jax.ops.conv import winograd_z_applies
 from voxdet_jax.porting.torch_state import export_torch_state_dict, load_torch_state_dict
 
 
@@ -106,34 +109,12 @@ def test_conv3d_gradients_match_torch(impl, stride, padding, k):
 def test_winograd_conv3d_matches_torch(shape, k, stride, padding, applies):
     """``impl="winograd"``: output, input and weight gradients against torch; the shapes it does not cover fall
     back to the folded conv."""
-    from voxdet_jax.nn.layers import winograd_z_applies
-
     conv, (y, gx, gp), (yt, xt, tc) = _conv3d_and_torch_grads("winograd", shape, k, stride, padding, seed=7)
     assert winograd_z_applies(shape, conv.kernel_size, conv.stride, conv.padding) is applies
     np.testing.assert_allclose(np.asarray(y), _from_t(yt), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(gx), _from_t(xt.grad), rtol=1e-4, atol=1e-4)
     w_t = np.transpose(np.asarray(gp["weight"][...]), (4, 3, 0, 1, 2))
     np.testing.assert_allclose(w_t, tc.weight.grad.numpy(), rtol=1e-4, atol=1e-4)
-
-
-@pytest.mark.parametrize("nz", [8, 6])  # F(4, 3) and F(2, 3)
-def test_winograd_conv3d_float32_error(nz):
-    # float32 Winograd against a float64 direct sum: the transforms' reassociation stays at a few 1e-6 relative
-    from voxdet_jax.nn.layers import _conv3d_winograd_z, winograd_z_tile
-
-    assert winograd_z_tile(nz) == (4 if nz == 8 else 2)
-    rng = np.random.default_rng(10)
-    x = rng.standard_normal((1, 6, 5, nz, 48))
-    w = rng.standard_normal((3, 3, 3, 48, 8)) * 0.05
-    xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (1, 1), (0, 0)))
-    want = sum(
-        np.einsum("bxyzi,io->bxyzo", xp[:, i : i + 6, j : j + 5, k : k + nz], w[i, j, k])
-        for i in range(3)
-        for j in range(3)
-        for k in range(3)
-    )
-    got = np.asarray(_conv3d_winograd_z(jnp.asarray(x, jnp.float32), jnp.asarray(w, jnp.float32), (1, 1, 1)))
-    assert np.abs(got - want).max() <= 5e-6 * np.abs(want).max()
 
 
 def test_winograd_conv3d_bfloat16_and_errors():
@@ -147,60 +128,6 @@ def test_winograd_conv3d_bfloat16_and_errors():
     np.testing.assert_allclose(np.asarray(got.astype(jnp.float32)), want, rtol=0, atol=0.05 * np.abs(want).max())
     with pytest.raises(ValueError, match="impl must be one of"):
         Conv3d(4, 4, 3, impl="winograd_xy", rngs=nnx.Rngs(0))
-
-
-@pytest.mark.parametrize("stride,padding", [((1, 1, 1), (1, 1, 1)), ((1, 1, 2), (1, 0, 1)), ((1, 1, 1), (0, 1, 0))])
-@pytest.mark.parametrize("z_chunk", [1, 2, 3, 16])
-def test_folded_conv_z_chunks(stride, padding, z_chunk):
-    # the folded forward and the hand-written weight / input gradients, over z chunks of every size, equal the
-    # one-call forward and its autodiff
-    from voxdet_jax.nn import layers
-
-    rng = np.random.default_rng(5)
-    x = jnp.asarray(rng.standard_normal((1, 6, 5, 9, 4)).astype(np.float32))
-    w = jnp.asarray(rng.standard_normal((3, 3, 3, 4, 3)).astype(np.float32))
-    y, vjp = jax.vjp(lambda w_: layers._conv3d_folded_forward(x, w_, stride, padding), w)
-    dy = jnp.asarray(rng.standard_normal(y.shape).astype(np.float32))
-    with jax.default_matmul_precision("highest"):
-        (want,) = vjp(dy)
-        got = layers._conv3d_folded_weight_grad(x, dy, w.shape, stride, padding, z_chunk=z_chunk)
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
-    with jax.default_matmul_precision("highest"):
-        chunked = layers._conv3d_folded_forward(x, w, stride, padding, z_chunk)
-    np.testing.assert_allclose(np.asarray(chunked), np.asarray(y), rtol=1e-5, atol=1e-5)
-    if stride == (1, 1, 1):  # the hand-written input gradient (flipped-kernel chunked forward of dy)
-        with jax.default_matmul_precision("highest"):
-            (want_dx,) = jax.vjp(lambda x_: layers._conv3d_folded_forward(x_, w, stride, padding), x)[1](dy)
-            got_dx = layers._conv3d_folded_input_grad(dy, w, padding, z_chunk)
-        np.testing.assert_allclose(np.asarray(got_dx), np.asarray(want_dx), rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.parametrize("n", [6, 4095, 5000, 5001])
-def test_matmul_tn_row_halves(n):
-    # a^T b as the batch of two row halves (even n >= 4096) or one GEMM, against float64
-    from voxdet_jax.nn.layers import _matmul_tn
-
-    rng = np.random.default_rng(6)
-    a = rng.standard_normal((n, 12)).astype(np.float32)
-    b = rng.standard_normal((n, 5)).astype(np.float32)
-    with jax.default_matmul_precision("highest"):
-        got = np.asarray(jax.jit(_matmul_tn)(a, b))
-    np.testing.assert_allclose(got, a.astype(np.float64).T @ b, rtol=1e-4, atol=1e-3)
-
-
-def test_folded_conv_weight_grad_with_row_halves():
-    # a chunk of >= 4096 padded-grid rows takes the two-halves GEMM in the weight gradient
-    from voxdet_jax.nn import layers
-
-    rng = np.random.default_rng(9)
-    x = jnp.asarray(rng.standard_normal((1, 40, 40, 4, 3)).astype(np.float32))
-    w = jnp.asarray(rng.standard_normal((3, 3, 3, 3, 2)).astype(np.float32))
-    y, vjp = jax.vjp(lambda w_: layers._conv3d_folded_forward(x, w_, (1, 1, 1), (1, 1, 1)), w)
-    dy = jnp.asarray(rng.standard_normal(y.shape).astype(np.float32))
-    with jax.default_matmul_precision("highest"):
-        (want,) = vjp(dy)
-        got = layers._conv3d_folded_weight_grad(x, dy, w.shape, (1, 1, 1), (1, 1, 1), z_chunk=4)
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-3)
 
 
 def test_conv2d_groups_dilation_matches_torch():
@@ -242,31 +169,6 @@ def test_group_norm_two_pass_matches_torch():
     np.testing.assert_allclose(np.asarray(gn(jnp.asarray(x))), _from_t(tg(_to_t(torch, x))), rtol=1e-4, atol=2e-3)
 
 
-@pytest.mark.parametrize("shape,groups", [((2, 5, 4, 3, 8), 4), ((3, 7, 16), 16), ((1, 6, 5, 4, 32), 1)])
-def test_group_norm_gradients_match_torch(shape, groups):
-    """The hand-written VJP (per-channel sums) against torch autograd: input, weight and bias gradients."""
-    torch = torch_or_skip()
-    c = shape[-1]
-    tg = torch.nn.GroupNorm(groups, c)
-    with torch.no_grad():
-        tg.weight.normal_()
-        tg.bias.normal_()
-    gn = GroupNorm(groups, c)
-    load_torch_state_dict(gn, tg.state_dict())
-    rng = np.random.default_rng(5)
-    x = (rng.standard_normal(shape) * 2 + 3).astype(np.float32)
-    g = rng.standard_normal(shape).astype(np.float32)
-    xt = _to_t(torch, x).requires_grad_(True)
-    (tg(xt) * _to_t(torch, g)).sum().backward()
-    graphdef, params = nnx.split(gn)
-    gp, gx = jax.jit(jax.grad(lambda p, x: jnp.sum(nnx.merge(graphdef, p)(x) * jnp.asarray(g)), argnums=(0, 1)))(
-        params, jnp.asarray(x)
-    )
-    np.testing.assert_allclose(np.asarray(gx), _from_t(xt.grad), rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(np.asarray(gp["weight"][...]), tg.weight.grad.numpy(), rtol=1e-4, atol=1e-3)
-    np.testing.assert_allclose(np.asarray(gp["bias"][...]), tg.bias.grad.numpy(), rtol=1e-4, atol=1e-3)
-
-
 def test_remat_call_same_values_and_gradients():
     conv = ConvModule(4, 6, 3, padding=1, norm="gn", num_groups=2, ndim=3, conv_impl="fold", rngs=nnx.Rngs(0))
     x = jax.random.normal(jax.random.key(0), (2, 5, 4, 3, 4))
@@ -306,34 +208,6 @@ def test_remat_call_updates_batch_statistics_like_the_plain_call():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
     moved = [np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in zip(jax.tree.leaves(stats), jax.tree.leaves(sr))]
     assert max(moved) > 0  # the running statistics were updated, through the remat path too
-
-
-def test_after_is_exact_and_keeps_dtypes():
-    tree = {"a": jnp.arange(5.0), "i": jnp.arange(3), "b": jnp.full((2,), -1.5, jnp.bfloat16)}
-    for cot in (jnp.ones(3), jnp.array([jnp.nan, 1.0]), jnp.array([jnp.inf])):
-        out = after(tree, cot)
-        assert all(out[k].dtype == tree[k].dtype for k in tree)
-        for k in tree:
-            np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(tree[k]))
-    assert after(tree, jnp.arange(3)) is tree  # integer cotangent: nothing to depend on
-
-
-def test_materialized_is_exact_and_differentiable():
-    from voxdet_jax.ops.schedule import materialized
-
-    tree = {
-        "a": jnp.array([1.0, jnp.nan, jnp.inf, -jnp.inf]),
-        "i": jnp.arange(3),
-        "b": jnp.full((2,), -1.5, jnp.bfloat16),
-    }
-    for t in (tree, {**tree, "a": jnp.arange(4.0)}):  # a non-finite first element takes the other branch
-        out = jax.jit(materialized)(t)
-        for k in t:
-            assert out[k].dtype == t[k].dtype
-            np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(t[k]))
-    g = jax.grad(lambda v: jnp.sum(materialized(v * v)))(jnp.arange(3.0))
-    np.testing.assert_array_equal(np.asarray(g), [0.0, 2.0, 4.0])
-    assert materialized({"i": jnp.arange(3)})["i"] is not None  # no floating leaf: returned as is
 
 
 def test_batch_norm_train_eval_and_running_stats():

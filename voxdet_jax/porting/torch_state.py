@@ -1,7 +1,8 @@
 """torch state_dict <-> NNX module parameters, by walking the module tree.
 
 voxdet-jax modules carry the attribute names of the official torch module tree, and every parameter-owning
-layer in :mod:`voxdet_jax.nn.layers` declares in ``TORCH_LAYOUT`` its torch leaf names and layout transforms.
+layer in :mod:`voxdet_jax.nn.layers` declares in ``TORCH_LAYOUT`` its torch leaf names and layout names
+(transforms in :mod:`voxdet_jax.porting.layouts`).
 The torch key of a leaf is therefore ``prefix + ".".join(module path) + "." + leaf name``; this module builds
 that table and uses it in both directions with strict accounting: every torch key consumed exactly once, every
 NNX parameter filled, and everything missing, unexpected or mis-shaped reported at once.
@@ -18,6 +19,8 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+
+from voxdet_jax.porting.layouts import layout_transforms
 
 
 @dataclass(frozen=True)
@@ -51,9 +54,10 @@ def torch_key_table(module: nnx.Module, prefix: str = "") -> dict[str, TorchLeaf
         if not isinstance(node, nnx.Module) or layout is None:
             continue
         base = _path_str(path)
-        for leaf, (attr, from_t, to_t) in layout.items():
+        for leaf, (attr, layout_name) in layout.items():
             if getattr(node, attr, None) is None:
                 continue
+            from_t, to_t = layout_transforms(layout_name)
             key = prefix + (f"{base}.{leaf}" if base else leaf)
             if key in table:
                 raise ValueError(f"two NNX variables map to the torch key {key!r}")
@@ -225,10 +229,11 @@ def grads_to_torch(module: nnx.Module, grads: nnx.State, prefix: str = "") -> di
         if not isinstance(node, nnx.Module) or layout is None:
             continue
         base = _path_str(path)
-        for leaf, (attr, _from_t, to_t) in layout.items():
+        for leaf, (attr, layout_name) in layout.items():
             g = flat.get(tuple(path) + (attr,))
             if g is None:
                 continue
+            to_t = layout_transforms(layout_name)[1]
             val = g.get_value() if hasattr(g, "get_value") else g
             key = prefix + (f"{base}.{leaf}" if base else leaf)
             out[key] = np.array(to_t(np.asarray(val)), order="C")  # not ascontiguousarray: it makes 0-d arrays 1-d
