@@ -14,7 +14,7 @@ Configurations (``--configs``, comma separated):
   (1,256,256,32,20)), jitted.
 * ``head_train`` / ``head_train_remat``: head forward + ``voxdet_loss`` (CE, sem/geo scal, regression) + backward
   w.r.t. the head parameters and both input features, labels (1,256,256,32); ``_remat`` is
-  ``VoxDetHead(remat=True)``: each aggregation layer recomputed in the backward pass.
+  ``VoxDetHead(options=BuildOptions(remat=True))``: each aggregation layer recomputed in the backward pass.
 * ``loss_train`` / ``torch_loss_train``: the three classification terms alone (CE, sem_scal, geo_scal with the LiDAR
   weights 3 / 1 / 5) forward + backward w.r.t. random logits (1,256,256,32,20) and the same labels:
   ``voxdet_jax.losses.classification_losses`` (one pass, hand-written VJP) vs the released torch losses.
@@ -110,6 +110,7 @@ def _head_bench(name: str, repeats: int, conv_impl: str) -> dict:
     from voxdet_jax.data.labels import class_weights
     from voxdet_jax.losses import LossWeights, voxdet_loss
     from voxdet_jax.nn.head import VoxDetHead
+    from voxdet_jax.nn.options import BuildOptions
     from voxdet_jax.ops.voxnt import official_offsets, refine_labels_official, run_lengths
 
     remat = name.endswith("_remat")
@@ -117,7 +118,8 @@ def _head_bench(name: str, repeats: int, conv_impl: str) -> dict:
         from voxdet_jax.configs import get_model_config
 
         conv_impl = get_model_config("voxdet_l_semantickitti").conv_impl
-    head = VoxDetHead(128, 20, out_shape=(256, 256, 32), conv_impl=conv_impl, remat=remat, rngs=nnx.Rngs(0))
+    options = BuildOptions(conv_impl=conv_impl, remat=remat)
+    head = VoxDetHead(128, 20, out_shape=(256, 256, 32), options=options, rngs=nnx.Rngs(0))
     head.eval()
     k1, k2 = jax.random.split(jax.random.key(0))
     cls = jax.random.normal(k1, (1, 128, 128, 16, 128), jnp.float32)

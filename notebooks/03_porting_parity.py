@@ -38,6 +38,7 @@ from flax import nnx
 
 from voxdet_jax.nn.head import OccHead, VoxDetHead, VoxelAttentionAggregation
 from voxdet_jax.nn.lidar_encoder import LidarEncoder
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.nn.sdfpn import SpatiallyDecoupledFPN
 from voxdet_jax.nn.tpv import TPVDecoupleModule
 from voxdet_jax.ops import voxnt
@@ -124,8 +125,8 @@ print(f"{len(ROWS)} op arrays compared")
 fx = load_fixture("tpv_decouple")
 kw = fx["meta"]["kwargs"]
 tpv = TPVDecoupleModule(
-    kw["in_channels"], mid_channels=kw["mid_channels"], kernel_size=kw["kernel_size"], num_groups=kw["gn_groups"],
-    rngs=nnx.Rngs(0),
+    kw["in_channels"], mid_channels=kw["mid_channels"], kernel_size=kw["kernel_size"],
+    options=BuildOptions(num_groups=kw["gn_groups"]), rngs=nnx.Rngs(0),
 )  # fmt: skip
 load_torch_state_dict(tpv, state_dict_from_fixture(fx))  # strict: every key used once, every parameter filled
 x = t2c(fx["in/x"])
@@ -164,8 +165,8 @@ compare("modules", "lidar_encoder dense (eval)", c2t(dense), fx["out/dense_eval"
 fx = load_fixture("spatially_decoupled_fpn")
 kw = fx["meta"]["kwargs"]
 sdfpn = SpatiallyDecoupledFPN(
-    tuple(kw["in_channels"]), kw["out_channels"], num_groups=kw["num_groups"], share_fpn=kw["share_fpn"],
-    rngs=nnx.Rngs(0),
+    tuple(kw["in_channels"]), kw["out_channels"], share_fpn=kw["share_fpn"],
+    options=BuildOptions(num_groups=kw["num_groups"]), rngs=nnx.Rngs(0),
 )  # fmt: skip
 load_torch_state_dict(sdfpn, state_dict_from_fixture(fx))
 cls, reg = sdfpn([t2c(fx[f"in/x{i}"]) for i in range(3)])
@@ -174,15 +175,15 @@ for name, o in (("cls0", cls[0]), ("cls1", cls[1]), ("reg0", reg[0]), ("reg1", r
 
 fx = load_fixture("voxel_attention")
 kw = fx["meta"]["kwargs"]
-vaa = VoxelAttentionAggregation(kw["in_channels"], num_groups=kw["num_groups"], rngs=nnx.Rngs(0))
+vaa = VoxelAttentionAggregation(kw["in_channels"], options=BuildOptions(num_groups=kw["num_groups"]), rngs=nnx.Rngs(0))
 load_torch_state_dict(vaa, state_dict_from_fixture(fx))
 compare("modules", "voxel_attention y", c2t(vaa(t2c(fx["in/x"]), t2c(fx["in/offsets"]))), fx["out/y"])
 
 fx = load_fixture("voxdet_head")
 kw = fx["meta"]["kwargs"]
 head = VoxDetHead(
-    kw["in_channels"][0], kw["out_channel"], num_inst_layer=kw["num_inst_layer"], num_groups=kw["num_groups"],
-    out_shape=kw["occ_size"], rngs=nnx.Rngs(0),
+    kw["in_channels"][0], kw["out_channel"], num_inst_layer=kw["num_inst_layer"], out_shape=kw["occ_size"],
+    options=BuildOptions(num_groups=kw["num_groups"]), rngs=nnx.Rngs(0),
 )  # fmt: skip
 load_torch_state_dict(head, state_dict_from_fixture(fx))
 out = head(t2c(fx["in/cls_feat"]), t2c(fx["in/reg_feat"]))
@@ -191,7 +192,13 @@ compare("modules", "voxdet_head offsets", c2t(out["offsets"]), fx["out/output_bb
 
 fx = load_fixture("occ_head")
 kw = fx["meta"]["kwargs"]
-occ = OccHead(kw["in_channels"][0], kw["out_channel"], num_groups=8, out_shape=kw["occ_size"], rngs=nnx.Rngs(0))
+occ = OccHead(
+    kw["in_channels"][0],
+    kw["out_channel"],
+    out_shape=kw["occ_size"],
+    options=BuildOptions(num_groups=8),
+    rngs=nnx.Rngs(0),
+)
 load_torch_state_dict(occ, state_dict_from_fixture(fx))
 compare("modules", "occ_head logits", c2t(occ(t2c(fx["in/x"]))), fx["out/output_voxels"])
 

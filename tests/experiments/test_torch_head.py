@@ -18,6 +18,7 @@ from flax import nnx
 from voxdet_jax.data.labels import class_weights
 from voxdet_jax.losses import LossWeights, voxdet_loss
 from voxdet_jax.nn.head import VoxDetHead
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.ops.voxnt import official_offsets, refine_labels_official, run_lengths
 from voxdet_jax.porting.torch_state import export_torch_state_dict
 
@@ -30,7 +31,7 @@ def test_torch_reference_head_matches_jax_head():
     import _torch_head  # noqa: PLC0415
 
     c, out_shape = 32, (16, 16, 8)
-    head = VoxDetHead(c, 20, num_groups=8, out_shape=out_shape, rngs=nnx.Rngs(1))
+    head = VoxDetHead(c, 20, options=BuildOptions(num_groups=8), out_shape=out_shape, rngs=nnx.Rngs(1))
     ref = _torch_head.VoxDetHead(c, 20, layers=4, groups=8, out_shape=out_shape)
     ref.load_state_dict({k: torch.from_numpy(np.asarray(v)) for k, v in export_torch_state_dict(head).items()})
     rng = np.random.default_rng(0)

@@ -239,3 +239,47 @@ def test_train_mode_aux_and_drop_path(tiny_full):
     c, d = m(*inputs), m(*inputs)
     assert "aux_logits" not in c
     np.testing.assert_array_equal(c["logits"], d["logits"])
+
+
+def test_remat_reaches_every_block_and_changes_no_number():
+    """``remat=True`` in the config reaches every block that can recompute (both ResNet3Ds, the SD-FPN, the head and
+    the aux head: the head and SD-FPN once got the default False), and the training forward's loss and parameter
+    gradients equal those without remat, with fewer temporaries in the compiled step."""
+    plain, remat = build_model(_TINY, seed=3), build_model(_TINY.replace(remat=True), seed=3)
+    blocks = (
+        "voxel_backbone",
+        "occ_encoder_backbone.local_aggregator.local_encoder_backbone",
+        "occ_encoder_backbone.local_aggregator.local_encoder_neck",
+        "pts_bbox_head",
+        "pts_bbox_head_aux",
+    )
+    held = {".".join(map(str, p)): n.options for p, n in nnx.iter_graph(remat) if hasattr(n, "options")}
+    assert set(blocks) <= set(held)
+    assert all(o.remat for o in held.values()) and all(held[""] is held[b] for b in blocks)
+    assert not any(n.options.remat for _, n in nnx.iter_graph(plain) if hasattr(n, "options"))
+
+    inputs = _tiny_inputs()
+
+    def step(model):
+        model.train()
+        graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+        def loss(p, r):
+            out = nnx.merge(graphdef, p, jax.tree.map(lambda v: v, r))(*inputs)  # fresh Variables at this level
+            return sum(jnp.sum(jnp.sin(out[k])) for k in ("logits", "offsets", "aux_logits"))
+
+        compiled = jax.jit(jax.value_and_grad(loss)).lower(params, rest).compile()
+        return compiled(params, rest), compiled.memory_analysis().temp_size_in_bytes
+
+    with jax.default_matmul_precision("highest"):
+        (la, ga), temp_plain = step(plain)
+        (lb, gb), temp_remat = step(remat)
+    np.testing.assert_allclose(float(la), float(lb), rtol=1e-6)
+    # atol per leaf, relative to its largest gradient with a floor at 1e-3 of the largest of all: parameters before a
+    # BatchNorm (e.g. the point-feature BN's bias) have a mathematically zero gradient, whose float noise differs
+    # between the two schedules
+    scale = max(float(np.abs(np.asarray(u)).max()) for u in jax.tree.leaves(ga))
+    for u, v in zip(jax.tree.leaves(ga), jax.tree.leaves(gb), strict=True):
+        u = np.asarray(u)
+        np.testing.assert_allclose(u, np.asarray(v), rtol=1e-4, atol=1e-4 * max(np.abs(u).max(), 1e-3 * scale))
+    assert temp_remat < temp_plain, (temp_remat, temp_plain)

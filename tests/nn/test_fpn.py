@@ -11,6 +11,7 @@ from flax import nnx
 
 from voxdet_jax.nn.fpn import GeneralizedLSSFPN
 from voxdet_jax.nn.layers import count_params
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.porting.torch_state import (
     grads_from_fixture,
     grads_to_torch,
@@ -31,7 +32,7 @@ def test_released_param_count():
 
 
 def test_errors():
-    m = GeneralizedLSSFPN([8] * 3, 8, num_groups=4, rngs=nnx.Rngs(0))
+    m = GeneralizedLSSFPN([8] * 3, 8, options=BuildOptions(num_groups=4), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="3 feature levels"):
         m([jnp.zeros((1, 8, 8, 4, 8))] * 2)
     with pytest.raises(ValueError, match=r"feats\[1\]"):
@@ -42,7 +43,10 @@ def test_parity_official(official):
     fx = official("generalized_fpn")
     kw = fx["meta"]["kwargs"]
     m = GeneralizedLSSFPN(
-        kw["in_channels"], kw["out_channels"], num_groups=kw["norm_cfg"]["num_groups"], rngs=nnx.Rngs(0)
+        kw["in_channels"],
+        kw["out_channels"],
+        options=BuildOptions(num_groups=kw["norm_cfg"]["num_groups"]),
+        rngs=nnx.Rngs(0),
     )
     load_torch_state_dict(m, state_dict_from_fixture(fx))
     xs = [jnp.asarray(np.transpose(fx[f"in/x{i}"], T2C)) for i in range(3)]

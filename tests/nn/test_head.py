@@ -17,6 +17,7 @@ from flax import nnx
 from voxdet_jax import losses
 from voxdet_jax.nn.head import OccHead, VoxDetHead, VoxelAttentionAggregation
 from voxdet_jax.nn.layers import count_params
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.ops.aggregation import official_sampling_grids
 from voxdet_jax.ops.sampling import resize
 from voxdet_jax.porting.torch_state import (
@@ -49,9 +50,8 @@ def _head_from_fixture(fx, conv_impl="xla"):
         kw["in_channels"][0],
         kw["out_channel"],
         num_inst_layer=kw["num_inst_layer"],
-        num_groups=kw["num_groups"],
         out_shape=kw["occ_size"],
-        conv_impl=conv_impl,
+        options=BuildOptions(num_groups=kw["num_groups"], conv_impl=conv_impl),
         rngs=nnx.Rngs(0),
     )
     load_torch_state_dict(m, state_dict_from_fixture(fx))
@@ -84,12 +84,16 @@ def test_released_param_counts_and_keys(official):
     assert count_params(head.refine_conv[0]) == 4 * 16_384 + 4 * 256
     assert count_params(nnx.eval_shape(lambda: OccHead(128, 20, rngs=nnx.Rngs(0)))) == 222_592
     small = nnx.eval_shape(
-        lambda: VoxDetHead(32, 20, num_inst_layer=2, num_groups=8, out_shape=(32, 32, 8), rngs=nnx.Rngs(0))
+        lambda: VoxDetHead(
+            32, 20, num_inst_layer=2, options=BuildOptions(num_groups=8), out_shape=(32, 32, 8), rngs=nnx.Rngs(0)
+        )
     )
     assert set(torch_key_table(small)) == set(state_dict_from_fixture(official("voxdet_head")))
-    occ = nnx.eval_shape(lambda: OccHead(32, 20, num_groups=8, out_shape=(32, 32, 8), rngs=nnx.Rngs(0)))
+    occ = nnx.eval_shape(
+        lambda: OccHead(32, 20, options=BuildOptions(num_groups=8), out_shape=(32, 32, 8), rngs=nnx.Rngs(0))
+    )
     assert set(torch_key_table(occ)) == set(state_dict_from_fixture(official("occ_head")))
-    vaa = nnx.eval_shape(lambda: VoxelAttentionAggregation(32, num_groups=8, rngs=nnx.Rngs(0)))
+    vaa = nnx.eval_shape(lambda: VoxelAttentionAggregation(32, options=BuildOptions(num_groups=8), rngs=nnx.Rngs(0)))
     assert set(torch_key_table(vaa)) == set(state_dict_from_fixture(official("voxel_attention")))
 
 
@@ -105,13 +109,15 @@ def test_ablation_switches():
         710_528 - 2 * 66_560
     )
     with pytest.raises(ValueError, match="use_reg_branch"):
-        VoxDetHead(16, 4, num_groups=4, use_reg_branch=False, rngs=nnx.Rngs(0))
+        VoxDetHead(16, 4, options=BuildOptions(num_groups=4), use_reg_branch=False, rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="sampler"):
-        VoxDetHead(16, 4, num_groups=4, sampler="nearest", rngs=nnx.Rngs(0))
+        VoxDetHead(16, 4, options=BuildOptions(num_groups=4), sampler="nearest", rngs=nnx.Rngs(0))
 
 
 def test_errors():
-    head = nnx.eval_shape(lambda: VoxDetHead(16, 4, num_groups=4, out_shape=(8, 8, 4), rngs=nnx.Rngs(0)))
+    head = nnx.eval_shape(
+        lambda: VoxDetHead(16, 4, options=BuildOptions(num_groups=4), out_shape=(8, 8, 4), rngs=nnx.Rngs(0))
+    )
     good = jnp.zeros((1, 4, 4, 2, 16))
     with pytest.raises(ValueError, match="cls_feat"):
         head(jnp.zeros((1, 4, 4, 2, 8)), good)
@@ -123,14 +129,16 @@ def test_errors():
         head(jnp.zeros((1, 4, 4, 3, 16)), jnp.zeros((1, 4, 4, 3, 16)))
     with pytest.raises(ValueError, match="sampler"):
         head(good, good, sampler="bilinear")
-    vaa = nnx.eval_shape(lambda: VoxelAttentionAggregation(16, num_groups=4, rngs=nnx.Rngs(0)))
+    vaa = nnx.eval_shape(lambda: VoxelAttentionAggregation(16, options=BuildOptions(num_groups=4), rngs=nnx.Rngs(0)))
     with pytest.raises(ValueError, match="offsets"):
         vaa(good, jnp.zeros((1, 4, 4, 2, 6)))
-    occ = nnx.eval_shape(lambda: OccHead(16, 4, num_groups=4, out_shape=(8, 8, 4), rngs=nnx.Rngs(0)))
+    occ = nnx.eval_shape(
+        lambda: OccHead(16, 4, options=BuildOptions(num_groups=4), out_shape=(8, 8, 4), rngs=nnx.Rngs(0))
+    )
     with pytest.raises(ValueError, match="OccHead input x"):
         occ(jnp.zeros((1, 4, 4, 2, 12)))
     with pytest.raises(ValueError, match="out_shape"):
-        OccHead(16, 4, num_groups=4, out_shape=(8, 8), rngs=nnx.Rngs(0))
+        OccHead(16, 4, options=BuildOptions(num_groups=4), out_shape=(8, 8), rngs=nnx.Rngs(0))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -165,7 +173,9 @@ def _vaa_intermediates(m, x, offsets):
 def test_vaa_parity_official(official):
     fx = official("voxel_attention")
     kw = fx["meta"]["kwargs"]
-    m = VoxelAttentionAggregation(kw["in_channels"], num_groups=kw["num_groups"], rngs=nnx.Rngs(0))
+    m = VoxelAttentionAggregation(
+        kw["in_channels"], options=BuildOptions(num_groups=kw["num_groups"]), rngs=nnx.Rngs(0)
+    )
     load_torch_state_dict(m, state_dict_from_fixture(fx))
     x = jnp.asarray(_t2c(fx["in/x"]))
     offsets = jnp.asarray(_t2c(fx["in/offsets"]))
@@ -234,9 +244,8 @@ def test_occ_head_parity_official(official, conv_impl):
     m = OccHead(
         kw["in_channels"][0],
         kw["out_channel"],
-        num_groups=8,
         out_shape=kw["occ_size"],
-        conv_impl=conv_impl,
+        options=BuildOptions(num_groups=8, conv_impl=conv_impl),
         rngs=nnx.Rngs(0),
     )
     load_torch_state_dict(m, state_dict_from_fixture(fx))
@@ -268,9 +277,10 @@ def test_occ_head_parity_official(official, conv_impl):
 # behaviour beyond the fixtures
 
 
-def _small_head(**kw):
+def _small_head(remat: bool = False, **kw):
     kw = {"num_inst_layer": 2, **kw}
-    return VoxDetHead(16, 5, head_channels=8, num_groups=4, out_shape=(16, 16, 8), **kw, rngs=nnx.Rngs(4))
+    options = BuildOptions(num_groups=4, remat=remat)
+    return VoxDetHead(16, 5, head_channels=8, out_shape=(16, 16, 8), **kw, options=options, rngs=nnx.Rngs(4))
 
 
 def _feats():
@@ -389,7 +399,7 @@ def _np_vaa(m, x, offsets, groups):
 
 def test_vaa_paper_sampler_numpy():
     """sampler='paper' (each direction along its own axis) matches a NumPy reference and differs from 'official'."""
-    m = VoxelAttentionAggregation(8, num_groups=2, rngs=nnx.Rngs(2))
+    m = VoxelAttentionAggregation(8, options=BuildOptions(num_groups=2), rngs=nnx.Rngs(2))
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.standard_normal((2, 8, 6, 4, 8), dtype=np.float32))
     offsets = jnp.asarray(1.0 / (1.0 + np.exp(-1.5 * rng.standard_normal((2, 4, 3, 2, 6), dtype=np.float32))))

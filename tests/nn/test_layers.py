@@ -21,6 +21,7 @@ from voxdet_jax.nn.layers import (
     count_params,
     remat_call,
 )
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.ops.conv import winograd_z_applies
 from voxdet_jax.porting.torch_state import export_torch_state_dict, load_torch_state_dict
 
@@ -170,7 +171,16 @@ def test_group_norm_two_pass_matches_torch():
 
 
 def test_remat_call_same_values_and_gradients():
-    conv = ConvModule(4, 6, 3, padding=1, norm="gn", num_groups=2, ndim=3, conv_impl="fold", rngs=nnx.Rngs(0))
+    conv = ConvModule(
+        4,
+        6,
+        3,
+        padding=1,
+        norm="gn",
+        ndim=3,
+        options=BuildOptions(num_groups=2, conv_impl="fold"),
+        rngs=nnx.Rngs(0),
+    )
     x = jax.random.normal(jax.random.key(0), (2, 5, 4, 3, 4))
     graphdef, params = nnx.split(conv)
 
@@ -187,7 +197,7 @@ def test_remat_call_same_values_and_gradients():
 
 def test_remat_call_updates_batch_statistics_like_the_plain_call():
     """A BatchNorm block in training: same output, same gradients, same running-statistics update."""
-    block = ConvModule(3, 4, 3, padding=1, norm="bn", ndim=3, conv_impl="fold", rngs=nnx.Rngs(0))
+    block = ConvModule(3, 4, 3, padding=1, norm="bn", ndim=3, options=BuildOptions(conv_impl="fold"), rngs=nnx.Rngs(0))
     block.train()
     x = jax.random.normal(jax.random.key(1), (2, 4, 5, 3, 3)) * 2 + 1
     graphdef, params, stats = nnx.split(block, nnx.Param, ...)
@@ -253,7 +263,7 @@ def test_drop_path_statistics_and_eval_identity():
 
 
 def test_conv_module_keys_and_count():
-    m = ConvModule(4, 8, 3, padding=1, norm="gn", num_groups=2, rngs=nnx.Rngs(0))
+    m = ConvModule(4, 8, 3, padding=1, norm="gn", options=BuildOptions(num_groups=2), rngs=nnx.Rngs(0))
     assert sorted(export_torch_state_dict(m)) == ["conv.weight", "gn.bias", "gn.weight"]
     assert count_params(m) == 8 * 4 * 27 + 16
 

@@ -10,6 +10,7 @@ import pytest
 from flax import nnx
 
 from voxdet_jax.nn.layers import count_params
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.nn.resnet3d import BasicBlock3D, ResNet3D, drop_path_rates
 from voxdet_jax.porting.torch_state import export_torch_state_dict, load_torch_state_dict, state_dict_from_fixture
 
@@ -62,7 +63,7 @@ def test_parity_official(official, case):
         strides=cfg["stride"],
         drop_path_rate=cfg["drop_path_rate"],
         norm=norm,
-        num_groups=groups,
+        options=BuildOptions(num_groups=groups),
         rngs=nnx.Rngs(0),
     )
     sd = state_dict_from_fixture(fx, f"{case}/sd/")
@@ -94,9 +95,14 @@ def test_parity_official(official, case):
 
 
 def test_remat_and_fold_match_plain():
-    kw = dict(num_layers=(1, 1, 1), num_channels=(8, 8, 8), norm="gn", num_groups=4)
-    a = ResNet3D(8, **kw, rngs=nnx.Rngs(1))
-    b = ResNet3D(8, **kw, conv_impl="fold", remat=True, rngs=nnx.Rngs(1))
+    kw = dict(num_layers=(1, 1, 1), num_channels=(8, 8, 8), norm="gn")
+    a = ResNet3D(8, **kw, options=BuildOptions(num_groups=4), rngs=nnx.Rngs(1))
+    b = ResNet3D(
+        8,
+        **kw,
+        options=BuildOptions(num_groups=4, conv_impl="fold", remat=True),
+        rngs=nnx.Rngs(1),
+    )
     a.eval()
     b.eval()
     x = jax.random.normal(jax.random.key(0), (2, 8, 8, 4, 8))

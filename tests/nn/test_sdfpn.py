@@ -13,6 +13,7 @@ from conftest import to_channels_last as _t2c
 from flax import nnx
 
 from voxdet_jax.nn.layers import count_params
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.nn.sdfpn import SpatiallyDecoupledFPN
 from voxdet_jax.porting.torch_state import load_torch_state_dict, state_dict_from_fixture, torch_key_table
 
@@ -25,7 +26,7 @@ def test_released_param_count_and_keys(official):
     """Spec §4.8: 4,190,424 at C = 128; key set equal to the fixture's (no TPV/lateral for the coarsest level)."""
     assert count_params(_shape()) == 4_190_424
     fx = official("spatially_decoupled_fpn")
-    small = _shape(in_channels=(32, 32, 32), out_channels=32, num_groups=8)
+    small = _shape(in_channels=(32, 32, 32), out_channels=32, options=BuildOptions(num_groups=8))
     assert set(torch_key_table(small)) == set(state_dict_from_fixture(fx))
 
 
@@ -49,12 +50,14 @@ def test_variant_keys():
 
 def test_errors():
     with pytest.raises(ValueError, match="3 levels"):
-        SpatiallyDecoupledFPN((8, 8), 8, num_groups=2, rngs=nnx.Rngs(0))
+        SpatiallyDecoupledFPN((8, 8), 8, options=BuildOptions(num_groups=2), rngs=nnx.Rngs(0))
     with pytest.raises(ValueError, match="tpv_cls"):
-        SpatiallyDecoupledFPN((8, 8, 8), 8, num_groups=2, share_fpn=True, tpv_reg=False, rngs=nnx.Rngs(0))
+        SpatiallyDecoupledFPN(
+            (8, 8, 8), 8, options=BuildOptions(num_groups=2), share_fpn=True, tpv_reg=False, rngs=nnx.Rngs(0)
+        )
     with pytest.raises(ValueError, match="share_fpn"):
-        SpatiallyDecoupledFPN((8, 8, 8), 8, num_groups=2, share_fpn="yes", rngs=nnx.Rngs(0))
-    m = _shape(in_channels=(8, 8, 8), out_channels=8, num_groups=2)
+        SpatiallyDecoupledFPN((8, 8, 8), 8, options=BuildOptions(num_groups=2), share_fpn="yes", rngs=nnx.Rngs(0))
+    m = _shape(in_channels=(8, 8, 8), out_channels=8, options=BuildOptions(num_groups=2))
     feats = [jnp.zeros((1, 8, 8, 4, 8)), jnp.zeros((1, 4, 4, 2, 8)), jnp.zeros((1, 2, 2, 1, 8))]
     with pytest.raises(ValueError, match=r"feats\[1\]"):
         m([feats[0], jnp.zeros((1, 4, 4, 2, 6)), feats[2]])
@@ -68,7 +71,7 @@ def test_parity_official(official):
     m = SpatiallyDecoupledFPN(
         tuple(kw["in_channels"]),
         kw["out_channels"],
-        num_groups=kw["num_groups"],
+        options=BuildOptions(num_groups=kw["num_groups"]),
         share_fpn=kw["share_fpn"],
         rngs=nnx.Rngs(0),
     )
@@ -89,7 +92,7 @@ def test_parity_official(official):
 
 def test_shared_branch_is_one_output():
     m = SpatiallyDecoupledFPN(
-        (8, 8, 8), 8, num_groups=2, share_fpn=True, tpv_cls=False, tpv_reg=False, rngs=nnx.Rngs(0)
+        (8, 8, 8), 8, options=BuildOptions(num_groups=2), share_fpn=True, tpv_cls=False, tpv_reg=False, rngs=nnx.Rngs(0)
     )
     rng = np.random.default_rng(0)
     feats = [
@@ -104,9 +107,9 @@ def test_shared_branch_is_one_output():
 def test_remat_matches_plain():
     """remat=True gives the same gradients (plain-FPN variant: the TPV modules' remat wrapper is the same call and
     is left out to keep the test cheap -- compiling deform-conv gradients twice costs ~45 s of CPU here)."""
-    kw = dict(num_groups=2, share_fpn=True, tpv_cls=False, tpv_reg=False)
-    a = SpatiallyDecoupledFPN((8, 8, 8), 8, **kw, rngs=nnx.Rngs(1))
-    b = SpatiallyDecoupledFPN((8, 8, 8), 8, **kw, remat=True, rngs=nnx.Rngs(1))
+    kw = dict(share_fpn=True, tpv_cls=False, tpv_reg=False)
+    a = SpatiallyDecoupledFPN((8, 8, 8), 8, **kw, options=BuildOptions(num_groups=2), rngs=nnx.Rngs(1))
+    b = SpatiallyDecoupledFPN((8, 8, 8), 8, **kw, options=BuildOptions(num_groups=2, remat=True), rngs=nnx.Rngs(1))
     rng = np.random.default_rng(2)
     feats = [
         jnp.asarray(rng.standard_normal(s, dtype=np.float32))

@@ -10,6 +10,7 @@ import pytest
 from flax import nnx
 
 from voxdet_jax.nn.layers import count_params
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.nn.tpv import DeformConv2d, TPVDecoupleModule
 from voxdet_jax.porting.torch_state import (
     grads_to_torch,
@@ -47,7 +48,7 @@ def _fixture_module(fx):
         kw["in_channels"],
         mid_channels=kw["mid_channels"],
         kernel_size=kw["kernel_size"],
-        num_groups=kw["gn_groups"],
+        options=BuildOptions(num_groups=kw["gn_groups"]),
         rngs=nnx.Rngs(0),
     )
     load_torch_state_dict(m, state_dict_from_fixture(fx))
@@ -79,14 +80,18 @@ def test_param_count_and_keys():
     assert "conv1x1_xy.bias" in keys and "offset_zx.bias" in keys
     assert not {"weights_conv.bias", "defconv_xy.bias", "fuse_conv.bias"} & keys
     assert len(keys) == 25
-    half = nnx.eval_shape(lambda: TPVDecoupleModule(64, mid_channels=32, num_groups=8, rngs=nnx.Rngs(0)))
+    half = nnx.eval_shape(
+        lambda: TPVDecoupleModule(64, mid_channels=32, options=BuildOptions(num_groups=8), rngs=nnx.Rngs(0))
+    )
     assert half.conv1x1_yz.weight.shape == (1, 1, 64, 32) and half.fuse_conv.weight.shape == (1, 1, 1, 32, 64)
 
 
 def test_errors():
     with pytest.raises(ValueError, match="divisible by num_groups"):
-        TPVDecoupleModule(30, num_groups=8, rngs=nnx.Rngs(0))
-    m = nnx.eval_shape(lambda: TPVDecoupleModule(16, num_groups=4, rngs=nnx.Rngs(0)))  # checks run before compute
+        TPVDecoupleModule(30, options=BuildOptions(num_groups=8), rngs=nnx.Rngs(0))
+    m = nnx.eval_shape(
+        lambda: TPVDecoupleModule(16, options=BuildOptions(num_groups=4), rngs=nnx.Rngs(0))
+    )  # checks run before compute
     with pytest.raises(ValueError, match="TPVDecoupleModule input x"):
         m(jnp.zeros((1, 4, 4, 2, 8)))
     with pytest.raises(ValueError, match="TPVDecoupleModule input x"):
@@ -118,7 +123,7 @@ def test_parity_official(official):
 
 def test_mean_pooling_variant():
     """adaptive_pooling=False uses plain means (no weights_conv)."""
-    a = TPVDecoupleModule(8, num_groups=2, adaptive_pooling=False, rngs=nnx.Rngs(3))
+    a = TPVDecoupleModule(8, options=BuildOptions(num_groups=2), adaptive_pooling=False, rngs=nnx.Rngs(3))
     assert "weights_conv.weight" not in torch_key_table(a)
     x = jnp.asarray(np.random.default_rng(1).standard_normal((1, 6, 4, 3, 8), dtype=np.float32))
     xy, yz, zx = a.project(x)

@@ -5,6 +5,7 @@ import pytest
 from flax import nnx
 
 from voxdet_jax.nn.layers import ConvModule, Sequential, relu
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.porting.torch_state import export_torch_state_dict, load_torch_state_dict, torch_key_table
 
 
@@ -12,7 +13,9 @@ class _Net(nnx.Module):
     def __init__(self):
         r = nnx.Rngs(0)
         self.stem = ConvModule(2, 4, 3, padding=1, norm="bn", rngs=r)
-        self.heads = nnx.List([Sequential(ConvModule(4, 4, 1, norm="gn", num_groups=2, rngs=r), relu)])
+        self.heads = nnx.List(
+            [Sequential(ConvModule(4, 4, 1, norm="gn", options=BuildOptions(num_groups=2), rngs=r), relu)]
+        )
 
 
 def test_keys_follow_torch_names():

@@ -1,4 +1,4 @@
-"""VoxDet-L: the LiDAR VoxDet model (official ``VoxDetLiDAR``), assembled from the nn blocks.
+"""VoxDet-L: the LiDAR VoxDet model (official ``VoxDetLiDAR``): a LiDAR front end plus the shared 3-D half.
 
 Spec: ``official_voxdet.md`` §1, §3.1, §4. Channel-last throughout. Module tree (torch attribute names, so a
 converted official checkpoint loads with :func:`voxdet_jax.porting.torch_state.load_torch_state_dict` under the
@@ -13,7 +13,8 @@ prefix ``"model."``)::
     pts_bbox_head                           VoxDetHead(C0, R0)      -> logits (B, X, Y, Z, K), offsets (B, X/4, ..., 6)
     pts_bbox_head_aux                       OccHead(L0)             -> aux_logits (training only)
 
-where ``(X, Y, Z)`` is the label grid (released 256x256x32). Unlike the released code (batch 1 per GPU, variable
+where ``(X, Y, Z)`` is the label grid (released 256x256x32); the last three come from
+:class:`voxdet_jax.models.occupancy.OccupancyDetector`, shared with the camera model. Unlike the released code (batch 1 per GPU, variable
 point count) the input is a padded static-shape batch with a point validity mask.
 """
 
@@ -24,74 +25,16 @@ import jax.numpy as jnp
 from flax import nnx
 
 from voxdet_jax.configs.model import VoxDetLiDARConfig
+from voxdet_jax.models.occupancy import OccupancyDetector
 from voxdet_jax.nn.fpn import GeneralizedLSSFPN
-from voxdet_jax.nn.head import OccHead, VoxDetHead
 from voxdet_jax.nn.lidar_encoder import LidarEncoder
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.nn.resnet3d import ResNet3D
-from voxdet_jax.nn.sdfpn import SpatiallyDecoupledFPN
 
-__all__ = ["OccEncoder", "VoxDetLiDAR", "VoxelAggregatorDual", "sdfpn_kwargs"]
-
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+__all__ = ["VoxDetLiDAR"]
 
 
-def sdfpn_kwargs(sve: str) -> dict:
-    """:class:`SpatiallyDecoupledFPN` switches for a config's ``sve`` mode (see :mod:`voxdet_jax.configs.model`)."""
-    table = {
-        "decoupled": dict(share_fpn=False, tpv_cls=True, tpv_reg=True),
-        "shared": dict(share_fpn=True, tpv_cls=True, tpv_reg=True),
-        "cls": dict(share_fpn=False, tpv_cls=True, tpv_reg=False),
-        "reg": dict(share_fpn=False, tpv_cls=False, tpv_reg=True),
-        "none": dict(share_fpn=True, tpv_cls=False, tpv_reg=False),
-    }
-    if sve not in table:
-        raise ValueError(f"sve must be one of {tuple(table)}, got {sve!r}")
-    return table[sve]
-
-
-class VoxelAggregatorDual(nnx.Module):
-    """Official ``VoxelAggregatorDual``: ``local_encoder_neck(local_encoder_backbone(x))`` -> ``(cls, reg)``."""
-
-    def __init__(self, cfg: VoxDetLiDARConfig, *, rngs: nnx.Rngs):
-        c = cfg.channels
-        self.local_encoder_backbone = ResNet3D(
-            c,
-            num_layers=cfg.occ_encoder_layers,
-            num_channels=(c, c, c),
-            strides=(1, 2, 2),
-            drop_path_rate=cfg.drop_path_rate,
-            norm="gn",
-            num_groups=cfg.num_groups,
-            conv_impl=cfg.conv_impl,
-            remat=cfg.remat,
-            rngs=rngs,
-        )
-        self.local_encoder_neck = SpatiallyDecoupledFPN(
-            (c, c, c), c, num_groups=cfg.num_groups, conv_impl=cfg.conv_impl, rngs=rngs, **sdfpn_kwargs(cfg.sve)
-        )
-
-    def __call__(self, x: jax.Array, mid: dict | None = None):
-        levels = self.local_encoder_backbone(x)
-        cls, reg = self.local_encoder_neck(levels)
-        if mid is not None:
-            for i, e in enumerate(levels):
-                mid[f"local_encoder_backbone:out{i}"] = e
-            mid["local_encoder_neck:cls0"] = cls[0]
-            mid["local_encoder_neck:reg0"] = reg[0]
-        return cls, reg
-
-
-class OccEncoder(nnx.Module):
-    """Official ``Ident`` wrapper (``occ_encoder_backbone``): calls ``local_aggregator``."""
-
-    def __init__(self, cfg: VoxDetLiDARConfig, *, rngs: nnx.Rngs):
-        self.local_aggregator = VoxelAggregatorDual(cfg, rngs=rngs)
-
-    def __call__(self, x: jax.Array, mid: dict | None = None):
-        return self.local_aggregator(x, mid)
-
-
-class VoxDetLiDAR(nnx.Module):
+class VoxDetLiDAR(OccupancyDetector):
     """VoxDet-L (official ``VoxDetLiDAR``), configured by a :class:`VoxDetLiDARConfig`.
 
     ``__call__(points, grid_ind, point_mask=None, *, intermediates=False, offset_scale=1.0, sampler=None)``:
@@ -115,6 +58,7 @@ class VoxDetLiDAR(nnx.Module):
         cfg = config
         self.config = cfg
         self.deterministic = False
+        self.options = options = BuildOptions.from_config(cfg)
         c = cfg.channels
         self.lidar_tokenizer = LidarEncoder(cfg.feature_shape, cfg.point_in_channels, c, rngs=rngs)
         self.voxel_backbone = ResNet3D(
@@ -124,38 +68,11 @@ class VoxDetLiDAR(nnx.Module):
             strides=(1, 2, 2),
             drop_path_rate=cfg.drop_path_rate,
             norm="bn",
-            num_groups=cfg.num_groups,
-            conv_impl=cfg.conv_impl,
-            remat=cfg.remat,
+            options=options,
             rngs=rngs,
         )
-        self.voxel_neck = GeneralizedLSSFPN((c, c, c), c, num_groups=cfg.num_groups, conv_impl=cfg.conv_impl, rngs=rngs)
-        self.occ_encoder_backbone = OccEncoder(cfg, rngs=rngs)
-        self.pts_bbox_head = VoxDetHead(
-            c,
-            cfg.num_classes,
-            head_channels=cfg.head_width,
-            num_inst_layer=cfg.num_inst_layer,
-            num_groups=cfg.num_groups,
-            sampler=cfg.sampler,
-            use_reg_branch=cfg.use_reg_branch,
-            use_cls_aggregation=cfg.use_cls_aggregation,
-            out_shape=cfg.label_shape,
-            conv_impl=cfg.conv_impl,
-            rngs=rngs,
-        )
-        if cfg.aux_head:
-            self.pts_bbox_head_aux = OccHead(
-                c,
-                cfg.num_classes,
-                head_channels=cfg.head_width,
-                num_groups=cfg.num_groups,
-                out_shape=cfg.label_shape,
-                conv_impl=cfg.conv_impl,
-                rngs=rngs,
-            )
-        else:
-            self.pts_bbox_head_aux = None
+        self.voxel_neck = GeneralizedLSSFPN((c, c, c), c, options=options, rngs=rngs)
+        self._build_occupancy(cfg, occ_encoder_layers=cfg.occ_encoder_layers, rngs=rngs)
 
     def _check_inputs(self, points, grid_ind, point_mask):
         cfg = self.config
@@ -180,19 +97,11 @@ class VoxDetLiDAR(nnx.Module):
         sampler: str | None = None,
     ) -> dict:
         self._check_inputs(points, grid_ind, point_mask)
-        cfg = self.config
-        dtype = _DTYPES[cfg.dtype]
         mid: dict | None = {} if intermediates else None
-        x = self.lidar_tokenizer(points.astype(dtype), grid_ind, point_mask)
+        x = self.lidar_tokenizer(points.astype(self.options.jnp_dtype), grid_ind, point_mask)
         levels = self.voxel_backbone(x)
         lidar_voxel_feats = self.voxel_neck(levels)[0]
-        cls, reg = self.occ_encoder_backbone(lidar_voxel_feats, mid)
-        head_out = self.pts_bbox_head(
-            cls[0], reg[0] if cfg.use_reg_branch else None, offset_scale=offset_scale, sampler=sampler
-        )
-        out = dict(head_out)
-        if self.pts_bbox_head_aux is not None and not self.deterministic:
-            out["aux_logits"] = self.pts_bbox_head_aux(lidar_voxel_feats)
+        out = self._occupancy_forward(lidar_voxel_feats, mid=mid, offset_scale=offset_scale, sampler=sampler)
         if mid is not None:
             mid["lidar_tokenizer:out"] = x
             for i, lv in enumerate(levels):

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from voxdet_jax.nn.layers import ConvModule, assert_channels_last
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.ops.sampling import resize
 
 __all__ = ["GeneralizedLSSFPN"]
@@ -27,8 +28,8 @@ class GeneralizedLSSFPN(nnx.Module):
     Args:
       in_channels: channels of the input levels (released ``(128, 128, 128)``).
       out_channels: output channels (128).
-      num_groups: GroupNorm groups (32 released).
-      conv_impl: ``"xla"`` / ``"fold"`` / ``"winograd"`` (see :class:`voxdet_jax.nn.layers.Conv`).
+      options: :class:`~voxdet_jax.nn.options.BuildOptions` (conv implementation, GroupNorm groups; 32
+        released). ``options.remat`` is not applied here (the official neck has no ``with_cp``).
 
     ``__call__(feats)``: a list of ``(B, X_i, Y_i, Z_i, in_channels[i])`` from fine to coarse ->
     list ``[L_0, ..., L_{n-2}]`` of ``(B, X_i, Y_i, Z_i, out_channels)`` (VoxDetLiDAR keeps ``L_0``).
@@ -40,8 +41,7 @@ class GeneralizedLSSFPN(nnx.Module):
         in_channels: Sequence[int],
         out_channels: int,
         *,
-        num_groups: int = 32,
-        conv_impl: str = "xla",
+        options: BuildOptions = BuildOptions(),
         rngs: nnx.Rngs,
     ):
         in_channels = tuple(int(c) for c in in_channels)
@@ -49,6 +49,7 @@ class GeneralizedLSSFPN(nnx.Module):
             raise ValueError(f"in_channels needs at least 2 levels, got {in_channels}")
         self.in_channels = in_channels
         self.out_channels = out_channels
+        self.options = options
         n = len(in_channels)
         lat, fpn = [], []
         for i in range(n - 1):
@@ -59,8 +60,7 @@ class GeneralizedLSSFPN(nnx.Module):
                     out_channels,
                     1,
                     norm="gn",
-                    num_groups=num_groups,
-                    conv_impl=conv_impl,
+                    options=options,
                     rngs=rngs,
                 )
             )
@@ -71,8 +71,7 @@ class GeneralizedLSSFPN(nnx.Module):
                     3,
                     padding=1,
                     norm="gn",
-                    num_groups=num_groups,
-                    conv_impl=conv_impl,
+                    options=options,
                     rngs=rngs,
                 )
             )

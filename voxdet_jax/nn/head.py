@@ -18,19 +18,15 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from voxdet_jax.nn.layers import Conv3d, GroupNorm, Sequential, assert_channels_last, relu, remat_call
+from voxdet_jax.choices import SAMPLERS, check_choice
+from voxdet_jax.nn.layers import Conv3d, GroupNorm, Sequential, assert_channels_last, maybe_remat, relu
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.ops.aggregation import direction_attention, sample_directions
 from voxdet_jax.ops.sampling import resize
 
-__all__ = ["SAMPLERS", "VoxelAttentionAggregation", "VoxDetHead", "OccHead"]
+__all__ = ["VoxelAttentionAggregation", "VoxDetHead", "OccHead"]
 
-SAMPLERS = ("official", "paper")
 NUM_DIRECTIONS = 6
-
-
-def _check_sampler(sampler: str) -> None:
-    if sampler not in SAMPLERS:
-        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
 
 
 def _out_shape(out_shape: Sequence[int]) -> tuple[int, int, int]:
@@ -40,24 +36,18 @@ def _out_shape(out_shape: Sequence[int]) -> tuple[int, int, int]:
     return s  # type: ignore[return-value]
 
 
-def _conv_gn_relu_conv(cin: int, mid: int, cout: int, num_groups: int, conv_impl: str, rngs: nnx.Rngs) -> Sequential:
+def _conv_gn_relu_conv(cin: int, mid: int, cout: int, options: BuildOptions, rngs: nnx.Rngs) -> Sequential:
     """``nn.Sequential(Conv3d(cin, mid, 3, p1, no bias), GN(num_groups, mid), ReLU, Conv3d(mid, cout, 1, no bias))``.
 
     Keys ``.0.weight``, ``.1.weight``, ``.1.bias``, ``.3.weight`` as torch; torch-default conv init (plain
     ``build_conv_layer``), GN weight 1 bias 0.
     """
     return Sequential(
-        Conv3d(cin, mid, 3, padding=1, use_bias=False, impl=conv_impl, rngs=rngs),
-        GroupNorm(num_groups, mid),
+        Conv3d(cin, mid, 3, padding=1, use_bias=False, impl=options.conv_impl, rngs=rngs),
+        GroupNorm(options.num_groups, mid),
         relu,
-        Conv3d(mid, cout, 1, use_bias=False, impl=conv_impl, rngs=rngs),
+        Conv3d(mid, cout, 1, use_bias=False, impl=options.conv_impl, rngs=rngs),
     )
-
-
-def _maybe_remat(module: nnx.Module, x: jax.Array, remat: bool) -> jax.Array:
-    """``module(x)``, with its activations recomputed in the backward pass when ``remat``
-    (:func:`~voxdet_jax.nn.layers.remat_call`)."""
-    return remat_call(module, x) if remat else module(x)
 
 
 class VoxelAttentionAggregation(nnx.Module):
@@ -76,10 +66,10 @@ class VoxelAttentionAggregation(nnx.Module):
 
     Args:
       channels: ``C`` (torch ``in_channels``).
-      num_groups: GroupNorm groups (released 32).
       kernel_size: kernel of ``out_conv`` (padding ``kernel_size // 2``; released 1).
       use_bias: bias of the four convs (released False).
-      conv_impl, rngs: as :class:`~voxdet_jax.nn.layers.Conv`.
+      options: :class:`~voxdet_jax.nn.options.BuildOptions` (``num_groups``, released 32; ``conv_impl``).
+      rngs: parameter RNG.
 
     Attributes (torch names): ``{query,key,value,out}_conv``, ``{query,key,value,out}_norm``.
     ``dropout_rate`` is 0 in every released config (``nn.Identity``) and not offered.
@@ -89,16 +79,17 @@ class VoxelAttentionAggregation(nnx.Module):
         self,
         channels: int,
         *,
-        num_groups: int = 32,
         kernel_size: int = 1,
         use_bias: bool = False,
-        conv_impl: str = "xla",
+        options: BuildOptions = BuildOptions(),
         rngs: nnx.Rngs,
     ):
+        num_groups = options.num_groups
         if channels % num_groups:
             raise ValueError(f"channels ({channels}) must be divisible by num_groups ({num_groups})")
         self.channels = channels
-        kw = dict(use_bias=use_bias, impl=conv_impl, rngs=rngs)
+        self.options = options
+        kw = dict(use_bias=use_bias, impl=options.conv_impl, rngs=rngs)
         self.query_conv = Conv3d(channels, channels, 1, **kw)
         self.key_conv = Conv3d(channels, channels, 1, **kw)
         self.value_conv = Conv3d(channels, channels, 1, **kw)
@@ -110,7 +101,6 @@ class VoxelAttentionAggregation(nnx.Module):
 
     def __call__(self, x: jax.Array, offsets: jax.Array, *, sampler: str = "official") -> jax.Array:
         """``x (B, X, Y, Z, C)``, ``offsets (B, X/2, Y/2, Z/2, 6)`` -> ``(B, X, Y, Z, C)`` in ``x.dtype``."""
-        _check_sampler(sampler)
         assert_channels_last(x, 5, self.channels, "VoxelAttentionAggregation input x")
         b, nx, ny, nz, c = x.shape
         f = resize(x, scale_factor=0.5, mode="linear")
@@ -139,7 +129,6 @@ class VoxDetHead(nnx.Module):
       head_channels: width of the two conv branches (``None`` -> ``in_channels // 2``, the official rule; 64 at
         C = 128).
       num_inst_layer: number of :class:`VoxelAttentionAggregation` layers (``refine_conv.0..``; released 4).
-      num_groups: GroupNorm groups everywhere (released 32).
       sampler: ``"official"`` (released axis-scrambled sampling) or ``"paper"`` (see
         :func:`voxdet_jax.ops.aggregation.sample_directions`); can be overridden per call.
       use_reg_branch: build the regression branch ``bbox_convs`` and return ``offsets``. ``False`` (ablation
@@ -149,14 +138,10 @@ class VoxDetHead(nnx.Module):
         classification aggregation; the offsets are still regressed and returned).
       out_shape: label grid ``(X, Y, Z)`` the logits are trilinearly upsampled to (torch ``occ_size``).
       kernel_size, use_bias: of the VAA ``out_conv`` / convs (released 1, False).
-      conv_impl: ``"xla"``, ``"fold"`` or ``"winograd"`` 3-D convs (the same numbers up to float32
-        rounding; :class:`voxdet_jax.nn.layers.Conv`). ``"winograd"`` (Winograd F(4, 3) along z for the 3x3x3
-        convs of both branches) is the fastest on a CPU: at the released size, forward+loss+backward with
-        remat 8.8 s vs 10.9 s with ``"fold"`` (one process, medians of 3).
-      remat: recompute each aggregation layer in the backward pass (:func:`~voxdet_jax.nn.layers.remat_call`,
-        i.e. ``jax.checkpoint``; the official ``with_cp``): same numbers, less memory (released size,
-        forward+loss+backward, ``experiments/bench_model.py``: peak RSS 2.9 GB vs 5.9 GB, ~2-10% more time). The two conv branches are not recomputed: their saved activations are small next to re-running a
-        3x3x3 conv.
+      options: :class:`~voxdet_jax.nn.options.BuildOptions`: ``num_groups`` everywhere (released 32),
+        ``conv_impl`` of the 3-D convs, ``remat``: each aggregation layer recomputed in the backward pass
+        (:func:`~voxdet_jax.nn.layers.remat_call`, the official ``with_cp``; same numbers, less memory). The two
+        conv branches are not recomputed: their saved activations are small next to re-running a 3x3x3 conv.
       rngs: parameter RNG.
 
     ``__call__(cls_feat, box_feat, *, offset_scale=1.0, sampler=None)`` with both features ``(B, X, Y, Z, C)``
@@ -179,18 +164,17 @@ class VoxDetHead(nnx.Module):
         *,
         head_channels: int | None = None,
         num_inst_layer: int = 4,
-        num_groups: int = 32,
         sampler: str = "official",
         use_reg_branch: bool = True,
         use_cls_aggregation: bool = True,
         out_shape: Sequence[int] = (256, 256, 32),
         kernel_size: int = 1,
         use_bias: bool = False,
-        conv_impl: str = "xla",
-        remat: bool = False,
+        options: BuildOptions = BuildOptions(),
         rngs: nnx.Rngs,
     ):
-        _check_sampler(sampler)
+        check_choice("sampler", sampler, SAMPLERS)
+        num_groups = options.num_groups
         if use_cls_aggregation and not use_reg_branch:
             raise ValueError(
                 "use_cls_aggregation=True needs the regression branch (use_reg_branch=True): the aggregation samples "
@@ -207,21 +191,18 @@ class VoxDetHead(nnx.Module):
         self.out_shape = _out_shape(out_shape)
         self.use_reg_branch = use_reg_branch
         self.use_cls_aggregation = use_cls_aggregation
-        self.remat = remat
+        self.options = options
         if use_reg_branch:
-            self.bbox_convs = nnx.List(
-                [_conv_gn_relu_conv(in_channels, mid, NUM_DIRECTIONS, num_groups, conv_impl, rngs)]
-            )
-        self.cls_convs = nnx.List([_conv_gn_relu_conv(in_channels, mid, num_classes, num_groups, conv_impl, rngs)])
+            self.bbox_convs = nnx.List([_conv_gn_relu_conv(in_channels, mid, NUM_DIRECTIONS, options, rngs)])
+        self.cls_convs = nnx.List([_conv_gn_relu_conv(in_channels, mid, num_classes, options, rngs)])
         if use_cls_aggregation:
             self.refine_conv = nnx.List(
                 [
                     VoxelAttentionAggregation(
                         in_channels,
-                        num_groups=num_groups,
                         kernel_size=kernel_size,
                         use_bias=use_bias,
-                        conv_impl=conv_impl,
+                        options=options,
                         rngs=rngs,
                     )
                     for _ in range(num_inst_layer)
@@ -242,7 +223,7 @@ class VoxDetHead(nnx.Module):
         sampler: str | None = None,
     ) -> dict[str, jax.Array]:
         sampler = self.sampler if sampler is None else sampler
-        _check_sampler(sampler)
+        check_choice("sampler", sampler, SAMPLERS)
         assert_channels_last(cls_feat, 5, self.in_channels, "VoxDetHead cls_feat")
         out: dict[str, jax.Array] = {}
         feats = cls_feat
@@ -259,10 +240,7 @@ class VoxDetHead(nnx.Module):
             if self.use_cls_aggregation:
                 grid_offsets = offsets * jnp.asarray(offset_scale, offsets.dtype)
                 for layer in self.refine_conv:
-                    if self.remat:
-                        feats = remat_call(layer, feats, grid_offsets, sampler=sampler)
-                    else:
-                        feats = layer(feats, grid_offsets, sampler=sampler)
+                    feats = maybe_remat(layer, feats, grid_offsets, remat=self.options.remat, sampler=sampler)
         logits = self.cls_convs[0](feats)
         out["logits"] = resize(logits, size=self.out_shape, mode="linear")
         return out
@@ -275,11 +253,11 @@ class OccHead(nnx.Module):
       in_channels: input channels (released 128).
       num_classes: output classes (torch ``out_channel``).
       head_channels: hidden width (``None`` -> ``in_channels // 2``, the official rule; 64 at C = 128).
-      num_groups: GroupNorm groups (released 32).
       out_shape: label grid the logits are upsampled to (torch ``occ_size``).
-      conv_impl, rngs: as elsewhere.
-      remat: recompute the conv branch in the backward pass (:func:`~voxdet_jax.nn.layers.remat_call`; the
+      options: :class:`~voxdet_jax.nn.options.BuildOptions`: ``num_groups`` (released 32), ``conv_impl``,
+        ``remat`` (the conv branch recomputed in the backward pass, :func:`~voxdet_jax.nn.layers.remat_call`; the
         official ``with_cp=True``).
+      rngs: parameter RNG.
 
     ``__call__(x (B, X, Y, Z, C)) -> (B, *out_shape, num_classes)``. Attribute ``occ_convs.0.{0,1,3}``.
     Parameters (released): 222,592. The official ``with_cp`` is ``remat`` here.
@@ -291,21 +269,20 @@ class OccHead(nnx.Module):
         num_classes: int,
         *,
         head_channels: int | None = None,
-        num_groups: int = 32,
         out_shape: Sequence[int] = (256, 256, 32),
-        conv_impl: str = "xla",
-        remat: bool = False,
+        options: BuildOptions = BuildOptions(),
         rngs: nnx.Rngs,
     ):
+        num_groups = options.num_groups
         mid = int(head_channels) if head_channels is not None else in_channels // 2
         if mid <= 0 or mid % num_groups:
             raise ValueError(f"head_channels ({mid}) must be positive and divisible by num_groups ({num_groups})")
         self.in_channels = in_channels
         self.num_classes = num_classes
         self.out_shape = _out_shape(out_shape)
-        self.remat = remat
-        self.occ_convs = nnx.List([_conv_gn_relu_conv(in_channels, mid, num_classes, num_groups, conv_impl, rngs)])
+        self.options = options
+        self.occ_convs = nnx.List([_conv_gn_relu_conv(in_channels, mid, num_classes, options, rngs)])
 
     def __call__(self, x: jax.Array) -> jax.Array:
         assert_channels_last(x, 5, self.in_channels, "OccHead input x")
-        return resize(_maybe_remat(self.occ_convs[0], x, self.remat), size=self.out_shape, mode="linear")
+        return resize(maybe_remat(self.occ_convs[0], x, remat=self.options.remat), size=self.out_shape, mode="linear")

@@ -1,18 +1,13 @@
-"""Basic layers with torch semantics and torch parameter names, channel-last.
+"""Basic layers with torch semantics and torch parameter names, channel-last; the modules that own parameters.
 
-Every layer here names its parameters like its torch counterpart (``weight``, ``bias``, ``running_mean``,
-``running_var``, ``num_batches_tracked``) and declares, in ``TORCH_LAYOUT``, how each one maps to the torch
-state_dict (attribute and layout name; the transforms live in :mod:`voxdet_jax.porting.layouts`).
-:mod:`voxdet_jax.porting.torch_state` walks a module tree and uses these declarations, so converting a
-checkpoint is a table of renames and transposes, not a second model. The array work is in :mod:`voxdet_jax.ops`
-(:mod:`~voxdet_jax.ops.conv`, :mod:`~voxdet_jax.ops.norm`).
-
-Weights are stored in the channel-last layout JAX wants: conv ``(k..., I // groups, O)`` (torch
-``(O, I // groups, k...)``), linear ``(I, O)`` (torch ``(O, I)``).
-
-Hand-written rather than ``nnx.Conv`` / ``nnx.GroupNorm`` / ``nnx.BatchNorm`` for fidelity: torch's parameter
-names and init, GroupNorm's two-pass variance, BatchNorm's unbiased running variance with momentum 0.1, masked
-BatchNorm statistics over padded points, and faster 3-D convolutions on CPU (``impl="fold"``, ``impl="winograd"``).
+Every layer names its parameters like its torch counterpart (``weight``, ``bias``, ``running_mean``, ...) and
+declares in ``TORCH_LAYOUT`` ``{torch leaf: (attribute, layout name)}``; :mod:`voxdet_jax.porting.torch_state`
+walks a module tree with these (transforms in :mod:`voxdet_jax.porting.layouts`), so converting a checkpoint is a
+table of renames and transposes. Weights are channel-last: conv ``(k..., I // groups, O)``, linear ``(I, O)``.
+The array work lives in :mod:`voxdet_jax.ops` (:func:`~voxdet_jax.ops.conv.conv`,
+:func:`~voxdet_jax.ops.norm.group_norm`). Hand-written rather than ``nnx.Conv`` / ``nnx.GroupNorm`` /
+``nnx.BatchNorm`` for fidelity: torch's names and init, GroupNorm's two-pass variance, BatchNorm's unbiased
+running variance with momentum 0.1 and masked statistics over padded points.
 """
 
 from __future__ import annotations
@@ -27,6 +22,7 @@ import numpy as np
 from flax import nnx
 
 from voxdet_jax.choices import CONV_IMPLS, check_choice
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.ops.conv import conv, ntuple
 from voxdet_jax.ops.norm import group_norm
 from voxdet_jax.ops.schedule import after
@@ -322,9 +318,11 @@ def relu(x: jax.Array) -> jax.Array:
 class ConvModule(nnx.Module):
     """mmcv ``ConvModule``: conv -> norm -> act, with torch key names ``conv``, ``bn`` / ``gn``.
 
-    ``norm`` is ``"bn"`` (BatchNorm, eps 1e-5, momentum 0.1), ``"gn"`` (GroupNorm(``num_groups``) eps 1e-5)
-    or ``None``. When a norm is present the conv has no bias. Conv weights use mmcv's init (kaiming normal,
-    fan_out, relu), norms weight 1 bias 0. ``act`` is ``"relu"`` or ``None``.
+    ``norm`` is ``"bn"`` (BatchNorm, eps 1e-5, momentum 0.1), ``"gn"`` (GroupNorm(``min(options.num_groups,
+    out_channels)``), eps 1e-5) or ``None``. When a norm is present the conv has no bias. Conv weights use mmcv's
+    init (kaiming normal, fan_out, relu), norms weight 1 bias 0. ``act`` is ``"relu"`` or ``None``. A 3-D conv
+    runs with ``options.conv_impl`` (other ranks with ``"xla"``). ``x (B, *spatial, in_channels)`` ->
+    ``(B, *spatial_out, out_channels)``.
     """
 
     def __init__(
@@ -337,16 +335,14 @@ class ConvModule(nnx.Module):
         stride: int = 1,
         padding: int = 0,
         norm: str | None = "gn",
-        num_groups: int = 32,
         act: str | None = "relu",
-        conv_impl: str = "xla",
+        options: BuildOptions = BuildOptions(),
         rngs: nnx.Rngs,
     ):
         if norm not in ("bn", "gn", None):
             raise ValueError(f"norm must be 'bn', 'gn' or None, got {norm!r}")
         if act not in ("relu", None):
             raise ValueError(f"act must be 'relu' or None, got {act!r}")
-        impl = conv_impl if ndim == 3 else "xla"
         self.conv = Conv(
             in_channels,
             out_channels,
@@ -356,14 +352,14 @@ class ConvModule(nnx.Module):
             padding=padding,
             use_bias=norm is None,
             init="kaiming_fan_out",
-            impl=impl,
+            impl=options.conv_impl if ndim == 3 else "xla",
             rngs=rngs,
         )
         self.norm_name = norm
         if norm == "bn":
             self.bn = BatchNorm(out_channels)
         elif norm == "gn":
-            self.gn = GroupNorm(min(num_groups, out_channels), out_channels)
+            self.gn = GroupNorm(min(options.num_groups, out_channels), out_channels)
         self.act = act
 
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -401,8 +397,7 @@ def _remat_after_cotangent(fn: Callable) -> Callable:
     Same numbers as ``jax.checkpoint(fn)``; the difference is scheduling. ``jax.checkpoint`` only keeps XLA from
     merging the recomputation with the original forward pass (CSE); XLA:CPU's scheduler still runs every
     recomputation as early as its inputs allow -- i.e. during the forward pass -- and keeps all of their outputs
-    alive until the backward pass, which undoes the memory saving (measured on the released head's
-    forward+loss+backward: 11.9 GB temporaries with ``nnx.remat`` vs 11.6 GB without). Here the saved inputs
+    alive until the backward pass, which undoes the memory saving (``docs/performance.md``). Here the saved inputs
     are made data-dependent on the incoming cotangent (:func:`~voxdet_jax.ops.schedule.after`), so no
     recomputation can start before the backward pass reaches it.
     """
@@ -443,3 +438,8 @@ def remat_call(module: nnx.Module, *args: jax.Array, **kwargs) -> jax.Array:
     if jax.tree.leaves(rest):
         nnx.update(module, new_rest)
     return y
+
+
+def maybe_remat(module: nnx.Module, *args: jax.Array, remat: bool, **kwargs) -> jax.Array:
+    """:func:`remat_call` ``(module, *args, **kwargs)`` when ``remat``, else the plain ``module(*args, **kwargs)``."""
+    return remat_call(module, *args, **kwargs) if remat else module(*args, **kwargs)

@@ -21,7 +21,8 @@ from collections.abc import Sequence
 import jax
 from flax import nnx
 
-from voxdet_jax.nn.layers import ConvModule, DropPath, Sequential, assert_channels_last, remat_call
+from voxdet_jax.nn.layers import ConvModule, DropPath, Sequential, assert_channels_last, maybe_remat
+from voxdet_jax.nn.options import BuildOptions
 
 __all__ = ["BasicBlock3D", "ResNet3D", "drop_path_rates"]
 
@@ -47,9 +48,9 @@ class BasicBlock3D(nnx.Module):
       stride: stride of ``conv1`` (and of the downsample).
       downsample_norm: ``None`` for no downsample (identity shortcut, needs ``stride == 1`` and equal channels),
         else ``"bn"`` / ``"gn"``: a ``ConvModule(Conv3d 3x3x3, stride, norm, act=None)`` shortcut.
-      num_groups: GroupNorm groups of a ``"gn"`` downsample.
       drop_path: drop-path rate of the residual branch (0 = identity).
-      conv_impl: ``"xla"`` / ``"fold"`` / ``"winograd"`` (see :class:`voxdet_jax.nn.layers.Conv`).
+      options: :class:`~voxdet_jax.nn.options.BuildOptions` (conv implementation, groups of a ``"gn"``
+        downsample).
 
     Input ``(B, X, Y, Z, in_channels)`` -> ``(B, ceil(X/s), ceil(Y/s), ceil(Z/s), out_channels)``.
     Torch keys: ``conv1.conv.weight``, ``conv1.bn.*``, ``conv2.conv.weight``, ``conv2.bn.*``,
@@ -63,9 +64,8 @@ class BasicBlock3D(nnx.Module):
         *,
         stride: int = 1,
         downsample_norm: str | None = None,
-        num_groups: int = 32,
         drop_path: float = 0.0,
-        conv_impl: str = "xla",
+        options: BuildOptions = BuildOptions(),
         rngs: nnx.Rngs,
     ):
         if downsample_norm is None and (stride != 1 or in_channels != out_channels):
@@ -74,12 +74,12 @@ class BasicBlock3D(nnx.Module):
             )
         self.in_channels = in_channels
         self.out_channels = out_channels
-        kw = dict(ndim=3, padding=1, conv_impl=conv_impl, rngs=rngs)
+        kw = dict(ndim=3, padding=1, options=options, rngs=rngs)
         self.conv1 = ConvModule(in_channels, out_channels, 3, stride=stride, norm="bn", act="relu", **kw)
         self.conv2 = ConvModule(out_channels, out_channels, 3, stride=1, norm="bn", act=None, **kw)
         if downsample_norm is not None:
             self.downsample = ConvModule(
-                in_channels, out_channels, 3, stride=stride, norm=downsample_norm, num_groups=num_groups, act=None, **kw
+                in_channels, out_channels, 3, stride=stride, norm=downsample_norm, act=None, **kw
             )
         else:
             self.downsample = None
@@ -102,9 +102,9 @@ class ResNet3D(nnx.Module):
       strides: per-stage stride of the first block (``(1, 2, 2)`` released).
       drop_path_rate: max drop-path rate (``0.3``), schedule :func:`drop_path_rates`.
       norm: the stage-downsample norm, ``"bn"`` (``voxel_backbone``) or ``"gn"`` (``local_encoder_backbone``).
-      num_groups: GroupNorm groups for ``norm="gn"`` (32 released).
-      conv_impl: ``"xla"`` / ``"fold"`` / ``"winograd"``.
-      remat: wrap each block in ``jax.checkpoint`` (recompute activations in the backward pass: less memory).
+      options: :class:`~voxdet_jax.nn.options.BuildOptions`: conv implementation, GroupNorm groups for
+        ``norm="gn"`` (32 released), ``remat`` (each block recomputed in the backward pass,
+        :func:`~voxdet_jax.nn.layers.remat_call`; BatchNorm statistics updated as in the plain call).
 
     ``x (B, X, Y, Z, in_channels)`` -> list of stage outputs, e.g. released at 128x128x16:
     ``[(B,128,128,16,128), (B,64,64,8,128), (B,32,32,4,128)]``.
@@ -120,9 +120,7 @@ class ResNet3D(nnx.Module):
         strides: Sequence[int] = (1, 2, 2),
         drop_path_rate: float = 0.0,
         norm: str = "bn",
-        num_groups: int = 32,
-        conv_impl: str = "xla",
-        remat: bool = False,
+        options: BuildOptions = BuildOptions(),
         rngs: nnx.Rngs,
     ):
         if not (len(num_layers) == len(num_channels) == len(strides)):
@@ -135,7 +133,7 @@ class ResNet3D(nnx.Module):
         if any(n < 1 for n in num_layers):
             raise ValueError(f"every stage needs at least one block, got num_layers={tuple(num_layers)}")
         self.in_channels = in_channels
-        self.remat = remat
+        self.options = options
         rates = drop_path_rates(num_layers, drop_path_rate)
         stages = []
         cin = in_channels
@@ -146,14 +144,13 @@ class ResNet3D(nnx.Module):
                     cout,
                     stride=stride,
                     downsample_norm=norm,
-                    num_groups=num_groups,
                     drop_path=rates[s][0],
-                    conv_impl=conv_impl,
+                    options=options,
                     rngs=rngs,
                 )
             ]
             for b in range(1, n):
-                blocks.append(BasicBlock3D(cout, cout, drop_path=rates[s][b], conv_impl=conv_impl, rngs=rngs))
+                blocks.append(BasicBlock3D(cout, cout, drop_path=rates[s][b], options=options, rngs=rngs))
             stages.append(Sequential(*blocks))
             cin = cout
         self.layers = nnx.List(stages)
@@ -164,12 +161,6 @@ class ResNet3D(nnx.Module):
         for stage in self.layers:
             for i in range(stage.num_layers):
                 block = stage[i]
-                x = _remat_call(block, x) if self.remat else block(x)
+                x = maybe_remat(block, x, remat=self.options.remat)
             outs.append(x)
         return outs
-
-
-def _remat_call(block: nnx.Module, x: jax.Array) -> jax.Array:
-    """``block(x)`` with its activations recomputed in the backward pass (:func:`~voxdet_jax.nn.layers.remat_call`,
-    BatchNorm statistics updated as in the plain call)."""
-    return remat_call(block, x)

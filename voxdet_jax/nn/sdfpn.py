@@ -22,16 +22,12 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from voxdet_jax.nn.layers import ConvModule, assert_channels_last, remat_call
+from voxdet_jax.nn.layers import ConvModule, assert_channels_last, maybe_remat
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.nn.tpv import TPVDecoupleModule
 from voxdet_jax.ops.sampling import resize
 
 __all__ = ["SpatiallyDecoupledFPN"]
-
-
-def _call(module: nnx.Module, x: jax.Array, remat: bool) -> jax.Array:
-    """``module(x)``, recomputed in the backward pass when ``remat`` (:func:`~voxdet_jax.nn.layers.remat_call`)."""
-    return remat_call(module, x) if remat else module(x)
 
 
 class SpatiallyDecoupledFPN(nnx.Module):
@@ -40,8 +36,6 @@ class SpatiallyDecoupledFPN(nnx.Module):
     Args:
       in_channels: channels of the 3 input levels ``(C0, C1, C2)`` (released: ``(128, 128, 128)``).
       out_channels: output channels of every level (released 128).
-      num_groups: GroupNorm groups of the ConvModules and of the TPV modules (released 32 for both; the official
-        FPN has separate ``norm_cfg`` / ``num_groups``, always equal in the released configs).
       share_fpn: ``False`` (released): two branches with separate weights, attributes ``lateral_convs_cls``,
         ``fpn_convs_cls``, ``sp_tpvs_cls`` and the same with ``_reg``. ``True`` (ablation "task-shared SVE"): ONE
         branch with attributes ``lateral_convs``, ``fpn_convs``, ``sp_tpvs`` (GeneralizedLSSFPN-style names) whose
@@ -53,10 +47,10 @@ class SpatiallyDecoupledFPN(nnx.Module):
         ``tpv_reg`` must equal it). ``tpv_cls=tpv_reg=False`` with ``share_fpn=True`` is a plain LSS-FPN.
       tpv_kernel_size: ``kernel_size`` of the TPV plane 1x1 convs (released 1).
       tpv_down_ratio: TPV ``mid_channels = int(out_channels // tpv_down_ratio)`` (released 1.0).
-      conv_impl: ``"xla"``, ``"fold"`` or ``"winograd"`` 3-D conv implementation (see
-        :class:`voxdet_jax.nn.layers.Conv`).
-      remat: recompute each TPV module and each lateral and fpn conv in the backward pass
-        (:func:`~voxdet_jax.nn.layers.remat_call`): less activation memory, same numbers.
+      options: :class:`~voxdet_jax.nn.options.BuildOptions`: ``num_groups`` of the ConvModules and of the TPV
+        modules (released 32 for both; the official FPN has separate ``norm_cfg`` / ``num_groups``, always equal
+        in the released configs), ``conv_impl``, and ``remat``: recompute each TPV module and each lateral and
+        fpn conv in the backward pass (:func:`~voxdet_jax.nn.layers.remat_call`; same numbers, less memory).
       rngs: parameter RNG.
 
     ``__call__(feats)`` with ``feats`` a sequence of 3 arrays ``(B, X_i, Y_i, Z_i, C_i)`` -> ``(cls, reg)``, each a
@@ -70,14 +64,12 @@ class SpatiallyDecoupledFPN(nnx.Module):
         in_channels: Sequence[int] = (128, 128, 128),
         out_channels: int = 128,
         *,
-        num_groups: int = 32,
         share_fpn: bool | str = False,
         tpv_cls: bool = True,
         tpv_reg: bool = True,
         tpv_kernel_size: int = 1,
         tpv_down_ratio: float = 1.0,
-        conv_impl: str = "xla",
-        remat: bool = False,
+        options: BuildOptions = BuildOptions(),
         rngs: nnx.Rngs,
     ):
         in_channels = tuple(int(c) for c in in_channels)
@@ -90,7 +82,7 @@ class SpatiallyDecoupledFPN(nnx.Module):
         self.in_channels = in_channels
         self.out_channels = out_channels
         self.share_fpn = share_fpn
-        self.remat = remat
+        self.options = options
         mid = int(out_channels // tpv_down_ratio)
         n = len(in_channels) - 1  # levels with a lateral/fpn conv
 
@@ -98,21 +90,8 @@ class SpatiallyDecoupledFPN(nnx.Module):
             lat, fpn = [], []
             for i in range(n):
                 cin = in_channels[i] + (in_channels[i + 1] if i == n - 1 else out_channels)
-                lat.append(
-                    ConvModule(cin, out_channels, 1, norm="gn", num_groups=num_groups, conv_impl=conv_impl, rngs=rngs)
-                )
-                fpn.append(
-                    ConvModule(
-                        out_channels,
-                        out_channels,
-                        3,
-                        padding=1,
-                        norm="gn",
-                        num_groups=num_groups,
-                        conv_impl=conv_impl,
-                        rngs=rngs,
-                    )
-                )
+                lat.append(ConvModule(cin, out_channels, 1, norm="gn", options=options, rngs=rngs))
+                fpn.append(ConvModule(out_channels, out_channels, 3, padding=1, norm="gn", options=options, rngs=rngs))
             setattr(self, f"lateral_convs{prefix}", nnx.List(lat))
             setattr(self, f"fpn_convs{prefix}", nnx.List(fpn))
 
@@ -122,8 +101,7 @@ class SpatiallyDecoupledFPN(nnx.Module):
                     in_channels[i],
                     mid_channels=mid,
                     kernel_size=tpv_kernel_size,
-                    num_groups=num_groups,
-                    conv_impl=conv_impl,
+                    options=options,
                     rngs=rngs,
                 )
                 for i in range(n)
@@ -153,9 +131,10 @@ class SpatiallyDecoupledFPN(nnx.Module):
         c = list(feats)
         for i in range(len(c) - 2, -1, -1):
             u = resize(c[i + 1], size=c[i].shape[1:4], mode="linear")
-            t = _call(tpv[i], c[i], self.remat) if tpv is not None else c[i]
+            remat = self.options.remat
+            t = maybe_remat(tpv[i], c[i], remat=remat) if tpv is not None else c[i]
             cat = jnp.concatenate([t, u.astype(t.dtype)], axis=-1)
-            c[i] = _call(fpn[i], _call(lateral[i], cat, self.remat), self.remat)
+            c[i] = maybe_remat(fpn[i], maybe_remat(lateral[i], cat, remat=remat), remat=remat)
         return c[:-1]
 
     def __call__(self, feats: Sequence[jax.Array]) -> tuple[list[jax.Array], list[jax.Array]]:

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from voxdet_jax.nn.layers import Conv, Conv2d, Conv3d, GroupNorm, assert_channels_last
+from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.ops.deform import deform_conv2d
 from voxdet_jax.ops.tpv import tpv_broadcast_sum, tpv_project
 
@@ -101,11 +102,10 @@ class TPVDecoupleModule(nnx.Module):
         ``int(C // tpv_down_ratio)`` = C in the released config).
       kernel_size: kernel of the ``conv1x1_*`` plane convs (padding ``kernel_size // 2``, as the SD-FPN passes;
         ``weights_conv`` is always 1x1x1, as in the official code).
-      num_groups: GroupNorm groups of ``gn_*`` and ``fuse_gn`` (torch ``gn_groups``).
       use_bias: bias of ``weights_conv`` (torch ``use_bias``; False in every released config).
       adaptive_pooling: softmax-weighted projection (True, released) or plain means (no ``weights_conv``).
-      conv_impl: ``"xla"``, ``"fold"`` or ``"winograd"`` for the 3-D convs (the same numbers up to float
-        rounding; see :class:`voxdet_jax.nn.layers.Conv`).
+      options: :class:`~voxdet_jax.nn.options.BuildOptions`: ``num_groups`` of ``gn_*`` and ``fuse_gn`` (torch
+        ``gn_groups``), ``conv_impl`` of the 3-D convs. (``remat`` is applied by the caller, the SD-FPN.)
       rngs: parameter RNG.
 
     ``__call__(x (B, X, Y, Z, C)) -> (B, X, Y, Z, C)`` in ``x.dtype``.
@@ -120,13 +120,13 @@ class TPVDecoupleModule(nnx.Module):
         *,
         mid_channels: int | None = None,
         kernel_size: int = 1,
-        num_groups: int = 32,
         use_bias: bool = False,
         adaptive_pooling: bool = True,
-        conv_impl: str = "xla",
+        options: BuildOptions = BuildOptions(),
         rngs: nnx.Rngs,
     ):
         mid = int(mid_channels or channels)
+        num_groups, conv_impl = options.num_groups, options.conv_impl
         if channels <= 0 or mid <= 0:
             raise ValueError(f"channels and mid_channels must be positive, got {channels}, {mid_channels}")
         if channels % num_groups or mid % num_groups:
@@ -135,6 +135,7 @@ class TPVDecoupleModule(nnx.Module):
             )
         self.channels = channels
         self.mid_channels = mid
+        self.options = options
         self.adaptive_pooling = adaptive_pooling
         if adaptive_pooling:
             self.weights_conv = Conv3d(channels, 3, 1, use_bias=use_bias, impl=conv_impl, rngs=rngs)
