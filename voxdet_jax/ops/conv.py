@@ -109,10 +109,8 @@ def _z_stacked(x: jax.Array, kz: int, sz: int, pz: int) -> jax.Array:
 FOLD_CHUNK_BYTES = 32 << 20
 """Target size of one chunk's z-stacked copy in :func:`conv3d_folded`'s forward and input gradient (the weight
 gradient takes 4x that); the number of chunks is capped at :data:`FOLD_MAX_CHUNKS`. Small volumes run in one
-chunk (one 2-D conv), the released head's 3x3x3 128 -> 64 conv at 128x128x16 in 16. The cost is compile time:
-the whole VoxDet-L train step at the released size compiles in ~110 s instead of ~58 s with one chunk per conv
-(``FOLD_MAX_CHUNKS = 1``), for no measured gain in its step time or peak RSS; the head's peak RSS falls 3.9 -> 3.3
-GB with the chunks (together with the chunked losses)."""
+chunk (one 2-D conv), the released head's 3x3x3 128 -> 64 conv at 128x128x16 in 16. Chunks trade compile time
+for peak memory (``docs/performance.md``)."""
 FOLD_MAX_CHUNKS = 16
 
 
@@ -140,9 +138,8 @@ def _conv3d_folded_forward(x: jax.Array, w: jax.Array, stride, padding, z_chunk:
 
     Per chunk, the kz input slices of each output z are stacked into channels (``(B, X, Y, cz, kz*I)``), the
     chunk's z folded into the batch, and one 2-D conv runs. Chunks bound the stacked copy and the padded copy
-    the 2-D conv makes of its input internally to ``cz`` slices: at (1,128,128,16,128) -> 64, 3x3x3, ``z_chunk=2``
-    measured 0.85 s and 0.18 GB of peak RSS vs 1.2 s and 1.2 GB for the whole volume in one call. ``"auto"``:
-    from :data:`FOLD_CHUNK_BYTES`; ``None``: one call (the form autodiff differentiates for strided convs).
+    the 2-D conv makes of its input internally to ``cz`` slices. ``"auto"``: from :data:`FOLD_CHUNK_BYTES`;
+    ``None``: one call (the form autodiff differentiates for strided convs).
     """
     b, nx, ny, nz, ci = x.shape
     kx, ky, kz, _, co = w.shape
@@ -174,8 +171,7 @@ def _matmul_tn(a: jax.Array, b: jax.Array) -> jax.Array:
     """``a^T @ b`` for tall ``a (N, K)``, ``b (N, M)``: with an even ``N``, as a batch of the two row halves, summed.
 
     Hand-written for speed: XLA:CPU runs the single GEMM with its small ``(K, M)`` output on few tiles and keeps
-    one of the 2 cores mostly idle; as a batch of 2, each core takes one half (the folded conv's weight gradient,
-    ``(84500, 384)^T @ (84500, 192)``: 68 ms vs 97 ms here). Same sums in two partial sums.
+    one of 2 cores mostly idle; as a batch of 2, each core takes one half. Same sums in two partial sums.
     """
     n = a.shape[0]
     if n % 2 or n < 4096:
@@ -196,8 +192,8 @@ def _conv3d_folded_weight_grad(
     instead of slicing ``kx*ky`` windows out of the ``kz*I``-channel ``S`` keeps the transient memory at one
     copy of ``S`` plus ``ky`` shifted ``dy``; per ``i`` one matmul ``S^T (kz*I, N') @ [dy_i0 .. dy_i(ky-1)]``.
     The sum runs over chunks of ``z_chunk`` output z-slices (default from :data:`FOLD_CHUNK_BYTES`), one after
-    the other, so ``S`` exists for one chunk at a time (at (1,128,128,16,128) -> 64: ~100 MB instead of 415 MB). Written by hand because XLA:CPU's weight
-    gradient of the folded 2-D conv is ~2x slower (measured at (1,128,128,16,128) -> 64, 3x3x3).
+    the other, so ``S`` exists for one chunk at a time. Written by hand because XLA:CPU's weight gradient of the
+    folded 2-D conv is slower and keeps more memory.
     """
     kx, ky, kz, ci, co = w_shape
     px, py, pz = padding
@@ -236,8 +232,7 @@ def _conv3d_folded_input_grad(dy: jax.Array, w: jax.Array, padding, z_chunk: int
     ``dy`` with the flipped, in/out-swapped kernel and padding ``k - 1 - p``, ``z_chunk`` output slices at a time.
 
     XLA's transpose of the folded conv instead writes the ``kz*I``-channel gradient of the whole z-stacked input
-    and un-stacks it (3x the memory; measured 0.97 s for per-z-tap transposed convs and more for XLA's, vs
-    0.79 s for this at (1,128,128,16,128) -> 64, 3x3x3). Written by hand for that speed and memory.
+    and un-stacks it (3x the memory, and slower).
     """
     k = w.shape[:3]
     w_t = jnp.flip(w, (0, 1, 2)).transpose(0, 1, 2, 4, 3)
@@ -248,12 +243,12 @@ def _conv3d_folded_input_grad(dy: jax.Array, w: jax.Array, padding, z_chunk: int
 def conv3d_folded(x: jax.Array, w: jax.Array, stride, padding) -> jax.Array:
     """3-D conv as 2-D convs: the kz input slices stacked into channels, output Z folded into the batch.
 
-    ``x (B, X, Y, Z, I)``, ``w (kx, ky, kz, I, O)``. Exact (same sums in a different order). Runs over chunks of
-    output z-slices sized by :data:`FOLD_CHUNK_BYTES` (:func:`_conv3d_folded_forward`). Custom VJP: the input gradient
-    :func:`_conv3d_folded_input_grad` for stride 1 (XLA's transposed folded conv otherwise), the weight gradient
-    :func:`_conv3d_folded_weight_grad` (z chunks too); the residual is ``x`` itself, not the 3x larger z-stacked
-    copy. (A variant summing ``kz`` 2-D convs over z-slices without any stacked copy was slower inside the
-    released head's train step.)
+    ``x (B, X, Y, Z, I)``, ``w (kx, ky, kz, I, O)`` (same float dtype), ``stride`` / ``padding`` 3-tuples ->
+    ``(B, X', Y', Z', O)``; torch ``F.conv3d`` without groups or dilation. Exact (same sums in a different
+    order). Runs over chunks of output z-slices sized by :data:`FOLD_CHUNK_BYTES` (:func:`_conv3d_folded_forward`).
+    Custom VJP: the input gradient :func:`_conv3d_folded_input_grad` for stride 1 (XLA's transposed folded conv
+    otherwise), the weight gradient :func:`_conv3d_folded_weight_grad` (z chunks too); the residual is ``x``
+    itself, not the 3x larger z-stacked copy.
     """
     return _conv3d_folded_forward(x, w, stride, padding, "auto")
 
@@ -394,14 +389,10 @@ def conv3d_winograd_z(x: jax.Array, w: jax.Array, padding) -> jax.Array:
     Every tile of ``m`` output z-slices (``m = 4`` when 4 divides Z, else 2; :func:`winograd_z_tile`) takes
     ``m + 2`` 2-D (kx x ky) convs of transformed inputs instead of the ``3 m`` of the direct sum over the z
     taps: 1/2 of the multiply-adds of :func:`conv3d_folded` for F(4, 3), 2/3 for F(2, 3). Exact in exact
-    arithmetic; in float32 the transforms reassociate the sums (F(4, 3) with coefficients up to 8 and 1/24):
-    at (1,16,16,16,64) -> 32 against a float64 reference, max / rms error 2.0e-5 / 2.0e-6 for F(4, 3), 4.9e-6 /
-    7.7e-7 for F(2, 3), 9.0e-6 / 7.2e-7 for the folded conv (outputs up to 10). The tests compare it with torch,
-    gradients included, at the parity tolerances of the fold and XLA convs.
-
-    Hand-written for speed: at (1,128,128,16,128) -> 64, 3x3x3, conv + GroupNorm + ReLU forward and backward
-    measured 1.64 s with F(4, 3), 2.05 s with F(2, 3), 3.08 s with ``"fold"`` on the 2-core CPU (one process,
-    medians of 4; the VoxDet head's conv branches).
+    arithmetic; in float32 the transforms reassociate the sums (F(4, 3) with coefficients up to 8 and 1/24), a
+    few 1e-6 relative (``docs/performance.md``); tested against torch, gradients included, at the parity
+    tolerances of the fold and XLA convs. ``x (B, X, Y, Z, I)``, ``w (kx, ky, 3, I, O)``, ``padding`` a 3-tuple
+    -> ``(B, X', Y', Z, O)`` in ``x.dtype`` (check :func:`winograd_z_applies` first).
 
     Custom VJP: the input gradient is the same Winograd conv of ``dy`` with the flipped, in/out-swapped kernel
     (padding ``k - 1 - p``); the weight gradient is Winograd too: the ``m + 2`` weight gradients of the 2-D convs

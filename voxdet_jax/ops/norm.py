@@ -63,7 +63,7 @@ def group_norm(x: jax.Array, weight: jax.Array, bias: jax.Array, num_groups: int
     forward and backward, is a per-channel sum over the ``(B, N, C)`` view (contiguous, vectorised over C) reduced
     to groups afterwards, and the backward pass needs only two of them (``sum g`` and ``sum g * xhat``, which are
     also the bias and weight gradients). Autodiff of the grouped ``(B, N, G, C/G)`` formulation reduces over
-    strided axes and was ~3x slower (measured fwd+bwd at (1,128,128,16,128): 223 ms vs 67 ms).
+    strided axes and is slower (``docs/performance.md``).
     """
     b, c = x.shape[0], x.shape[-1]
     x3 = x.astype(jnp.float32).reshape(b, -1, c)
