@@ -21,6 +21,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from voxdet_jax.choices import SAMPLERS, check_choice
 from voxdet_jax.ops.sampling import gather_combine, grid_sample, linear_taps, source_coordinate
 
 __all__ = [
@@ -34,7 +35,6 @@ __all__ = [
 ]
 
 DIRECTIONS = ("x+", "x-", "y+", "y-", "z+", "z-")
-SAMPLERS = ("official", "paper")
 PAPER_IMPLS = ("gather", "matrix")
 OFFICIAL_IMPLS = ("separable", "grid_sample")
 # Default implementations, chosen by measured forward+backward time (see sample_directions' docstring).
@@ -294,8 +294,7 @@ def sample_directions(
             f"offsets (B, X, Y, Z) = {offsets.shape[:4]} must match features' {features.shape[:4]} "
             f"(features {features.shape}, offsets {offsets.shape})"
         )
-    if sampler not in SAMPLERS:
-        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+    check_choice("sampler", sampler, SAMPLERS)
     impls = OFFICIAL_IMPLS if sampler == "official" else PAPER_IMPLS
     if impl is not None and impl not in impls:
         raise ValueError(f"impl must be one of {impls} for sampler={sampler!r}, got impl={impl!r}")
