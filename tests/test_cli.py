@@ -13,8 +13,8 @@ def test_version_flag():
 
 
 def test_help_lists_subcommands(capsys):
-    assert main([]) == 0
-    text = capsys.readouterr().out
+    assert main([]) == 2  # no command: the usage and a one-line error naming every command, exit 2
+    text = capsys.readouterr().err
     _, found = build_parser()
     assert found, "no subcommands discovered"
     for name in found:

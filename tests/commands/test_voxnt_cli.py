@@ -57,10 +57,13 @@ def test_batched_input_and_json_statistics(tmp_path, capsys):
     assert by_id[255]["name"] == "ignore" and by_id[1]["name"] == "car"
 
 
-def test_demo_scene_default_out(tmp_path, monkeypatch, capsys):
+def test_demo_scene_writes_nothing_without_out(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(["voxnt", "--grid", "32,32,16", "--seed", "3"]) == 0
-    off = np.load(tmp_path / "voxnt_offsets.npy")
+    assert list(tmp_path.iterdir()) == []  # no 50 MB voxnt_offsets.npy dropped into the current folder
+    assert "not written (give --out FILE.npy" in capsys.readouterr().out
+    assert main(["voxnt", "--grid", "32,32,16", "--seed", "3", "--out", "off.npy"]) == 0
+    off = np.load(tmp_path / "off.npy")
     assert off.shape == (32, 32, 16, 6) and off.dtype == np.float32
     from voxdet_jax.data.synthetic import generate_scene
 
@@ -93,3 +96,22 @@ def test_bad_input_exits_2(tmp_path, capsys, content, match):
 def test_missing_file_exits_2(tmp_path, capsys):
     assert main(["voxnt", "--labels", str(tmp_path / "nope.npy"), "--out", str(tmp_path / "o.npy")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_reads_a_semantickitti_voxel_label_file(tmp_path, capsys):
+    from voxdet_jax.data import semantickitti as sk
+
+    grid = (12, 10, 6)
+    raw = np.zeros(grid, np.uint16)
+    raw[..., :2] = 40  # road (raw 40 -> learning id 9)
+    raw[2:6, 3:6, 2:4] = 10  # car (raw 10 -> 1)
+    src = sk.write_label(tmp_path / "000000.label", raw)
+    out = tmp_path / "off.npy"
+    assert main(["voxnt", "--labels", str(src), "--grid", "12,10,6", "--out", str(out)]) == 0
+    lab = sk.make_target(raw, None)
+    np.testing.assert_array_equal(np.load(out), np.asarray(voxnt.official_offsets(voxnt.run_lengths(lab[None])))[0])
+    assert "car" in capsys.readouterr().out
+    # a .label of another grid: one line naming --labels, not numpy's pickle message
+    assert main(["voxnt", "--labels", str(src), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("voxdet-jax voxnt: error: --labels") and "pickle" not in err and err.count("\n") == 1

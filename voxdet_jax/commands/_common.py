@@ -1,9 +1,25 @@
-"""Shared CLI pieces: multi-host flags and ``jax.distributed`` initialisation."""
+"""Shared CLI pieces: the work-directory flags, multi-host flags and ``jax.distributed`` initialisation."""
 
 from __future__ import annotations
 
 import argparse
 import os
+
+
+def add_workdir_arguments(p: argparse.ArgumentParser, which_default: str, what: str) -> None:
+    """``--ckpt WORKDIR`` (alias ``--workdir``, the name ``train`` uses) and ``--which best|latest``."""
+    from voxdet_jax.choices import CHECKPOINT_WHICH
+
+    p.add_argument("--ckpt", "--workdir", dest="ckpt", required=True, metavar="WORKDIR", help=what)
+    p.add_argument("--which", choices=CHECKPOINT_WHICH, default=which_default,
+                   help=f"which checkpoint (default {which_default}; best falls back to latest when there is none)")  # fmt: skip
+
+
+def validate_workdir_args(args: argparse.Namespace):
+    """The ``ExperimentConfig`` of ``--ckpt``, checked without JAX (see :func:`voxdet_jax.train.workdir.validate_workdir`)."""
+    from voxdet_jax.train.workdir import validate_workdir
+
+    return validate_workdir(args.ckpt, args.which, arg="--ckpt")
 
 
 def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
@@ -50,6 +66,6 @@ def warn_if_converted_paper(workdir: str) -> None:
     """Warn when ``workdir`` holds converted official weights configured with the ``paper`` fidelity."""
     from voxdet_jax.configs import ExperimentConfig
     from voxdet_jax.porting.convert import warn_if_converted_not_official
-    from voxdet_jax.train.checkpoint import read_config
+    from voxdet_jax.train.workdir import read_config
 
     warn_if_converted_not_official(workdir, ExperimentConfig.from_dict(read_config(workdir)))

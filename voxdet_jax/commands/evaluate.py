@@ -4,16 +4,21 @@ from __future__ import annotations
 
 import argparse
 
-from voxdet_jax.commands._common import add_distributed_arguments, init_distributed, warn_if_converted_paper
+from voxdet_jax.commands._common import (
+    add_distributed_arguments,
+    add_workdir_arguments,
+    init_distributed,
+    validate_workdir_args,
+    warn_if_converted_paper,
+)
 
 NAME = "evaluate"
 HELP = "evaluate a training work directory's best (or latest) checkpoint: completion IoU, per-class IoU, mIoU"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--ckpt", required=True, help="work directory written by `voxdet-jax train`")
+    add_workdir_arguments(p, "best", "work directory written by `voxdet-jax train` or `convert`")
     p.add_argument("--data", default=None, help="SemanticKITTI-layout directory (default: the run's data)")
-    p.add_argument("--which", choices=("best", "latest"), default="best")
     p.add_argument("--json", action="store_true", help="print all scores as JSON")
     add_distributed_arguments(p)
 
@@ -21,6 +26,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
+    from voxdet_jax.commands._validate import check_run_data
+
+    exp = validate_workdir_args(args)
+    check_run_data(exp, args.data, {"val": exp.data.val_split}, NAME)
     init_distributed(args)
     warn_if_converted_paper(args.ckpt)
     from voxdet_jax.train.loop import evaluate

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import argparse
 
+from voxdet_jax.commands._common import add_workdir_arguments, validate_workdir_args
+
 NAME = "parity"
 HELP = "run a checkpoint on a torch reference's inputs; per output/intermediate max abs/rel error and verdict"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--ckpt", required=True, help="voxdet-jax work directory (e.g. from `voxdet-jax convert`)")
+    add_workdir_arguments(p, "latest", "voxdet-jax work directory (e.g. from `voxdet-jax convert`)")
     p.add_argument("--reference", required=True, help="official reference .npz (in/*, out/eval/*, optional mid/*)")
-    p.add_argument("--which", choices=("latest", "best"), default="latest")
     p.add_argument("--atol", type=float, default=None, help="absolute tolerance (default 1e-5, README)")
     p.add_argument("--rtol", type=float, default=None, help="relative tolerance (default 1e-4, README)")
     p.add_argument("--train", action="store_true",
@@ -24,6 +25,12 @@ def run(args: argparse.Namespace) -> int:
     import json
     import math
 
+    from voxdet_jax.commands._validate import check_input_file
+
+    if (args.atol is not None and args.atol < 0) or (args.rtol is not None and args.rtol < 0):
+        raise ValueError(f"--atol/--rtol must be >= 0, got {args.atol}/{args.rtol}")
+    check_input_file(args.reference, "--reference")
+    validate_workdir_args(args)
     from voxdet_jax.porting import parity
     from voxdet_jax.porting.convert import load_workdir_model
 

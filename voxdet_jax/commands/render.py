@@ -67,21 +67,29 @@ def load_volume(path: str, grid, invalid: str | None = None, use_sibling_invalid
 def run(args: argparse.Namespace) -> int:
     import time
 
-    from voxdet_jax.data import render
+    from voxdet_jax.commands._validate import check_input_file
 
     grid = _grid(args.grid)
+    for flag in ("labels", "pred", "invalid", "offsets"):
+        if getattr(args, flag) is not None:
+            check_input_file(getattr(args, flag), f"--{flag}")
+    if Path(args.out).is_dir():
+        raise IsADirectoryError(f"--out {args.out!r}: expected a .png file name, got a directory")
+    from voxdet_jax.data import render
+
     t0 = time.perf_counter()
     gt = load_volume(args.labels, grid, args.invalid, not args.no_invalid)
     title = args.title or Path(args.labels).name
     if args.offsets:
         import numpy as np
 
-        if not Path(args.offsets).is_file():
-            raise FileNotFoundError(f"offsets file {args.offsets!r} not found")
         off = np.load(args.offsets, allow_pickle=False)
         out = render.save_offsets(args.out, off, labels=gt, title=args.title)
     elif args.pred:
-        pred = load_volume(args.pred, grid, None, False)
+        try:
+            pred = load_volume(args.pred, grid, None, False)
+        except ValueError as err:
+            raise ValueError(f"--pred: {err}") from None
         if pred.shape != gt.shape:
             raise ValueError(f"--pred: expected shape {gt.shape} (like --labels), got {pred.shape}")
         out = render.save_comparison(args.out, gt, pred, title=title, view=args.view)

@@ -1,10 +1,12 @@
 """``voxdet-jax voxnt``: VoxNT offsets of a label volume and its per-class instance-scale summary.
 
-With ``--labels FILE.npy`` (an ``(X, Y, Z)`` or ``(B, X, Y, Z)`` integer array, values 0..255, 255 = ignore) or,
-without it, a generated demo street scene (:func:`voxdet_jax.data.synthetic.generate_scene`, the full
-SemanticKITTI grid by default): writes the 6-channel official-normalised offsets
-(:func:`voxdet_jax.ops.voxnt.official_offsets`, float32 ``(..., X, Y, Z, 6)`` matching the input's rank) to
-``--out`` atomically, and prints per class the voxel count and the 5 / 50 / 95 % quantiles of the instance scale
+With ``--labels FILE.npy`` (an ``(X, Y, Z)`` or ``(B, X, Y, Z)`` integer array, values 0..255, 255 = ignore),
+``--labels NNNNNN.label`` (a SemanticKITTI voxel label file: raw uint16 ids of a ``--grid`` volume, mapped to
+learning ids, the sibling ``.invalid`` applied) or, without it, a generated demo street scene
+(:func:`voxdet_jax.data.synthetic.generate_scene`, the full SemanticKITTI grid by default): with ``--out`` writes
+the 6-channel official-normalised offsets (:func:`voxdet_jax.ops.voxnt.official_offsets`, float32
+``(..., X, Y, Z, 6)`` matching the input's rank, 50 MB at the full grid) atomically (nothing is written without
+``--out``), and prints per class the voxel count and the 5 / 50 / 95 % quantiles of the instance scale
 ``l = R+ + R-`` per axis (official convention: run length + 1, in voxels).
 """
 
@@ -16,26 +18,39 @@ from pathlib import Path
 NAME = "voxnt"
 HELP = "VoxNT offsets of a label volume (or a demo scene) and per-class instance-scale statistics"
 
-DEFAULT_OUT = "voxnt_offsets.npy"
 QUANTILES = (5.0, 50.0, 95.0)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--labels", metavar="FILE.npy", help="(X, Y, Z) or (B, X, Y, Z) integer labels (.npy)")
-    parser.add_argument("--out", metavar="FILE.npy", default=DEFAULT_OUT, help=f"offsets file (default {DEFAULT_OUT})")
+    parser.add_argument("--labels", metavar="FILE",
+                        help="(X, Y, Z) or (B, X, Y, Z) integer learning ids (.npy), or a SemanticKITTI voxel .label")  # fmt: skip
+    parser.add_argument("--out", metavar="FILE.npy", default=None,
+                        help="write the offsets here (float32 (..., X, Y, Z, 6)); default: not written")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the statistics as JSON instead of a table")
     parser.add_argument("--seed", type=int, default=0, help="demo scene seed (without --labels)")
     parser.add_argument(
-        "--grid", default="256,256,32", metavar="X,Y,Z", help="demo scene grid (without --labels; Z >= 16)"
+        "--grid",
+        default="256,256,32",
+        metavar="X,Y,Z",
+        help="demo scene grid (without --labels; Z >= 16), or the grid of a --labels .label file",
     )
 
 
-def _load_labels(path: str):
+def _load_labels(path: str, grid: str):
     import numpy as np
 
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"--labels: no such file {str(p)!r}")
+    from voxdet_jax.commands._validate import check_input_file
+
+    p = check_input_file(path, "--labels")
+    if p.suffix == ".label":
+        from voxdet_jax.commands.render import _grid, load_volume
+
+        try:
+            return load_volume(str(p), _grid(grid))
+        except ValueError as err:
+            raise ValueError(f"--labels: {err}") from None
+    if p.suffix != ".npy":
+        raise ValueError(f"--labels: expected a .npy label array or a SemanticKITTI voxel .label, got {str(p)!r}")
     try:
         arr = np.load(p, allow_pickle=False)
     except Exception as err:  # noqa: BLE001 - any unreadable file is a user error here
@@ -111,15 +126,21 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from voxdet_jax.io_utils import atomic_save_npy
-    from voxdet_jax.ops import voxnt
+    if args.out is not None:
+        from voxdet_jax.commands._validate import check_output_dir
 
+        if Path(args.out).is_dir():
+            raise IsADirectoryError(f"--out {args.out!r}: expected a .npy file name, got a directory")
+        check_output_dir(str(Path(args.out).parent), "--out")
     if args.labels:
-        labels = _load_labels(args.labels)
+        labels = _load_labels(args.labels, args.grid)
         source = args.labels
     else:
         labels = _demo_labels(args.seed, args.grid)
         source = f"demo scene (voxdet_jax.data.synthetic.generate_scene seed {args.seed})"
+    from voxdet_jax.io_utils import atomic_save_npy
+    from voxdet_jax.ops import voxnt
+
     batched = labels.ndim == 4
     vol = labels if batched else labels[None]
     try:
@@ -128,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--labels: {err}") from None
     offsets = np.asarray(voxnt.official_offsets(rl))
     scales = np.asarray(voxnt.instance_scales(rl))
-    out = atomic_save_npy(args.out, offsets if batched else offsets[0])
+    out = atomic_save_npy(args.out, offsets if batched else offsets[0]) if args.out is not None else None
     rows = scale_statistics(np.asarray(vol), scales)
     if args.json:
         print(
@@ -136,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
                 {
                     "source": source,
                     "labels_shape": list(labels.shape),
-                    "offsets": str(out),
+                    "offsets": None if out is None else str(out),
                     "offsets_shape": list(offsets.shape if batched else offsets.shape[1:]),
                     "scale_convention": "l = R+ + R- (run length + 1), voxels",
                     "classes": rows,
@@ -145,7 +166,9 @@ def run(args: argparse.Namespace) -> int:
         )
     else:
         print(f"labels: {source}, shape {tuple(labels.shape)}")
-        print(f"offsets: {out} (float32 {tuple(offsets.shape if batched else offsets.shape[1:])}, x+ x- y+ y- z+ z-)")
+        shape = tuple(offsets.shape if batched else offsets.shape[1:])
+        where = f"{out}" if out is not None else "not written (give --out FILE.npy to save them)"
+        print(f"offsets: {where} (float32 {shape}, x+ x- y+ y- z+ z-)")
         print("instance scale l = R+ + R- per axis (official convention: run length + 1), in voxels:")
         print(format_table(rows))
     return 0

@@ -3,9 +3,15 @@
 The official VoxDet code trains with PyTorch Lightning: its ``.ckpt`` is a pickled dict whose ``"state_dict"``
 entry maps ``"model.<module path>"`` to tensors (the Lightning module holds the detector as ``self.model``).
 :func:`read_state_dict` accepts that nesting, a bare ``{key: tensor}`` dict, and the torch-free formats
-``.safetensors`` and ``.npz`` (flat ``{key: array}``), and returns plain NumPy arrays. ``.ckpt``/``.pt`` files are
+``.safetensors`` and ``.npz`` (flat ``{key: array}``; or an official reference fixture, whose ``sd/<key>`` entries
+are its state dict), and returns plain NumPy arrays. ``.ckpt``/``.pt`` files are
 read with ``torch.load(..., weights_only=True)`` (no arbitrary unpickling) and need torch installed; the other
 two formats never import torch.
+
+:func:`write_state_dict` can carry the voxdet-jax ``ExperimentConfig`` of the weights (``convert --to-torch`` does):
+in the ``.safetensors`` metadata, as a top-level ``"voxdet_jax_config"`` entry next to ``"state_dict"`` in a
+``.ckpt``/``.pt``, and in a sidecar ``FILE.npz.config.json`` for ``.npz`` (which stays a pure state dict);
+:func:`read_export_config` reads it back, so converting an own export needs no preset.
 
 Every read problem (missing file, unknown suffix, truncated or corrupt archive, non-array entries) is raised as
 ``ValueError`` / ``FileNotFoundError`` naming the file, never as a deep library traceback.
@@ -25,10 +31,13 @@ import numpy as np
 from voxdet_jax.io_utils import atomic_write_bytes
 
 __all__ = [
+    "CONFIG_ENTRY",
+    "FIXTURE_PREFIX",
     "MODEL_PREFIX",
     "TORCH_SUFFIXES",
     "SUFFIXES",
     "normalize_state_dict",
+    "read_export_config",
     "read_state_dict",
     "write_state_dict",
 ]
@@ -36,6 +45,14 @@ __all__ = [
 MODEL_PREFIX = "model."
 TORCH_SUFFIXES = (".ckpt", ".pt", ".pth", ".bin")
 SUFFIXES = TORCH_SUFFIXES + (".safetensors", ".npz")
+# where an export carries its ExperimentConfig (JSON): safetensors metadata key / .ckpt top-level entry
+CONFIG_ENTRY = "voxdet_jax_config"
+# the state-dict entries of an official reference fixture (shared/fixtures/torch_official/*.npz)
+FIXTURE_PREFIX = "sd/"
+
+
+def _sidecar(path: Path) -> Path:
+    return path.with_name(path.name + ".config.json")
 
 
 def _to_numpy(value: Any, key: str, path: str) -> np.ndarray:
@@ -126,14 +143,59 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
     else:
         try:
             with np.load(src, allow_pickle=False) as f:
-                obj = {k: f[k] for k in f.files}
+                names = f.files
+                if "meta_json" in names and any(k.startswith(FIXTURE_PREFIX) for k in names):
+                    names = [k for k in names if k.startswith(FIXTURE_PREFIX)]  # a reference fixture: its sd/*
+                obj = {k.removeprefix(FIXTURE_PREFIX): f[k] for k in names}
         except (zipfile.BadZipFile, OSError, EOFError, ValueError) as err:
             raise ValueError(f"checkpoint {src!r} is not a readable .npz (truncated or corrupt?): {err}") from None
     return normalize_state_dict(obj, source=src)
 
 
+def read_export_config(path: str | os.PathLike) -> dict | None:
+    """The ``ExperimentConfig`` dict an export of :func:`write_state_dict` carries, or ``None`` (e.g. an official
+    checkpoint). ``.safetensors`` and ``.npz`` are read without loading the tensors."""
+    import json
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    text = None
+    if suffix == ".safetensors":
+        import struct
+
+        try:
+            with open(path, "rb") as f:
+                (n,) = struct.unpack("<Q", f.read(8))
+                header = json.loads(f.read(n))
+        except (OSError, struct.error, ValueError):
+            return None
+        text = (header.get("__metadata__") or {}).get(CONFIG_ENTRY)
+    elif suffix == ".npz":
+        side = _sidecar(path)
+        text = side.read_text() if side.is_file() else None
+    elif suffix in TORCH_SUFFIXES:
+        try:
+            import torch
+
+            obj = torch.load(str(path), map_location="cpu", weights_only=True)
+        except Exception:  # noqa: BLE001 - unreadable here means no config; read_state_dict reports the file
+            return None
+        text = obj.get(CONFIG_ENTRY) if isinstance(obj, Mapping) else None
+    if not text:
+        return None
+    try:
+        cfg = json.loads(text)
+    except json.JSONDecodeError:
+        return None
+    return cfg if isinstance(cfg, dict) else None
+
+
 def write_state_dict(
-    state_dict: Mapping[str, np.ndarray], path: str | os.PathLike, *, prefix: str = MODEL_PREFIX
+    state_dict: Mapping[str, np.ndarray],
+    path: str | os.PathLike,
+    *,
+    prefix: str = MODEL_PREFIX,
+    config_json: str | None = None,
 ) -> Path:
     """Write ``state_dict`` (keys without ``prefix``) atomically; the format follows the suffix of ``path``.
 
@@ -142,7 +204,9 @@ def write_state_dict(
     * ``.safetensors``: ``{prefix + k: array}`` (``safetensors.numpy.save``).
     * ``.npz``: ``{prefix + k: array}`` (``np.savez``, no pickle).
 
-    Integer arrays keep their dtype (BatchNorm ``num_batches_tracked`` is int64 as in torch).
+    Integer arrays keep their dtype (BatchNorm ``num_batches_tracked`` is int64 as in torch). ``config_json``
+    (an ``ExperimentConfig`` as JSON) is stored with the weights (see the module docstring); the state dict
+    itself is the same with or without it.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -155,13 +219,20 @@ def write_state_dict(
             import torch
         except ImportError:
             raise ValueError(f"writing {suffix} needs torch; use a .safetensors or .npz output instead") from None
-        torch.save({"state_dict": {k: torch.from_numpy(np.array(v)) for k, v in flat.items()}}, buf)
+        obj = {"state_dict": {k: torch.from_numpy(np.array(v)) for k, v in flat.items()}}
+        if config_json is not None:
+            obj[CONFIG_ENTRY] = config_json
+        torch.save(obj, buf)
         data = buf.getvalue()
     elif suffix == ".safetensors":
         from safetensors.numpy import save
 
-        data = save(flat)
+        data = save(flat, metadata=None if config_json is None else {CONFIG_ENTRY: config_json})
     else:
         np.savez(buf, **flat)
         data = buf.getvalue()
+        if config_json is not None:
+            from voxdet_jax.io_utils import atomic_write_text
+
+            atomic_write_text(_sidecar(path), config_json)
     return atomic_write_bytes(path, data)

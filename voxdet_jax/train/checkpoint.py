@@ -14,7 +14,6 @@ partial checkpoint that restore would pick up.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +21,9 @@ import jax
 import orbax.checkpoint as ocp
 
 from voxdet_jax.io_utils import atomic_write_text
+from voxdet_jax.train.workdir import CHECKPOINTS_DIR, CONFIG_FILE, read_config
+
+__all__ = ["Checkpointer", "abstract_like", "read_config", "write_config"]
 
 
 def _manager(directory: Path, keep: int, best: bool, read_only: bool = False) -> ocp.CheckpointManager:
@@ -43,7 +45,7 @@ class Checkpointer:
 
     def __init__(self, workdir: str | Path, keep: int = 2, read_only: bool = False):
         self.workdir = Path(workdir).resolve()  # orbax requires absolute paths
-        root = self.workdir / "checkpoints"
+        root = self.workdir / CHECKPOINTS_DIR
         if read_only and not (root / "latest").is_dir():
             raise FileNotFoundError(f"no checkpoints under {str(root)!r} (expected a voxdet-jax work directory)")
         self.latest = _manager(root / "latest", keep, best=False, read_only=read_only)
@@ -108,14 +110,4 @@ def abstract_like(state, shardings=None):
 
 
 def write_config(workdir: str | Path, config_json: str) -> None:
-    atomic_write_text(Path(workdir) / "config.json", config_json)
-
-
-def read_config(workdir: str | Path) -> dict:
-    path = Path(workdir) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{str(path)!r} not found: not a voxdet-jax work directory (train writes it)")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{str(path)!r} is not valid JSON: {err}") from None
+    atomic_write_text(Path(workdir) / CONFIG_FILE, config_json)
