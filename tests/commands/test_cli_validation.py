@@ -73,14 +73,18 @@ def mistakes(tmp_path):
         (["predict", "--ckpt", str(emptyck), "--out", str(tmp_path / "p")], "predict", "no committed checkpoint"),
         (["parity", "--ckpt", str(emptyck), "--reference", str(afile)], "parity", "no committed checkpoint"),
         (["parity", "--ckpt", str(emptyck), "--reference", "missing.npz"], "parity", "--reference"),
-        (["voxnt", "--labels", str(tmp_path / "missing.npy")], "voxnt", "--labels: no such file"),
+        (["voxnt", "--labels", str(tmp_path / "missing.npy")], "voxnt", "--labels: "),
         (
             ["convert", "--from-torch", "missing.npz", "--preset", "tiny_synthetic", "--out", "x"],
             "convert",
-            "--from-torch: no such file",
+            "--from-torch: 'missing.npz' not found",
         ),  # fmt: skip
         (["convert", "--to-torch", str(emptyck), "--out", str(tmp_path / "o.npz")], "convert", "--to-torch"),
-        (["render", "--labels", str(afile), "--pred", "missing", "--out", "x.png"], "render", "--pred: no such file"),
+        (
+            ["render", "--labels", str(afile), "--pred", "missing", "--out", "x.png"],
+            "render",
+            "--pred: 'missing' not found",
+        ),
     ]
 
 

@@ -25,7 +25,7 @@ def test_committed_steps_of_an_orbax_workdir(tmp_path):
 
 
 def test_validate_workdir_errors_name_the_argument(tmp_path):
-    with pytest.raises(FileNotFoundError, match="^--ckpt .*: no such work directory$"):
+    with pytest.raises(FileNotFoundError, match="^--ckpt .*: no such directory, not a voxdet-jax work directory$"):
         wd.validate_workdir(tmp_path / "missing")
     (tmp_path / "f").write_text("")
     with pytest.raises(NotADirectoryError, match="^--to-torch .*got a file$"):

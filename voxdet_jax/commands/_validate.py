@@ -23,7 +23,7 @@ def check_input_file(path: str, arg: str) -> Path:
     """``path`` as a ``Path`` when it is an existing file; one-line errors naming ``arg`` otherwise."""
     p = Path(path)
     if not p.exists():
-        raise FileNotFoundError(f"{arg}: no such file {str(p)!r}")
+        raise FileNotFoundError(f"{arg}: {str(p)!r} not found (no such file)")
     if not p.is_file():
         raise IsADirectoryError(f"{arg}: expected a file, got the directory {str(p)!r}")
     return p

@@ -78,7 +78,7 @@ def validate_workdir(workdir: str | Path, which: str = "latest", *, arg: str = "
 
     d = Path(workdir)
     if not d.exists():
-        raise FileNotFoundError(f"{arg} {str(d)!r}: no such work directory")
+        raise FileNotFoundError(f"{arg} {str(d)!r}: no such directory, not a voxdet-jax work directory")
     if not d.is_dir():
         raise NotADirectoryError(f"{arg} {str(d)!r}: expected a work directory, got a file")
     if not (d / CONFIG_FILE).is_file():
