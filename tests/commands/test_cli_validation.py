@@ -74,6 +74,7 @@ def mistakes(tmp_path):
         (["parity", "--ckpt", str(emptyck), "--reference", str(afile)], "parity", "no committed checkpoint"),
         (["parity", "--ckpt", str(emptyck), "--reference", "missing.npz"], "parity", "--reference"),
         (["voxnt", "--labels", str(tmp_path / "missing.npy")], "voxnt", "--labels: "),
+        (["synth", "--out", str(tmp_path / "s"), "--sequences", "bad"], "synth", "--sequences: expected"),
         (
             ["convert", "--from-torch", "missing.npz", "--preset", "tiny_synthetic", "--out", "x"],
             "convert",

@@ -25,7 +25,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.seed < 0:
         raise ValueError(f"--seed: expected a non-negative integer, got {args.seed}")
-    info = write_sequences(args.out, args.sequences, seed=args.seed, faults=args.faults,
-                           progress=not args.no_progress, overwrite=args.overwrite)  # fmt: skip
+    from voxdet_jax.commands._validate import check_output_dir
+
+    check_output_dir(args.out, "--out")
+    try:
+        info = write_sequences(args.out, args.sequences, seed=args.seed, faults=args.faults,
+                               progress=not args.no_progress, overwrite=args.overwrite)  # fmt: skip
+    except ValueError as err:
+        raise ValueError(f"--{err}" if str(err).startswith("sequences:") else str(err)) from None
     print(json.dumps(info))
     return 0
