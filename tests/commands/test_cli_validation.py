@@ -301,8 +301,13 @@ def test_missing_aux_head_keys_get_a_hint(tmp_path, capsys):
     ref = str(fixtures_dir() / "voxdet_lidar_e2e.npz")
     assert main(["convert", "--from-torch", str(no_aux), "--official-config", ref, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
-    assert "missing keys" in err and "hint: the checkpoint has no auxiliary OccHead keys" in err
-    assert "--set aux_head=false" in err
+    assert "missing keys" in err and "it has no auxiliary OccHead keys" in err and "--set aux_head=false" in err
+    # the wrong preset: the hint names the presets whose head the checkpoint matches
+    ckpt = write_state_dict(sd, tmp_path / "sd.npz")
+    assert main(["convert", "--from-torch", str(ckpt), "--preset", "tiny_synthetic", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "hint: its head has 20 classes x 8 channels (model.head_channels=8), like preset synthetic_study," in err
+    assert "it has the auxiliary OccHead (pts_bbox_head_aux.*): add --set aux_head=true" in err
     assert not (tmp_path / "o").exists()
     # without --preset / --official-config a plain state dict is refused with what to give
     assert main(["convert", "--from-torch", str(no_aux), "--out", str(tmp_path / "o")]) == 2

@@ -114,22 +114,31 @@ def _source_experiment(args: argparse.Namespace):
 
 
 def _key_hint(path: str, model_cfg) -> str:
-    """A hint for a state dict that does not fit: the aux head present in one and not the other."""
+    """A hint for a state dict that does not fit: the presets whose head it matches, and whether the auxiliary
+    OccHead is present in one and not the other."""
+    from voxdet_jax.configs import get_model_config, preset_names
     from voxdet_jax.porting.checkpoints import read_state_dict
 
     try:
-        keys = read_state_dict(path)
+        sd = read_state_dict(path)
     except (ValueError, FileNotFoundError):
         return ""
-    has_aux = any(k.startswith("pts_bbox_head_aux.") for k in keys)
+    parts = []
+    w = sd.get("pts_bbox_head.cls_convs.0.3.weight")  # the classifier: (num_classes, head_channels, 1, 1, 1)
+    if w is not None and w.ndim == 5:
+        classes, width = int(w.shape[0]), int(w.shape[1])
+        heads = {n: (get_model_config(n).num_classes, get_model_config(n).head_channels) for n in preset_names()}
+        like = [n for n, head in heads.items() if head == (classes, width)]
+        where = f"like preset {', '.join(like)}" if like else "like no preset: --official-config FILE or --set"
+        parts.append(f"its head has {classes} classes x {width} channels (model.head_channels={width}), {where}")
+    has_aux = any(k.startswith("pts_bbox_head_aux.") for k in sd)
     if has_aux and not model_cfg.aux_head:
-        return "hint: the checkpoint has the auxiliary OccHead (pts_bbox_head_aux.*): add --set aux_head=true"
+        parts.append("it has the auxiliary OccHead (pts_bbox_head_aux.*): add --set aux_head=true")
     if not has_aux and model_cfg.aux_head:
-        return "hint: the checkpoint has no auxiliary OccHead keys (pts_bbox_head_aux.*): add --set aux_head=false"
-    return (
-        "hint: the keys or shapes belong to another configuration: give the one it was trained with "
-        "(--official-config FILE, or --preset NAME with --set model.KEY=VALUE; `voxdet-jax train --help` lists both)"
-    )
+        parts.append("it has no auxiliary OccHead keys (pts_bbox_head_aux.*): add --set aux_head=false")
+    if not parts:
+        parts.append("the keys or shapes belong to another configuration: give the one it was trained with")
+    return "hint: " + "; ".join(parts) + " (`voxdet-jax train --help` lists presets and --set keys)"
 
 
 def run(args: argparse.Namespace) -> int:
