@@ -5,7 +5,6 @@ and the ratio reference / ours.
 
 * target decode from the official files (``.label`` + ``.invalid`` -> remap + 255) vs a row of the label cache;
 * ``downsample_labels`` (vectorised) vs the LMSCNet per-block loop (the official ``_1_2`` generator);
-* ``voxnt_run_lengths_numpy`` vs the official loop written in torch (CPU) and the JAX op (jit, CPU);
 * ``preprocess_points`` on a 120k-point scan (the official code has no fixed-P step; reported alone).
 
 Run: ``python experiments/bench_data.py [--repeats 5]``.
@@ -24,7 +23,6 @@ import numpy as np
 from voxdet_jax.data import semantickitti as sk
 from voxdet_jax.data.cache import build_label_cache
 from voxdet_jax.data.lidar import downsample_labels, preprocess_points
-from voxdet_jax.data.pipeline import voxnt_run_lengths_numpy
 
 
 def timeit(fn, repeats):
@@ -69,26 +67,6 @@ def lmscnet_loop(label, ds):
     return out
 
 
-def torch_official_runs(label):
-    """compute_all_direction_distances as the official code loops it (per-slice torch ops), channel-last."""
-    import torch
-
-    lab = torch.from_numpy(label.astype(np.int64))[None]
-    outs = []
-    for dim in (1, 2, 3):
-        for flip in (False, True):
-            a = torch.flip(lab, [dim]) if flip else lab
-            n = a.shape[dim]
-            r = torch.ones_like(a, dtype=torch.int32)
-            for i in range(n - 2, -1, -1):
-                same = a.select(dim, i) == a.select(dim, i + 1)
-                r.select(dim, i).copy_(
-                    torch.where(same, r.select(dim, i + 1) + 1, torch.ones_like(same, dtype=torch.int32))
-                )
-            outs.append(torch.flip(r, [dim]) if flip else r)
-    return torch.stack(outs, -1)[0].numpy()
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=5)
@@ -113,30 +91,6 @@ def main() -> None:
     t_loop = time.perf_counter() - t0
     assert np.array_equal(ref, downsample_labels(lab, 2))
     emit(bench="downsample_labels_x2", ours_s=t_vec, lmscnet_loop_s=t_loop, ratio=t_loop / t_vec, equal=True)
-
-    t_np = timeit(lambda: voxnt_run_lengths_numpy(lab), r)
-    row = {"bench": "voxnt_run_lengths", "numpy_s": t_np}
-    try:
-        t0 = time.perf_counter()
-        ref = torch_official_runs(lab)
-        row["torch_official_loop_s"] = time.perf_counter() - t0
-        row["ratio_torch_over_numpy"] = row["torch_official_loop_s"] / t_np
-        row["equal_torch"] = bool(np.array_equal(ref, voxnt_run_lengths_numpy(lab)))
-    except ImportError:
-        row["torch_official_loop_s"] = None
-    try:
-        import jax
-
-        from voxdet_jax.ops.voxnt import run_lengths
-
-        f = jax.jit(run_lengths)
-        x = jax.device_put(lab[None])
-        f(x).block_until_ready()
-        row["jax_cpu_jit_s"] = timeit(lambda: f(x).block_until_ready(), r)
-        row["equal_jax"] = bool(np.array_equal(np.asarray(f(x))[0], voxnt_run_lengths_numpy(lab)))
-    except ImportError:
-        row["jax_cpu_jit_s"] = None
-    emit(**row)
 
     rng = np.random.default_rng(0)
     pts = np.concatenate(

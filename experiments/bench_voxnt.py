@@ -13,9 +13,8 @@ Prints JSON lines, one per (shape, implementation), all measured in the same run
 * ``jax_assoc_scan_y_in_place``: the shipped scan with y scanned in place on ``(B*X, Y, Z)`` (two programs);
 * ``jax_assoc_scan_native``: every axis scanned in place, Z along the minor axis (two programs);
 * ``jax_assoc_scan_pairs``: the unpacked ``(int32 count, bool flag)`` monoid, one scan per direction;
-* ``numpy_sequential``: ``voxnt.reference_run_lengths``, a NumPy port of the released loop (sliced steps,
-  vectorised over the other axes);
-* ``numpy_closed_form``: ``voxdet_jax.data.pipeline.voxnt_run_lengths_numpy`` (host pipeline), if present;
+* ``numpy_sequential``: ``_voxnt_reference.sequential_run_lengths`` (this folder; the tests' reference), a NumPy
+  port of the released loop (sliced steps, vectorised over the other axes);
 * ``torch_released_loop`` (when torch is installed): a torch port of ``compute_all_direction_distances``, channel
   first ``(B, 6, X, Y, Z)`` as released: ``L - 1`` sliced steps per axis (255 + 255 + 31 at 256x256x32) for the
   ``+`` direction, and the same on ``flip``-ped labels for ``-``.
@@ -108,10 +107,10 @@ def _stats(timed: tuple[list[float], list[float]], nbytes: int) -> dict:
 
 def bench_shape(shape, repeats: int, use_torch: bool, hugetlb: bool) -> list[dict]:
     import jax
+    from _voxnt_reference import sequential_run_lengths as numpy_sequential
 
     from voxdet_jax.ops import voxnt
 
-    numpy_sequential = voxnt.reference_run_lengths
     labels = blocky_labels(shape)
     nbytes = labels.size * (1 + 6 * 4)
     ref = numpy_sequential(labels)
@@ -152,15 +151,6 @@ def bench_shape(shape, repeats: int, use_torch: bool, hugetlb: bool) -> list[dic
             "matches": True,
         }
     )
-    try:
-        from voxdet_jax.data.pipeline import voxnt_run_lengths_numpy
-    except ImportError:
-        voxnt_run_lengths_numpy = None
-    if voxnt_run_lengths_numpy is not None:
-        ok = bool(np.array_equal(voxnt_run_lengths_numpy(labels), ref))
-        ts = _time(lambda: voxnt_run_lengths_numpy(labels), seq_repeats)
-        rows.append({"impl": "numpy_closed_form", **common, **_stats(ts, nbytes), "matches": ok})
-
     if use_torch:
         try:
             import torch

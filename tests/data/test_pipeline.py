@@ -1,5 +1,5 @@
-"""Input pipeline: NumPy VoxNT vs the official fixture and a loop, batches, determinism, resumption, workers,
-SemanticKITTI trees with a cache, and corrupted inputs."""
+"""Input pipeline: batches, determinism, resumption, workers, SemanticKITTI trees with a cache, corrupted inputs,
+and that the data layer runs without JAX."""
 
 from __future__ import annotations
 
@@ -43,54 +43,6 @@ def assert_batches_equal(a, b):
         assert x.keys() == y.keys()
         for k in x:
             np.testing.assert_array_equal(x[k], y[k], err_msg=k)
-
-
-# ---------------------------------------------------------------------------------------------------- VoxNT
-
-
-def loop_run_lengths(lab):
-    """Direct transcription of the official loop (positive run, flip for negative), channel-last."""
-    out = np.zeros((*lab.shape, 6), np.int32)
-    for c, ax in enumerate((0, 1, 2)):
-        for sign in (0, 1):
-            a = np.moveaxis(lab, ax, 0)
-            a = a[::-1] if sign else a
-            r = np.ones(a.shape, np.int32)
-            for i in range(a.shape[0] - 2, -1, -1):
-                r[i] = np.where(a[i] == a[i + 1], r[i + 1] + 1, 1)
-            r = r[::-1] if sign else r
-            out[..., 2 * c + sign] = np.moveaxis(r, 0, ax)
-    return out
-
-
-def test_voxnt_numpy_matches_official_fixture(official):
-    fx = official("voxnt")
-    for case in ("a", "b"):
-        lab = fx[f"in/{case}_label"]
-        got = P.voxnt_run_lengths_numpy(lab.astype(np.uint8))
-        np.testing.assert_array_equal(got, np.moveaxis(fx[f"out/{case}_dist"], 1, -1))
-    b = fx["in/b_label"].astype(np.uint8)
-    refined = P.refine_labels(b, P.voxnt_run_lengths_numpy(b), car_class=1, car_scale_filter_max=30)
-    np.testing.assert_array_equal(refined, fx["out/b_refined_label"])
-    assert (refined != b).any()  # the fixture exercises the filter
-
-
-def test_voxnt_numpy_matches_loop_on_edge_shapes():
-    rng = np.random.default_rng(0)
-    for shape in [(5, 1, 3), (1, 1, 1), (7, 6, 4)]:
-        lab = rng.choice(np.array([0, 1, 255], np.uint8), size=shape)
-        np.testing.assert_array_equal(P.voxnt_run_lengths_numpy(lab), loop_run_lengths(lab))
-    batch = rng.integers(0, 3, size=(2, 4, 5, 3)).astype(np.uint8)
-    got = P.voxnt_run_lengths_numpy(batch)
-    assert got.shape == (2, 4, 5, 3, 6) and got.dtype == np.int32
-    np.testing.assert_array_equal(got[1], loop_run_lengths(batch[1]))
-
-
-def test_voxnt_numpy_matches_jax_op_if_present():
-    voxnt = pytest.importorskip("voxdet_jax.ops.voxnt")
-    lab = np.random.default_rng(3).choice(np.array([0, 1, 255], np.uint8), size=(2, 8, 6, 4))
-    got = np.asarray(voxnt.run_lengths(lab))
-    np.testing.assert_array_equal(got, P.voxnt_run_lengths_numpy(lab))
 
 
 # ---------------------------------------------------------------------------------------------------- batches
@@ -171,25 +123,35 @@ def test_worker_processes_give_the_same_records():
             np.testing.assert_array_equal(a[i][k], b[i][k], err_msg=f"record {i} {k}")
 
 
-def test_downsample_voxnt_and_refine_on_host():
+def test_downsample_on_host_and_labels_stay_unrefined():
+    """Labels come out downsampled but unrefined: VoxNT and GT refinement happen on device (train step)."""
     src = P.GeneratorSource(tiny_scene, 2, name="tiny")
     small = (8, 8, 4)
-    cfg = small_config(occ_size=small, label_downsample=2, voxnt="host", gt_refine=True, car_scale_filter_max=3,
-                       shuffle=False)  # fmt: skip
-    b = next(P.InputPipeline(src, cfg))
-    lab = downsample_labels(tiny_scene(0)["labels"], 2)
-    off = P.voxnt_run_lengths_numpy(lab)
-    np.testing.assert_array_equal(b["offsets"][0], off)  # from the UNrefined labels
-    refined = P.refine_labels(lab, off, car_scale_filter_max=3)
-    np.testing.assert_array_equal(b["labels"][0], refined)
-    assert (refined != lab).any() and b["offsets"].shape == (2, *small, 6)
+    b = next(P.InputPipeline(src, small_config(occ_size=small, label_downsample=2, shuffle=False)))
+    np.testing.assert_array_equal(b["labels"][0], downsample_labels(tiny_scene(0)["labels"], 2))
+    assert set(b) == set(P.BATCH_KEYS)
     with pytest.raises(ValueError, match=r"expected occ_size \(8, 8, 4\)"):
         next(P.InputPipeline(src, small_config(occ_size=small, shuffle=False)))
 
 
+def test_state_of_an_earlier_release_restores():
+    """States saved when the config still had the (unused) host-target fields restore; ones that used them fail."""
+    src = P.GeneratorSource(tiny_scene, 7, name="tiny")
+    cfg = small_config(max_points=16)
+    pipe = P.InputPipeline(src, cfg)
+    take(pipe, 2)
+    state = pipe.iterator_state()
+    old = dict(state, config=dict(state["config"], voxnt="off", gt_refine=False, car_class=1, car_scale_filter_max=30))
+    resumed = P.InputPipeline(src, cfg)
+    resumed.restore(old)
+    assert_batches_equal(take(resumed, 2), take(pipe, 2))
+    with pytest.raises(ValueError, match="host-side targets"):
+        P.InputPipeline(src, cfg).restore(dict(state, config=dict(state["config"], voxnt="host")))
+
+
 def test_config_errors():
-    with pytest.raises(ValueError, match="voxnt"):
-        P.PipelineConfig(voxnt="device")
+    with pytest.raises(ValueError, match="max_points"):
+        P.PipelineConfig(max_points=0)
     with pytest.raises(ValueError, match="coarse_ratio"):
         P.PipelineConfig(occ_size=(15, 16, 8))
 

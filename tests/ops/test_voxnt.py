@@ -4,6 +4,8 @@ fixture (``voxnt.npz``: integer outputs must match exactly)."""
 from __future__ import annotations
 
 import itertools
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -13,11 +15,11 @@ import pytest
 from voxdet_jax.ops import voxnt
 
 # ---------------------------------------------------------------------------------------------------------------
-# references (the sequential port lives in the module so the benchmark shares it; the brute-force walker
+# references (the sequential port lives in experiments/ so the benchmark shares it; the brute-force walker
 # below checks it independently)
 
-
-sequential_run_lengths = voxnt.reference_run_lengths  # the released loop, ported to NumPy
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
+from _voxnt_reference import sequential_run_lengths  # noqa: E402  (the released loop, ported to NumPy)
 
 
 def walk_run_lengths(labels: np.ndarray) -> np.ndarray:

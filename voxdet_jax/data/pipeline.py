@@ -9,10 +9,9 @@ key             shape / dtype             meaning
 ``grid_ind``    ``(B, P, 3)`` int32       (x, y, z) cell of each point in the feature grid
                                           ``occ_size // coarse_ratio`` (128x128x16 official)
 ``point_mask``  ``(B, P)`` bool           False on padding rows (which hold zeros)
-``labels``      ``(B, X, Y, Z)`` uint8    target, learning ids with 255 = ignore, ``(X, Y, Z) = occ_size``;
-                                          **refined** (long cars -> 255) when ``gt_refine=True``
-``offsets``     ``(B, X, Y, Z, 6)`` int32 only with ``voxnt="host"``: VoxNT run lengths
-                                          (x+, x-, y+, y-, z+, z-) of the **unrefined** labels
+``labels``      ``(B, X, Y, Z)`` uint8    target, learning ids with 255 = ignore, ``(X, Y, Z) = occ_size``
+                                          (unrefined: VoxNT targets and GT refinement are computed on device
+                                          by the train step, ``voxdet_jax.train.step``)
 ``index``       ``(B,)`` int64            record index in the source
 ``sequence``    ``(B,)`` int32            sequence number (-1 for generated records)
 ``frame_id``    ``(B,)`` int32            frame number (the record index for generated records)
@@ -34,10 +33,7 @@ workers):
 
 Transforms (pure NumPy, in workers): label downsampling (LMSCNet rule, small presets), LiDAR preprocessing to a
 fixed P (grain ``RandomMap``: the sampling rng is derived by grain from the seed and the record, so each record's
-content is deterministic and independent of worker count; batch composition does depend on ``worker_count``), optional host-side VoxNT + GT refinement (``official_voxdet.md``
-§6: regression targets from the unrefined labels, cars with a run > ``car_scale_filter_max`` on any axis set to
-255 in the classification target). The NumPy VoxNT here is a vectorised closed form (segment ends via running
-min/max), tested against the official fixture.
+content is deterministic and independent of worker count; batch composition does depend on ``worker_count``).
 
 Resumption: ``state = pipe.iterator_state()`` (a JSON-able dict holding grain's iterator state) and
 ``pipe.restore(state)`` continue exactly where the saved iterator was. Grain refuses a state saved with a
@@ -62,72 +58,7 @@ from voxdet_jax.data.lidar import downsample_labels, grid_geometry, preprocess_p
 from voxdet_jax.data.semantickitti import GRID_SHAPE, POINT_CLOUD_RANGE, SemanticKittiLayout
 
 BATCH_KEYS: tuple[str, ...] = ("points", "grid_ind", "point_mask", "labels", "index", "sequence", "frame_id")
-"""Keys of every batch; ``offsets`` is added with ``voxnt="host"``."""
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# NumPy VoxNT (host side)
-
-
-def voxnt_run_lengths_numpy(labels: np.ndarray) -> np.ndarray:
-    """VoxNT run lengths on the host, channel-last: ``(..., X, Y, Z)`` -> int32 ``(..., X, Y, Z, 6)``.
-
-    Channel order (x+, x-, y+, y-, z+, z-). ``R+[i]`` = number of consecutive voxels with the same label from
-    ``i`` to the end of its run along +axis, counting ``i`` itself (so >= 1; the volume border ends a run);
-    ``R-`` likewise towards -axis. Every value is a class, 0 and 255 included.
-
-    Official counterpart: ``compute_all_direction_distances`` (a reverse loop; channel-first ``(B, 6, X, Y, Z)``
-    there). JAX op: ``voxdet_jax.ops.voxnt.run_lengths``. Hand-written closed form: run ends/starts found with
-    ``np.minimum.accumulate`` / ``np.maximum.accumulate`` over change positions.
-    """
-    labels = np.asarray(labels)
-    if labels.ndim < 3:
-        raise ValueError(f"labels: expected shape (..., X, Y, Z), got {labels.shape}")
-    nd = labels.ndim
-    out = np.empty((*labels.shape, 6), np.int32)
-    for c, ax in enumerate((nd - 3, nd - 2, nd - 1)):
-        n = labels.shape[ax]
-        idx_shape = [1] * nd
-        idx_shape[ax] = n
-        idx = np.arange(n, dtype=np.int32).reshape(idx_shape)
-        diff = np.diff(labels, axis=ax) != 0  # change between j and j+1 (size n-1 along ax)
-        pad_true = np.ones(tuple(1 if a == ax else s for a, s in enumerate(labels.shape)), bool)
-        is_end = np.concatenate([diff, pad_true], axis=ax)  # j is the last voxel of its run
-        is_start = np.concatenate([pad_true, diff], axis=ax)  # j is the first voxel of its run
-        end = np.flip(np.minimum.accumulate(np.flip(np.where(is_end, idx, n), ax), axis=ax), ax)
-        start = np.maximum.accumulate(np.where(is_start, idx, -1), axis=ax)
-        out[..., 2 * c] = end - idx + 1
-        out[..., 2 * c + 1] = idx - start + 1
-    return out
-
-
-def refine_labels(
-    labels: np.ndarray,
-    offsets: np.ndarray,
-    *,
-    car_class: int = 1,
-    car_scale_filter_max: int | Sequence[int] = 30,
-) -> np.ndarray:
-    """GT refinement (``use_gt_refine``): car voxels with ``len_a = a+ + a- > max_a`` on any axis -> 255.
-
-    Args:
-      labels: uint8 ``(..., X, Y, Z)``; offsets: int ``(..., X, Y, Z, 6)`` from :func:`voxnt_run_lengths_numpy`
-        of the same (unrefined) labels.
-      car_class: the class filtered (1 = car in SemanticKITTI).
-      car_scale_filter_max: per-axis thresholds (x, y, z) or one int; strict ``>`` as in the official code
-        (``len = run + 1``).
-
-    Returns a refined copy (uint8). Official counterpart: the ``use_gt_refine`` block of ``VoxDetLiDAR``.
-    """
-    labels = np.asarray(labels)
-    if offsets.shape != (*labels.shape, 6):
-        raise ValueError(f"offsets: expected shape {(*labels.shape, 6)}, got {offsets.shape}")
-    mx = np.broadcast_to(np.asarray(car_scale_filter_max), (3,))
-    lens = offsets[..., 0::2] + offsets[..., 1::2]
-    too_long = (lens > mx).any(-1)
-    out = labels.astype(np.uint8, copy=True)
-    out[(labels == car_class) & too_long] = _labels.IGNORE
-    return out
+"""Keys of every batch."""
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -330,9 +261,6 @@ class PipelineConfig:
       coarse_ratio: label voxels per feature voxel (feature grid = ``occ_size // coarse_ratio``).
       label_downsample: LMSCNet downsampling factor applied to source labels (1 = none; 2 for a
         128x128x16 preset read from 256x256x32 files).
-      voxnt: ``"off"`` (compute on device from ``labels``) or ``"host"`` (add ``offsets`` here).
-      gt_refine: set long cars to 255 in ``labels`` (training only; needs no ``voxnt="host"``).
-      car_class, car_scale_filter_max: GT refinement parameters (official: 1, 30; in label voxels).
       shuffle, seed, num_epochs: sampler (``num_epochs=None`` = repeat forever).
       drop_remainder: drop the last incomplete batch (keeps shapes static).
       worker_count, worker_buffer_size: grain multiprocessing (0 = in the main process). With workers, each
@@ -349,10 +277,6 @@ class PipelineConfig:
     occ_size: tuple[int, int, int] = GRID_SHAPE
     coarse_ratio: int = 2
     label_downsample: int = 1
-    voxnt: str = "off"
-    gt_refine: bool = False
-    car_class: int = 1
-    car_scale_filter_max: int = 30
     shuffle: bool = True
     seed: int = 0
     num_epochs: int | None = None
@@ -368,15 +292,13 @@ class PipelineConfig:
             raise ValueError(f"batch_size: expected >= 1, got {self.batch_size}")
         if self.max_points is None or self.max_points < 1:
             raise ValueError(f"max_points: expected a positive int, got {self.max_points}")
-        if self.voxnt not in ("off", "host"):
-            raise ValueError(f"voxnt: expected 'off' or 'host', got {self.voxnt!r}")
         if self.label_downsample < 1:
             raise ValueError(f"label_downsample: expected >= 1, got {self.label_downsample}")
         grid_geometry(self.point_cloud_range, self.occ_size, self.coarse_ratio)  # validates
 
 
 class _PrepareLabels(grain.transforms.Map):
-    """Downsample (optional), check the shape, VoxNT + refinement (optional)."""
+    """Downsample (optional) and check the shape."""
 
     def __init__(self, config: PipelineConfig) -> None:
         self.config = config
@@ -396,14 +318,6 @@ class _PrepareLabels(grain.transforms.Map):
                 f"record {int(el['index'])}: labels have shape {labels.shape} after downsampling by "
                 f"{cfg.label_downsample}, expected occ_size {tuple(cfg.occ_size)}"
             )
-        if cfg.voxnt == "host" or cfg.gt_refine:
-            offsets = voxnt_run_lengths_numpy(labels)
-            if cfg.voxnt == "host":
-                el["offsets"] = offsets
-            if cfg.gt_refine:
-                labels = refine_labels(
-                    labels, offsets, car_class=cfg.car_class, car_scale_filter_max=cfg.car_scale_filter_max
-                )
         el["labels"] = labels
         return el
 
@@ -499,9 +413,10 @@ class InputPipeline:
 
     def restore(self, state: dict[str, Any]) -> None:
         """Continue from a state returned by :meth:`iterator_state` (raises ``ValueError`` on a config mismatch)."""
-        if state.get("config") is not None and state["config"] != _config_json(self.config):
+        saved = _without_removed_keys(state.get("config"))
+        if saved is not None and saved != _config_json(self.config):
             raise ValueError(
-                f"state: saved with pipeline config {state['config']}, this pipeline has {_config_json(self.config)}"
+                f"state: saved with pipeline config {saved}, this pipeline has {_config_json(self.config)}"
             )
         self._it = iter(self.loader)
         raw = state["grain"]
@@ -520,3 +435,17 @@ class InputPipeline:
 
 def _config_json(config: PipelineConfig) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+# PipelineConfig fields of earlier releases, with the value that meant "labels as read" (host-side targets are gone)
+_REMOVED_FIELDS = {"voxnt": "off", "gt_refine": False, "car_class": 1, "car_scale_filter_max": 30}
+
+
+def _without_removed_keys(saved: dict[str, Any] | None) -> dict[str, Any] | None:
+    """A saved config without the removed fields (a state of an earlier release restores if it used none)."""
+    if saved is None:
+        return None
+    used = {k: saved[k] for k, off in _REMOVED_FIELDS.items() if k in saved and saved[k] != off}
+    if used:
+        raise ValueError(f"state: saved with host-side targets {used}, which this release computes on device only")
+    return {k: v for k, v in saved.items() if k not in _REMOVED_FIELDS}

@@ -1,50 +1,20 @@
 """VoxNT: voxel class labels -> instance-level offset targets, instance scales and GT refinement.
 
-VoxDet (NeurIPS 2025) §3.3 "Regression Loss" and its appendix "Algorithmic details of the VoxNT Trick"; behaviour
-of the released code in ``shared/spec/official_voxdet.md`` §6 (``compute_all_direction_distances`` in
-``detectors/VoxDet.py`` / ``VoxDetLiDAR.py`` / ``tools/VoxNT_Trick.py`` and the ``use_gt_refine`` block).
+VoxDet (NeurIPS 2025) §3.3 "Regression Loss" and its appendix (VoxNT Trick); released behaviour in
+``shared/spec/official_voxdet.md`` §6 (``compute_all_direction_distances`` and the ``use_gt_refine`` block).
 
 Layout is channel-last: labels ``(B, X, Y, Z)`` integers with ``255 = ignore``; run lengths and offsets
 ``(B, X, Y, Z, 6)`` ordered ``(x+, x-, y+, y-, z+, z-)``; scales ``(B, X, Y, Z, 3)`` ordered ``(x, y, z)``.
 
-Conventions (official, "run lengths"): ``R+[i]`` is the number of consecutive voxels with the same label from
-``i`` up to the end of its run along ``+axis``, **counting i itself** (so ``>= 1``; the last voxel before a label
-change has 1); ``R-`` likewise towards ``-axis``. Every label value is a class, 0 (empty) and 255 (ignore)
-included, and the volume border ends a run. For a voxel at 0-based position ``p`` of a run of length ``n``:
-``R+ = n - p``, ``R- = p + 1`` and the official "scale" ``R+ + R- = n + 1``.
+Conventions (official, "run lengths"): ``R+[i]`` counts the consecutive voxels with ``i``'s label from ``i``
+(counted, so ``>= 1``) to the end of its run along ``+axis``; ``R-`` likewise towards ``-axis``. Every label
+value, 0 and 255 included, is a class; the volume border ends a run. At 0-based position ``p`` of a run of
+length ``n``: ``R+ = n - p``, ``R- = p + 1``, official scale ``R+ + R- = n + 1``. The paper's distance to the
+boundary is ``d = R - 1`` (:func:`boundary_distance`).
 
-The paper instead describes an accumulator that starts at zero, i.e. the distance to the instance boundary
-``d = R - 1`` (:func:`boundary_distance`).
-
-Implementation (:func:`run_lengths`): per axis, ``jax.lax.associative_scan`` over a *segmented scan* that
-restarts at every run start. As a count, an element is ``(count c, start flag f)`` with ``combine(a, b) = (c_b,
-1) if f_b else (c_a + c_b, f_a)`` (``a`` precedes ``b``), identity ``(0, 0)``; scanning ``(1, [voxel starts a
-run])`` forwards gives ``R-``, scanning ``(1, [voxel ends a run])`` backwards gives ``R+``. The default operator
-(``method="start_max"``) is the same segmented scan in *position form*: the element at position ``i`` is ``i`` if a
-run starts there (else 0), the combine is ``max``, and the scanned value is the start ``s_i`` of the run holding
-``i``, i.e. exactly ``i - c_i + 1`` of the count scan; ``R- = i - s_i + 1`` (mirrored for ``R+``). Positions of an
-axis up to 256 voxels fit uint8, half the bytes of the packed count and a one-instruction combine.
-``method="count_monoid"`` scans the counts themselves, packed into ONE small integer ``f * F + c`` (``F`` = a
-flag bit above every possible count, combine ``where(b >= F, b, a + b)``, int16 for axes of 128 .. 16383 voxels),
-both directions of an axis in one scan over ``concat([forward, reverse(backward)])``.
-
-Deliberately hand-tuned for XLA:CPU speed (numbers in ``experiments/bench_voxnt.py``):
-
-* every scan runs on a 3-D view ``(outer, L, inner)`` with a long contiguous ``inner``: x on ``(B, X, Y*Z)``, y on
-  the labels transposed to ``(B, Y, X*Z)``, z on the labels transposed to ``(B*X, Z, Y)`` (XLA:CPU vectorises
-  slices along an outer axis far better than along a short minor axis; transposing the uint8 labels once is 2-3x
-  cheaper than transposing the two flag arrays);
-* :func:`run_lengths` runs as TWO XLA programs: the scans, returning the six narrow fields in the labels' layout,
-  then the channel-last int32 output (one 2-D transpose fused with the widening). In one program XLA:CPU fuses
-  the scans' last interleave and the transposes back into the output loop, which then gathers six strided
-  sources per int32 written: 21-23 ms vs 12-13 ms at 256x256x32. Inside an enclosing ``jit`` (e.g. the train
-  step, where the consumer is the float offset field anyway) the two are inlined into one program.
-
-Alternatives that lost, kept for the benchmark: the packed count monoid (int16: ~20 ms in two programs), y scanned
-in place on ``(B*X, Y, Z)`` (``layout="y_in_place"``), every axis scanned in place (``layout="native"``), the
-unpacked ``(int32, bool)`` pair monoid with one scan per direction, and a two-level uint8 count scan. Run with
-``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``: the 50 MB int32 output at 256x256x32 otherwise costs page faults on
-every call (~1.8x the CPU time measured).
+:func:`run_lengths` is a segmented ``jax.lax.associative_scan`` per axis (default: running max of run-start
+positions in uint8, ``method="start_max"``; ``"count_monoid"``: the packed count monoid), tuned for XLA:CPU;
+the variants, layouts and measurements are in ``docs/performance.md`` ("VoxNT") and ``experiments/bench_voxnt.py``.
 """
 
 from __future__ import annotations
@@ -65,7 +35,6 @@ __all__ = [
     "boundary_distance",
     "instance_scales",
     "official_offsets",
-    "reference_run_lengths",
     "refine_labels",
     "refine_labels_official",
     "run_lengths",
@@ -267,8 +236,8 @@ def _channel_last(parts: Sequence[jax.Array]) -> jax.Array:
     """Stage 2 of :func:`run_lengths`: six narrow ``R - 1`` fields -> ``(B, X, Y, Z, 6)`` int32 run lengths.
 
     The six are stacked channel-first and turned channel-last by ONE 2-D transpose fused with the widening to
-    int32 and the ``+ 1``: XLA:CPU writes a minor-axis ``stack`` of six int32 operands ~3x slower (measured
-    13-16 ms vs 4-5 ms for the 50 MB output at 256x256x32).
+    int32 and the ``+ 1`` (a minor-axis ``stack`` of six int32 operands is ~3x slower on XLA:CPU,
+    ``docs/performance.md``).
     """
     dtype = jnp.result_type(*parts)
     shape = parts[0].shape
@@ -309,13 +278,8 @@ _channel_last_jit = jax.jit(_channel_last)
 
 
 def _run_lengths_two_programs(labels: jax.Array, layout: str = DEFAULT_LAYOUT, method: str = DEFAULT_METHOD):
-    """:func:`run_lengths` as two XLA programs: the scans, then the channel-last output.
-
-    In one program XLA:CPU fuses the scans' last interleave, the transposes back from the scan layouts and the
-    stack into the output loop, which then computes six strided source indices per int32 it writes (measured
-    21-23 ms vs 12-13 ms for the two programs at 256x256x32; ``experiments/bench_voxnt.py``). Inside an enclosing
-    ``jit`` the two calls are inlined and fused like one program: same values, the one-program speed.
-    """
+    """:func:`run_lengths` as two XLA programs: the scans, then the channel-last output (faster eagerly on
+    XLA:CPU than one fused program, ``docs/performance.md``). Inside an enclosing ``jit`` both are inlined."""
     return _channel_last_jit(_scan_axes_jit(labels, layout=layout, method=method))
 
 
@@ -349,34 +313,6 @@ def run_lengths(labels) -> jax.Array:
 
 
 _run_lengths_fn = run_lengths  # for functions whose ``run_lengths`` argument shadows the name
-
-
-def reference_run_lengths(labels) -> np.ndarray:
-    """Slow NumPy port of the released sequential loop, for tests and benchmarks (host only).
-
-    ``R[L-1] = 1``; ``R[i] = R[i+1] + 1 if label[i] == label[i+1] else 1`` for ``i = L-2 .. 0`` (one sliced step
-    at a time, vectorised over the other axes); the ``-`` direction is the same on the flipped axis, flipped back.
-
-    Args:
-      labels: ``(B, X, Y, Z)`` integer array.
-
-    Returns:
-      ``(B, X, Y, Z, 6)`` int32 NumPy array, same semantics as :func:`run_lengths`. Official counterpart:
-      ``compute_all_direction_distances`` (channel-first there).
-    """
-    labels = np.asarray(labels)
-    if labels.ndim != 4:
-        raise ValueError(f"labels: expected (B, X, Y, Z), got shape {labels.shape}")
-    out = np.empty(labels.shape + (6,), np.int32)
-    for c, axis in enumerate((1, 2, 3)):
-        for sign in (0, 1):
-            lab = np.moveaxis(np.flip(labels, axis) if sign else labels, axis, -1)
-            run = np.ones(lab.shape, np.int32)
-            for i in range(lab.shape[-1] - 2, -1, -1):
-                run[..., i] = np.where(lab[..., i] == lab[..., i + 1], run[..., i + 1] + 1, 1)
-            run = np.moveaxis(run, -1, axis)
-            out[..., 2 * c + sign] = np.flip(run, axis) if sign else run
-    return out
 
 
 # ---------------------------------------------------------------------------------------------------------------
