@@ -2,26 +2,23 @@
 
 With ``data.root`` set, batches come from a SemanticKITTI-layout directory (real, or written by
 ``voxdet-jax synth``) through :class:`voxdet_jax.data.pipeline.SemanticKittiSource`. Without it, from the
-built-in synthetic benchmark: ``num_train_scenes`` / ``num_val_scenes`` scenes generated once per process
-(seeds ``data.seed + i`` and ``data.seed + 100000 + i``, about a second each) and kept in memory, so epochs do
-not regenerate them. Labels are downsampled to the model's label grid with the LMSCNet rule when
-``data.label_downsample > 1``. GT refinement and VoxNT targets are computed on device by the train step.
+built-in synthetic benchmark: ``num_train_scenes`` / ``num_val_scenes`` scenes generated once per process, up
+front (:mod:`voxdet_jax.data.scene_bank`; seeds ``data.seed + i`` and ``data.seed + 100000 + i``, about a second
+each) and kept in memory, so epochs and grain workers do not regenerate them. Worker-side code lives in
+:mod:`voxdet_jax.data` (no JAX); this module is the device-facing glue. Labels are downsampled to the model's
+label grid with the LMSCNet rule when ``data.label_downsample > 1``. GT refinement and VoxNT targets are computed on device by the train step.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
-import functools
-import multiprocessing
-import os
 from typing import Any
 
 import jax
 import numpy as np
-from tqdm.auto import tqdm
 
 from voxdet_jax.data import pipeline as pl
 from voxdet_jax.data.lidar import grid_geometry
+from voxdet_jax.data.scene_bank import SceneList
 
 VAL_SEED_OFFSET = 100_000
 
@@ -50,8 +47,6 @@ def pipeline_config(cfg, *, train: bool) -> pl.PipelineConfig:
         occ_size=tuple(cfg.model.label_shape),
         coarse_ratio=_coarse_ratio(cfg),
         label_downsample=cfg.data.label_downsample,
-        voxnt="off",
-        gt_refine=False,
         shuffle=train,
         seed=cfg.data.seed,
         num_epochs=None if train else 1,
@@ -72,40 +67,6 @@ def synthetic_point_cloud_range(grid: tuple[int, int, int]) -> tuple[float, ...]
     return (0.0, -0.1 * y, -2.0, 0.2 * x, 0.1 * y, -2.0 + 0.2 * z)
 
 
-def _generate(seed: int, grid: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
-    from voxdet_jax.data.synthetic import generate_scene
-
-    s = generate_scene(seed, grid_shape=grid)
-    return s.labels, s.points
-
-
-@functools.lru_cache(maxsize=4)
-def _synthetic_scenes(seed: int, count: int, grid: tuple[int, int, int], desc: str) -> tuple:
-    """Generate ``count`` scenes, in parallel worker processes (spawned: JAX is not fork-safe) when it pays."""
-    workers = min(os.cpu_count() or 1, count, 8)
-    seeds = [seed + i for i in range(count)]
-    bar = functools.partial(tqdm, total=count, desc=f"generating {count} {desc} scenes", leave=False)
-    if workers <= 1 or count < 4:
-        return tuple(_generate(s, grid) for s in bar(seeds))
-    ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-        return tuple(bar(pool.map(_generate, seeds, [grid] * count)))
-
-
-class _SceneList:
-    """Picklable ``index -> record`` over pre-generated synthetic scenes (generated once per process)."""
-
-    def __init__(self, seed: int, count: int, grid: tuple[int, int, int], desc: str):
-        self.seed, self.count, self.grid, self.desc = seed, count, tuple(grid), desc
-
-    def __call__(self, index: int) -> dict:
-        labels, points = _synthetic_scenes(self.seed, self.count, self.grid, self.desc)[index]
-        return {"labels": labels, "points": points}
-
-    def __repr__(self) -> str:
-        return f"synthetic_scenes(seed={self.seed}, count={self.count}, grid={self.grid})"
-
-
 def _source(cfg, *, train: bool):
     if cfg.data.root is None:
         grid = file_grid(cfg)
@@ -117,7 +78,7 @@ def _source(cfg, *, train: bool):
             )
         seed = cfg.data.seed + (0 if train else VAL_SEED_OFFSET)
         count = cfg.data.num_train_scenes if train else cfg.data.num_val_scenes
-        fn = _SceneList(seed, count, grid, "train" if train else "val")
+        fn = SceneList(seed, count, grid, "train" if train else "val")
         return pl.GeneratorSource(fn, count, name=repr(fn))
     split = cfg.data.train_split if train else cfg.data.val_split
     if "," in split:
