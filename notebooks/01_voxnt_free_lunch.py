@@ -26,7 +26,7 @@
 # voxels of a wrong class) and record where they are, so the detection can be scored against the truth.
 #
 # Everything used here is public API: `voxdet_jax.ops.voxnt`, `voxdet_jax.data.synthetic`,
-# `voxdet_jax.data.audit`, `voxdet_jax.data.render`.
+# `voxdet_jax.audit`, `voxdet_jax.data.render`.
 
 # %%
 # %matplotlib inline
@@ -35,7 +35,8 @@ import time
 import matplotlib.pyplot as plt
 import numpy as np
 
-from voxdet_jax.data import audit, render
+from voxdet_jax import audit
+from voxdet_jax.data import render
 from voxdet_jax.data.labels import SEMANTIC_KITTI
 from voxdet_jax.data.synthetic import generate_scene
 from voxdet_jax.ops import voxnt
@@ -91,9 +92,6 @@ rl.block_until_ready()
 print(f"run_lengths {labels.shape} -> {rl.shape} {rl.dtype} in {time.time() - t:.2f} s (first call compiles)")
 offsets = voxnt.official_offsets(rl)  # (B, X, Y, Z, 6) float32, R / (X, X, Y, Y, Z, Z): the regression target
 scales = np.asarray(voxnt.instance_scales(rl))  # (B, X, Y, Z, 3): l_x, l_y, l_z
-assert np.array_equal(
-    voxnt.reference_run_lengths(labels[:1, :64, :64]), np.asarray(voxnt.run_lengths(labels[:1, :64, :64]))
-)
 print("offsets", offsets.shape, offsets.dtype, "max", float(offsets.max()))
 
 # %% [markdown]

@@ -4,31 +4,23 @@ report over a tiny synthetic tree with injected faults, the CLI."""
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from voxdet_jax.data import audit
+from voxdet_jax import audit
 from voxdet_jax.data import synthetic as syn
 from voxdet_jax.data.labels import IGNORE
 
-
-def _runs_pos(lab, axis):
-    """Official ``compute_all_direction_distances`` positive direction, as a slow loop (spec §6.1)."""
-    lab = np.moveaxis(lab, axis, 0)
-    r = np.ones(lab.shape, np.int32)
-    for i in range(lab.shape[0] - 2, -1, -1):
-        r[i] = np.where(lab[i] == lab[i + 1], r[i + 1] + 1, 1)
-    return np.moveaxis(r, 0, axis)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+from _voxnt_reference import sequential_run_lengths  # noqa: E402  (the released loop, ported to NumPy)
 
 
 def _scales_ref(lab):
-    out = []
-    for a in range(3):
-        pos = _runs_pos(lab, a)
-        neg = np.flip(_runs_pos(np.flip(lab, a), a), a)
-        out.append(pos + neg)
-    return np.stack(out, -1)
+    rl = sequential_run_lengths(lab[None])[0]
+    return rl[..., 0::2] + rl[..., 1::2]
 
 
 def _isolated_ref(lab, num_classes=20):

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from voxdet_jax.data.labels import IGNORE, SEMANTIC_KITTI, LabelSet, get_labelset
+from voxdet_jax.ops import voxnt
 
 AXES = ("x", "y", "z")
 CAR_SCALE_MAX = 30
@@ -41,8 +42,6 @@ def instance_scales(labels: np.ndarray) -> np.ndarray:
     labels = np.asarray(labels)
     if labels.ndim != 3:
         raise ValueError(f"labels: expected shape (X, Y, Z), got {labels.shape}")
-    from voxdet_jax.ops import voxnt
-
     if labels.size and (int(labels.min()) < 0 or int(labels.max()) > 255):
         raise ValueError(f"labels: expected values in 0..255, got [{labels.min()}, {labels.max()}]")
     r = voxnt.run_lengths(labels[None].astype(np.uint8))  # (1, X, Y, Z, 6): x+, x-, y+, y-, z+, z-

@@ -1,5 +1,5 @@
 """``voxdet-jax audit-labels DIR``: instance-scale statistics and abnormal-label report (see
-:mod:`voxdet_jax.data.audit`)."""
+:mod:`voxdet_jax.audit`)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from voxdet_jax.data import audit
+    from voxdet_jax import audit
 
     if not Path(args.root).is_dir():
         raise FileNotFoundError(f"dataset folder {args.root!r} not found")
