@@ -36,16 +36,13 @@ def scores_at_offset_scales(cfg, workdir: Path, alphas) -> list[dict]:
 
     from voxdet_jax import metrics
     from voxdet_jax.data import labels as label_tables
-    from voxdet_jax.train import checkpoint as ckpt_lib
     from voxdet_jax.train import data as data_lib
     from voxdet_jax.train import loop
     from voxdet_jax.train.state import merge_model
     from voxdet_jax.train.step import put_batch
 
-    run = loop.build_run(cfg)
-    ckpt = ckpt_lib.Checkpointer(workdir, keep=cfg.train.keep_checkpoints, read_only=True)
-    state, _, meta = ckpt.restore(ckpt_lib.abstract_like(run.state), which="latest")
-    ckpt.close()
+    run, meta, _ = loop.restore_from_workdir(workdir, "latest")
+    state = run.state
     num_classes = cfg.model.num_classes
 
     @jax.jit

@@ -52,7 +52,10 @@ def test_batch_keys_shapes_and_values():
     src = P.GeneratorSource(tiny_scene, 6, name="tiny")
     pipe = P.InputPipeline(src, small_config(shuffle=False, num_epochs=1))
     batches = list(pipe)
-    assert len(batches) == 3
+    assert len(batches) == 3 == len(pipe)
+    assert len(P.InputPipeline(src, small_config(shuffle=False, num_epochs=1, batch_size=4, drop_remainder=False))) == 2
+    with pytest.raises(TypeError, match="no known length"):
+        len(P.InputPipeline(src, small_config()))  # endless
     b = batches[0]
     assert set(b) == set(P.BATCH_KEYS)
     assert b["points"].shape == (2, 64, 6) and b["points"].dtype == np.float32

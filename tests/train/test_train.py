@@ -37,17 +37,13 @@ def _log(workdir: Path, kind: str) -> list[dict]:
 
 
 def _params(workdir: Path):
-    from voxdet_jax.configs import ExperimentConfig
-    from voxdet_jax.train import checkpoint as ckpt_lib
-    from voxdet_jax.train.loop import build_run
-
-    cfg = ExperimentConfig.from_dict(ckpt_lib.read_config(workdir))
-    run = build_run(cfg)
-    ck = ckpt_lib.Checkpointer(workdir, read_only=True)
-    state, _, meta = ck.restore(ckpt_lib.abstract_like(run.state))
     import jax
 
-    return meta["step"], [np.asarray(x) for x in jax.tree.leaves(state.params)]
+    from voxdet_jax.train.loop import restore_from_workdir
+
+    run, meta, which = restore_from_workdir(workdir, "latest")
+    assert which == "latest"
+    return meta["step"], [np.asarray(x) for x in jax.tree.leaves(run.state.params)]
 
 
 @pytest.fixture(scope="module")
@@ -59,10 +55,12 @@ def full_run(tmp_path_factory):
     return cfg, work, report
 
 
-def test_resume_equals_uninterrupted_and_best_checkpoint(full_run, tmp_path):
+def test_resume_equals_uninterrupted_and_best_checkpoint(full_run, tmp_path, capsys):
     cfg, full, report = full_run
     split = tmp_path / "split"
     train(cfg, split, progress=False, render=False, stop_at=2)
+    out = capsys.readouterr().out
+    assert "compiling eval step ... done in" in out and "compiling train step ... done in" in out
     assert [r["step"] for r in _log(split, "train")] == [1, 2]
     train(cfg, split, progress=False, render=False)
 
@@ -106,6 +104,7 @@ def test_evaluate_and_predict_cli(full_run, tmp_path, capsys):
     assert scores["miou"] == pytest.approx(report["end"]["miou"]) and scores["step"] == 4
     out = tmp_path / "pred"
     assert main(["predict", "--ckpt", str(work), "--out", str(out), "--submission"]) == 0
+    assert "predict: 100%" in capsys.readouterr().err  # the bar knows its total
     files = sorted((out / "sequences" / "08" / "predictions").glob("*.label"))
     assert [f.name for f in files] == ["000000.label"]
     grid = tuple(s * cfg.data.label_downsample for s in cfg.model.label_shape)

@@ -399,6 +399,15 @@ class InputPipeline:
             self._it = iter(self.loader)
         return self
 
+    def __len__(self) -> int:
+        """Batches of a finite pipeline (``num_epochs`` set) read in one process; ``TypeError`` when unknown
+        (endless, sharded by JAX process, or several workers, whose batch count depends on the worker split)."""
+        cfg = self.config
+        if cfg.num_epochs is None or cfg.shard_by_jax_process or cfg.worker_count > 1:
+            raise TypeError(f"this pipeline has no known length ({cfg.num_epochs=}, {cfg.worker_count=})")
+        records = len(self.source) * cfg.num_epochs
+        return records // cfg.batch_size if cfg.drop_remainder else -(-records // cfg.batch_size)
+
     def __next__(self) -> dict[str, np.ndarray]:
         if self._it is None:
             self._it = iter(self.loader)

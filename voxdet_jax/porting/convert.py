@@ -322,27 +322,12 @@ def load_workdir_model(workdir: str | os.PathLike, *, which: str = "latest"):
     best checkpoint exists); warns (:func:`warn_if_not_official`) when a converted checkpoint is configured
     with the ``paper`` fidelity.
     """
-    import jax
+    from voxdet_jax.train.loop import restore_from_workdir
+    from voxdet_jax.train.state import merge_model
 
-    from voxdet_jax.configs import ExperimentConfig
-    from voxdet_jax.train import checkpoint as ckpt_lib
-    from voxdet_jax.train.state import create_train_state, merge_model
-
-    workdir = Path(workdir)
-    exp = ExperimentConfig.from_dict(ckpt_lib.read_config(workdir))
-    warn_if_converted_not_official(workdir, exp)
-    tx = _optimizer(exp)
-    model = abstract_model(exp.model)
-    defs, abstract_state = create_train_state(model, tx)
-    abstract_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), abstract_state)
-    ck = ckpt_lib.Checkpointer(workdir, read_only=True)
-    try:
-        if which == "best" and ck.best_step() is None:
-            which = "latest"
-        state, _, meta = ck.restore(abstract_state, which=which)
-    finally:
-        ck.close()
-    return merge_model(defs, state, train=False), exp, meta
+    run, meta, _ = restore_from_workdir(workdir, which)
+    warn_if_converted_not_official(Path(workdir), run.cfg)
+    return merge_model(run.defs, run.state, train=False), run.cfg, meta
 
 
 def warn_if_converted_not_official(workdir: str | os.PathLike, experiment) -> bool:

@@ -7,6 +7,7 @@ mesh and call the jitted pure steps of :mod:`voxdet_jax.train.step`.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -17,6 +18,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 from tqdm.auto import tqdm
 
 from voxdet_jax import losses, metrics
@@ -45,56 +47,99 @@ class Run:
     eval_step: object
 
 
-def build_run(cfg: ExperimentConfig, devices=None) -> Run:
-    """Build model, optimiser and jitted steps for ``cfg``; the state is placed (replicated) on the mesh.
+def make_tx(cfg: ExperimentConfig):
+    """The run's optax optimiser (AdamW + OneCycleLR) from ``cfg.train``."""
+    t = cfg.train
+    return make_optimizer(max_lr=t.max_lr, total_steps=t.total_steps, b1=t.b1, b2=t.b2, weight_decay=t.weight_decay,
+                          clip_norm=t.clip_norm, pct_start=t.pct_start)  # fmt: skip
 
-    ``devices`` restricts the mesh (default: all devices, ``train.mesh_data`` x ``train.mesh_spatial``). The
-    jitted steps are pure functions of (state, batch), so they are shared by every run of the same config and
-    mesh in this process (a resumed run or a second evaluation does not compile again); the state is fresh.
-    """
-    mesh = make_mesh(cfg.train.mesh_data, cfg.train.mesh_spatial, devices=devices)
-    model = build_model(cfg.model, seed=cfg.train.seed)
-    key = (cfg.to_json(), tuple(d.id for d in mesh.devices.flat), mesh.devices.shape)
-    if key not in _STEP_CACHE:
-        tx = make_optimizer(
-            max_lr=cfg.train.max_lr,
-            total_steps=cfg.train.total_steps,
-            b1=cfg.train.b1,
-            b2=cfg.train.b2,
-            weight_decay=cfg.train.weight_decay,
-            clip_norm=cfg.train.clip_norm,
-            pct_start=cfg.train.pct_start,
-        )
-        defs, state = create_train_state(model, tx)
-        state = jax.device_put(state, state_shardings(state, mesh))
-        labelset = label_tables.get_labelset(data_lib.labelset_name(cfg))
-        step_cfg = StepConfig(
-            num_classes=cfg.model.num_classes,
-            class_weights=tuple(float(w) for w in label_tables.class_weights(labelset)),
-            loss_weights=losses.LossWeights.preset(cfg.train.loss_weights),
-            loss_fidelity=cfg.train.loss_fidelity,
-            gt_refine=cfg.train.gt_refine,
-        )
-        _STEP_CACHE[key] = (
-            defs,
-            tx,
-            step_cfg,
-            jit_train_step(defs, tx, step_cfg, mesh, state),
-            jit_eval_step(defs, step_cfg, mesh, state),
-        )
-        if len(_STEP_CACHE) > 8:
-            _STEP_CACHE.pop(next(iter(_STEP_CACHE)))
-    else:
-        defs, tx, step_cfg, _, _ = _STEP_CACHE[key]
-        _, state = create_train_state(model, tx)
-        state = jax.device_put(state, state_shardings(state, mesh))
-    defs, tx, step_cfg, train_fn, eval_fn = _STEP_CACHE[key]
-    return Run(
-        cfg=cfg, mesh=mesh, defs=defs, tx=tx, step_cfg=step_cfg, state=state, train_step=train_fn, eval_step=eval_fn
+
+def step_config(cfg: ExperimentConfig) -> StepConfig:
+    """The static settings of the train / eval steps of ``cfg``."""
+    labelset = label_tables.get_labelset(data_lib.labelset_name(cfg))
+    return StepConfig(
+        num_classes=cfg.model.num_classes,
+        class_weights=tuple(float(w) for w in label_tables.class_weights(labelset)),
+        loss_weights=losses.LossWeights.preset(cfg.train.loss_weights),
+        loss_fidelity=cfg.train.loss_fidelity,
+        gt_refine=cfg.train.gt_refine,
     )
 
 
-_STEP_CACHE: dict = {}
+def build_run(cfg: ExperimentConfig, devices=None, *, abstract: bool = False) -> Run:
+    """Build model, optimiser and jitted steps for ``cfg``; the state is placed (replicated) on the mesh.
+
+    ``devices`` restricts the mesh (default: all devices, ``train.mesh_data`` x ``train.mesh_spatial``). With
+    ``abstract`` no initialiser runs and ``state`` holds ``jax.ShapeDtypeStruct`` leaves with the mesh's
+    shardings (the target of a checkpoint restore). The steps are ``jax.jit`` functions, compiled on first use
+    (a second build of the same config compiles again, served by the persistent XLA compilation cache).
+    """
+    mesh = make_mesh(cfg.train.mesh_data, cfg.train.mesh_spatial, devices=devices)
+    if abstract:
+        model = nnx.eval_shape(lambda: build_model(cfg.model, seed=cfg.train.seed))
+    else:
+        model = build_model(cfg.model, seed=cfg.train.seed)
+    tx = make_tx(cfg)
+    defs, state = create_train_state(model, tx)
+    shardings = state_shardings(state, mesh)
+    state = ckpt_lib.abstract_like(state, shardings) if abstract else jax.device_put(state, shardings)
+    step_cfg = step_config(cfg)
+    return Run(
+        cfg=cfg,
+        mesh=mesh,
+        defs=defs,
+        tx=tx,
+        step_cfg=step_cfg,
+        state=state,
+        train_step=jit_train_step(defs, tx, step_cfg, mesh, state),
+        eval_step=jit_eval_step(defs, step_cfg, mesh, state),
+    )
+
+
+def restore_from_workdir(
+    workdir: str | Path, which: str = "best", *, data: dict | None = None, devices=None
+) -> tuple[Run, dict, str]:
+    """The run of a work directory with its ``checkpoints/<which>`` state restored: ``(run, meta, which)``.
+
+    Args:
+      workdir: a directory written by :func:`train` or ``voxdet-jax convert`` (``config.json`` + checkpoints).
+      which: ``"best"`` (falls back to ``"latest"`` when there is no best checkpoint) or ``"latest"``.
+      data: overrides of ``cfg.data`` (e.g. ``{"root": ..., "val_split": ...}``); the model is unaffected.
+      devices: restrict the mesh (as :func:`build_run`).
+
+    Returns the :class:`Run` (restored state on the mesh), the checkpoint's ``meta`` (``step``, ...) and the
+    checkpoint actually read. No initialiser runs (the state is built abstractly).
+    """
+    if which not in ("best", "latest"):
+        raise ValueError(f"which: expected 'best' or 'latest', got {which!r}")
+    workdir = Path(workdir)
+    cfg = ExperimentConfig.from_dict(ckpt_lib.read_config(workdir))
+    if data:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **data))
+    run = build_run(cfg, devices, abstract=True)
+    ckpt = ckpt_lib.Checkpointer(workdir, keep=cfg.train.keep_checkpoints, read_only=True)
+    try:
+        if which == "best" and ckpt.best_step() is None:
+            which = "latest"
+        run.state, _, meta = ckpt.restore(run.state, which=which)
+    finally:
+        ckpt.close()
+    return run, meta, which
+
+
+def compile_step(name: str, fn, *args, verbose: bool = True):
+    """``fn.lower(*args).compile()``: compile a jitted step ahead of time, as its own visible phase.
+
+    Prints ``compiling NAME ... done in N s`` (with ``verbose``); returns the compiled executable, called like
+    ``fn`` with arguments of the same shapes, dtypes and shardings.
+    """
+    if verbose:
+        print(f"compiling {name} ...", end=" ", flush=True)
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    if verbose:
+        print(f"done in {time.perf_counter() - t0:.1f} s", flush=True)
+    return compiled
 
 
 def run_evaluation(run: Run, batches: Iterable[dict], *, progress: bool = False, keep_predictions: int = 1):
@@ -174,6 +219,185 @@ def _print_scores(title: str, s: dict) -> None:
     print(f"{title}: completion IoU {100 * s['completion_iou']:.2f}  mIoU {100 * s['miou']:.2f}")
 
 
+class StepMeter:
+    """Steps/s and ETA from completed steps only: compilation, validation and checkpoint pauses are excluded.
+
+    Call :meth:`mark` when a step is dispatched after a pause (and before the first), :meth:`complete` each time a
+    step has finished (steps are waited on one behind dispatch, so consecutive completions are one step apart).
+    ``rate`` is the mean over the last ``window`` completed steps; ``None`` until one step completed.
+    """
+
+    def __init__(self, total: int, done: int = 0, window: int = 20, clock=time.perf_counter):
+        self.total, self.done, self.clock = int(total), int(done), clock
+        self.durations: collections.deque[float] = collections.deque(maxlen=window)
+        self._since: float | None = None
+
+    def mark(self, now: float | None = None) -> None:
+        self._since = self.clock() if now is None else now
+
+    def complete(self, now: float | None = None) -> None:
+        now = self.clock() if now is None else now
+        if self._since is not None:
+            self.durations.append(now - self._since)
+        self._since = now
+        self.done += 1
+
+    @property
+    def rate(self) -> float | None:
+        total = sum(self.durations)
+        return len(self.durations) / total if self.durations and total > 0 else None
+
+    @property
+    def eta_s(self) -> float | None:
+        rate = self.rate
+        return None if rate is None else max(self.total - self.done, 0) / rate
+
+
+def progress_postfix(meter: StepMeter, loss: float | None = None, scores: dict | None = None) -> str:
+    """The progress line's tail: ``sps 1.85 | eta 1:02:03 | loss 0.123 | val IoU 53.71 mIoU 1.21``."""
+    rate, eta = meter.rate, meter.eta_s
+    parts = [f"sps {rate:.2f}" if rate is not None else "sps ?"]
+    parts.append(f"eta {_hms(eta)}" if eta is not None else "eta ?")
+    if loss is not None:
+        parts.append(f"loss {loss:.3f}")
+    if scores is not None:
+        parts.append(f"val IoU {100 * scores['completion_iou']:.2f} mIoU {100 * scores['miou']:.2f}")
+    return " | ".join(parts)
+
+
+def _hms(seconds: float) -> str:
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
+
+
+_BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}, {postfix}]"
+
+
+def _check_workdir(workdir: Path, cfg: ExperimentConfig) -> None:
+    if (workdir / "config.json").exists():
+        old = ckpt_lib.read_config(workdir)
+        if old.get("model") != json.loads(cfg.to_json())["model"]:
+            raise ValueError(
+                f"{str(workdir)!r} holds a run of an incompatible model config (preset {old.get('name')!r}); "
+                "use another --workdir"
+            )
+
+
+def _resume(run: Run, ckpt: ckpt_lib.Checkpointer, train_data, workdir: Path) -> int:
+    """Restore the latest checkpoint into ``run`` and ``train_data``; the step to continue from (0: none)."""
+    if ckpt.latest_step() is None:
+        return 0
+    run.state, data_state, meta = ckpt.restore(ckpt_lib.abstract_like(run.state))
+    train_data.restore(data_state)
+    print(f"resumed from step {int(meta['step'])} in {workdir}")
+    return int(meta["step"])
+
+
+def _start_report(run: Run, val_batches, class_names, logger: _Logger) -> dict:
+    """Scores of the initial model and of the trivial baseline on the validation scenes."""
+    cfg = run.cfg
+    s0 = _scores(run_evaluation(run, val_batches)[0], class_names)
+    _print_scores("start (step 0)", s0)
+    logger.log(0, "val", s0)
+    counts = data_lib.train_class_counts(cfg)
+    base = _scores(lidar_majority_baseline(val_batches, counts, cfg), class_names)
+    _print_scores("trivial baseline (LiDAR-seen voxels -> most frequent class)", base)
+    return {"start": s0, "baseline_lidar_majority": base}
+
+
+def _log_train(run: Run, done: int, m: dict, rate: float | None, logger: _Logger) -> float:
+    """Log the metrics of step ``done`` (a completed step); returns its loss."""
+    m = {k: float(v) for k, v in jax.device_get(m).items()}
+    if not math.isfinite(m["loss"]):
+        raise FloatingPointError(f"loss became {m['loss']} at step {done}")
+    m["lr"] = float(run_lr(run, done - 1))
+    m["steps_per_s"] = rate
+    logger.log(done, "train", m)
+    return m["loss"]
+
+
+def _validate(run: Run, done: int, val_batches, class_names, logger: _Logger) -> dict:
+    scores = _scores(run_evaluation(run, val_batches)[0], class_names)
+    logger.log(done, "val", scores)
+    return scores
+
+
+def _save(ckpt: ckpt_lib.Checkpointer, run: Run, done: int, train_data, scores: dict | None) -> None:
+    """Checkpoint step ``done``; ``scores`` (validation at this very step, or ``None``) rank the best one."""
+    val_metrics = {"miou": scores["miou"]} if scores is not None else None
+    meta = {"step": done, "config": run.cfg.name, "metrics": val_metrics or {}}
+    ckpt.save(done, run.state, train_data.state(), meta, val_metrics)
+
+
+def _train_steps(run, train_fn, first_batch, train_data, val_batches, ckpt, logger, class_names, *, start_step,
+                 end_step, show: bool) -> None:  # fmt: skip
+    """Steps ``start_step + 1 .. end_step`` with validation, logging and checkpoints at their intervals.
+
+    Step ``k`` is dispatched before step ``k - 1`` is waited on, so the device always has the next step queued;
+    the bar advances as steps complete.
+    """
+    t = run.cfg.train
+    meter = StepMeter(t.steps, start_step)
+    bar = tqdm(total=t.steps, initial=start_step, desc="train", disable=not show, bar_format=_BAR_FORMAT)
+    bar.set_postfix_str(progress_postfix(meter))
+    loss, scores, pending = None, None, None
+
+    def finish(done: int, m: dict) -> None:
+        nonlocal loss
+        jax.block_until_ready(m)
+        meter.complete()
+        if done % t.log_every == 0 or done == t.steps:
+            loss = _log_train(run, done, m, meter.rate, logger)
+        bar.update(1)
+        bar.set_postfix_str(progress_postfix(meter, loss, scores))
+
+    meter.mark()
+    for step in range(start_step, end_step):
+        batch = first_batch if step == start_step else put_batch(next(train_data), run.mesh)
+        run.state, m = train_fn(run.state, batch)
+        done = step + 1
+        if pending is not None:
+            finish(*pending)
+        pending = (done, m)
+        validate = done % t.eval_every == 0 or done == t.steps
+        checkpoint = done % t.checkpoint_every == 0 or done in (t.steps, end_step)
+        if validate or checkpoint:
+            finish(*pending)
+            pending = None
+            if validate:
+                scores = _validate(run, done, val_batches, class_names, logger)
+                bar.write(
+                    f"step {done}: val completion IoU {100 * scores['completion_iou']:.2f} mIoU {100 * scores['miou']:.2f}"
+                )
+                bar.set_postfix_str(progress_postfix(meter, loss, scores))
+            if checkpoint:
+                _save(ckpt, run, done, train_data, scores if validate else None)
+            meter.mark()
+    if pending is not None:
+        finish(*pending)
+    bar.close()
+
+
+def _final_report(run: Run, val_batches, class_names, ckpt, workdir: Path, *, is_main: bool, render: bool) -> dict:
+    """Final validation, ``metrics.json`` and ``predictions.png`` (process 0)."""
+    cfg = run.cfg
+    cm, kept = run_evaluation(run, val_batches, keep_predictions=1)
+    final = _scores(cm, class_names)
+    _print_scores(f"end (step {cfg.train.steps})", final)
+    out = {"end": final, "best_step": ckpt.best_step(), "latest_step": ckpt.latest_step()}
+    if is_main and render and kept:
+        try:
+            from voxdet_jax.data import render as render_lib
+
+            gt, pred = kept[0]
+            title = f"{cfg.name} step {cfg.train.steps}"
+            render_lib.save_comparison(workdir / "predictions.png", gt, pred, title=title)
+        except ImportError as err:
+            print(f"rendering skipped: {err}")
+    return out
+
+
 def train(
     cfg: ExperimentConfig,
     workdir: str | Path,
@@ -188,21 +412,16 @@ def train(
     Writes ``workdir/{config.json, log.jsonl, tb/, checkpoints/, metrics.json, predictions.png}`` and returns
     the metrics report (also printed): completion IoU / mIoU at the start, the end, the best checkpoint, and the
     trivial LiDAR-majority baseline computed on the same validation scenes. ``stop_at`` stops after that many
-    steps (with a checkpoint), as a preemption would; a later call resumes exactly.
+    steps (with a checkpoint), as a preemption would; a later call resumes exactly. The train and eval steps are
+    compiled ahead of time, each announced with its compile time; the progress line shows steps/s and ETA of
+    completed steps and the last validation scores.
 
     The built-in synthetic scenes are generated in spawned worker processes: call ``train`` from a script under
     ``if __name__ == "__main__":`` (notebooks and the CLI need nothing).
     """
     workdir = Path(workdir)
     is_main = jax.process_index() == 0
-    cfg_json = cfg.to_json()
-    if (workdir / "config.json").exists():
-        old = ckpt_lib.read_config(workdir)
-        if old.get("model") != json.loads(cfg_json)["model"]:
-            raise ValueError(
-                f"{str(workdir)!r} holds a run of an incompatible model config (preset {old.get('name')!r}); "
-                "use another --workdir"
-            )
+    _check_workdir(workdir, cfg)
     # Data first: a bad --data fails here, before anything is written.
     train_data = data_lib.train_iterator(cfg)
     val_batches = data_lib.val_batches(cfg)
@@ -210,97 +429,33 @@ def train(
     class_names = label_tables.get_labelset(data_lib.labelset_name(cfg)).class_names
     workdir.mkdir(parents=True, exist_ok=True)
     if is_main:
-        ckpt_lib.write_config(workdir, cfg_json)
+        ckpt_lib.write_config(workdir, cfg.to_json())
     ckpt = ckpt_lib.Checkpointer(workdir, keep=cfg.train.keep_checkpoints)
-    start_step = 0
-    if resume and ckpt.latest_step() is not None:
-        abstract = ckpt_lib.abstract_like(run.state)
-        run.state, data_state, meta = ckpt.restore(abstract)
-        train_data.restore(data_state)
-        start_step = int(meta["step"])
-        print(f"resumed from step {start_step} in {workdir}")
-
     logger = _Logger(workdir, is_main)
-    report: dict = {"config": cfg.name, "steps": cfg.train.steps}
-
-    if start_step == 0:
-        cm0, _ = run_evaluation(run, val_batches)
-        s0 = _scores(cm0, class_names)
-        _print_scores("start (step 0)", s0)
-        logger.log(0, "val", s0)
-        report["start"] = s0
-        counts = data_lib.train_class_counts(cfg)
-        base = _scores(lidar_majority_baseline(val_batches, counts, cfg), class_names)
-        _print_scores("trivial baseline (LiDAR-seen voxels -> most frequent class)", base)
-        report["baseline_lidar_majority"] = base
-
-    bar = tqdm(total=cfg.train.steps, initial=start_step, desc="train", disable=not (progress and is_main))
-    t0, n0 = time.time(), start_step
-    step = start_step
-    last_scores = None
-    end_step = cfg.train.steps if stop_at is None else min(stop_at, cfg.train.steps)
-    for step in range(start_step, end_step):
-        batch = put_batch(next(train_data), run.mesh)
-        run.state, m = run.train_step(run.state, batch)
-        done = step + 1
-        if done % cfg.train.log_every == 0 or done == cfg.train.steps:
-            m = {k: float(v) for k, v in jax.device_get(m).items()}
-            if not math.isfinite(m["loss"]):
-                raise FloatingPointError(f"loss became {m['loss']} at step {done}")
-            m["lr"] = float(run_lr(run, done - 1))
-            rate = (done - n0) / max(time.time() - t0, 1e-9)
-            m["steps_per_s"] = rate
-            logger.log(done, "train", m)
-            bar.set_postfix(loss=f"{m['loss']:.3f}", sps=f"{rate:.2f}")
-        bar.update(1)
-        if done % cfg.train.eval_every == 0 or done == cfg.train.steps:
-            cm, _ = run_evaluation(run, val_batches)
-            last_scores = _scores(cm, class_names)
-            logger.log(done, "val", last_scores)
-            bar.write(
-                f"step {done}: val completion IoU {100 * last_scores['completion_iou']:.2f} "
-                f"mIoU {100 * last_scores['miou']:.2f}"
-            )
-        if done % cfg.train.checkpoint_every == 0 or done == cfg.train.steps or done == end_step:
-            val_metrics = (
-                {"miou": last_scores["miou"]}
-                if last_scores is not None and (done % cfg.train.eval_every == 0 or done == cfg.train.steps)
-                else None
-            )
-            ckpt.save(
-                done,
-                run.state,
-                train_data.state(),
-                {"step": done, "config": cfg.name, "metrics": val_metrics or {}},
-                val_metrics,
-            )
-    bar.close()
-    if end_step < cfg.train.steps:
-        print(f"stopped at step {end_step} (checkpoint saved); run again to resume")
+    try:
+        start_step = _resume(run, ckpt, train_data, workdir) if resume else 0
+        end_step = cfg.train.steps if stop_at is None else min(stop_at, cfg.train.steps)
+        report: dict = {"config": cfg.name, "steps": cfg.train.steps}
+        run.eval_step = compile_step("eval step", run.eval_step, run.state, put_batch(val_batches[0], run.mesh),
+                                     verbose=is_main)  # fmt: skip
+        if start_step == 0:
+            report.update(_start_report(run, val_batches, class_names, logger))
+        if start_step < end_step:
+            first = put_batch(next(train_data), run.mesh)
+            train_fn = compile_step("train step", run.train_step, run.state, first, verbose=is_main)
+            _train_steps(run, train_fn, first, train_data, val_batches, ckpt, logger, class_names,
+                         start_step=start_step, end_step=end_step, show=progress and is_main)  # fmt: skip
+        if end_step < cfg.train.steps:
+            print(f"stopped at step {end_step} (checkpoint saved); run again to resume")
+            report["stopped_at"] = end_step
+            return report
+        report.update(_final_report(run, val_batches, class_names, ckpt, workdir, is_main=is_main, render=render))
+        if is_main:
+            atomic_write_text(workdir / "metrics.json", json.dumps(report, indent=2, sort_keys=True))
+        return report
+    finally:
         logger.close()
         ckpt.close()
-        report["stopped_at"] = end_step
-        return report
-
-    cm, kept = run_evaluation(run, val_batches, keep_predictions=1)
-    final = _scores(cm, class_names)
-    _print_scores(f"end (step {cfg.train.steps})", final)
-    report["end"] = final
-    report["best_step"] = ckpt.best_step()
-    report["latest_step"] = ckpt.latest_step()
-    if is_main:
-        atomic_write_text(workdir / "metrics.json", json.dumps(report, indent=2, sort_keys=True))
-        if render and kept:
-            try:
-                from voxdet_jax.data import render as render_lib
-
-                gt, pred = kept[0]
-                render_lib.save_comparison(workdir / "predictions.png", gt, pred, title=f"{cfg.name} step {step + 1}")
-            except ImportError as err:
-                print(f"rendering skipped: {err}")
-    logger.close()
-    ckpt.close()
-    return report
 
 
 def run_lr(run: Run, step: int) -> float:
@@ -313,17 +468,11 @@ def run_lr(run: Run, step: int) -> float:
 
 def evaluate(workdir: str | Path, *, data_root: str | None = None, which: str = "best", progress: bool = True) -> dict:
     """Evaluate a work directory's checkpoint (``best`` or ``latest``) on the validation split."""
-    workdir = Path(workdir)
-    cfg = ExperimentConfig.from_dict(ckpt_lib.read_config(workdir))
-    if data_root is not None:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(data_root)))
-    run = build_run(cfg)
-    ckpt = ckpt_lib.Checkpointer(workdir, keep=cfg.train.keep_checkpoints, read_only=True)
-    if which == "best" and ckpt.best_step() is None:
-        which = "latest"
-    run.state, _, meta = ckpt.restore(ckpt_lib.abstract_like(run.state), which=which)
-    class_names = label_tables.get_labelset(data_lib.labelset_name(cfg)).class_names
-    cm, _ = run_evaluation(run, data_lib.val_batches(cfg), progress=progress)
+    run, meta, which = restore_from_workdir(
+        workdir, which, data=None if data_root is None else {"root": str(data_root)}
+    )
+    class_names = label_tables.get_labelset(data_lib.labelset_name(run.cfg)).class_names
+    cm, _ = run_evaluation(run, data_lib.val_batches(run.cfg), progress=progress)
     scores = _scores(cm, class_names)
     scores["step"] = int(meta["step"])
     _print_scores(f"{which} checkpoint (step {meta['step']})", scores)
@@ -349,24 +498,14 @@ def predict(
     """
     from voxdet_jax.data import submission as sub
 
-    workdir, out = Path(workdir), Path(out)
-    cfg = ExperimentConfig.from_dict(ckpt_lib.read_config(workdir))
-    repl = {}
-    if data_root is not None:
-        repl["root"] = str(data_root)
-    if split is not None:
-        repl["val_split"] = split
-    if repl:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **repl))
-    run = build_run(cfg)
-    ckpt = ckpt_lib.Checkpointer(workdir, keep=cfg.train.keep_checkpoints, read_only=True)
-    if which == "best" and ckpt.best_step() is None:
-        which = "latest"
-    run.state, _, _ = ckpt.restore(ckpt_lib.abstract_like(run.state), which=which)
+    out = Path(out)
+    repl = {k: str(v) for k, v in (("root", data_root), ("val_split", split)) if v is not None}
+    run, _, _ = restore_from_workdir(workdir, which, data=repl)
+    cfg = run.cfg
     pipe = data_lib.prediction_batches(cfg)
     f = cfg.data.label_downsample
     sequences = set()
-    for batch in tqdm(pipe, desc="predict", disable=not progress):
+    for batch in tqdm(pipe, desc="predict", total=len(pipe), disable=not progress):
         _, pred = run.eval_step(run.state, put_batch(batch, run.mesh))
         pred = np.asarray(jax.device_get(pred))[0]
         if f > 1:
