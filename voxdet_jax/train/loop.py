@@ -271,7 +271,7 @@ def _hms(seconds: float) -> str:
     return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
 
 
-_BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}, {postfix}]"
+_BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"  # tqdm prefixes ", "
 
 
 def _check_workdir(workdir: Path, cfg: ExperimentConfig) -> None:
@@ -349,8 +349,8 @@ def _train_steps(run, train_fn, first_batch, train_data, val_batches, ckpt, logg
         meter.complete()
         if done % t.log_every == 0 or done == t.steps:
             loss = _log_train(run, done, m, meter.rate, logger)
+        bar.set_postfix_str(progress_postfix(meter, loss, scores), refresh=False)
         bar.update(1)
-        bar.set_postfix_str(progress_postfix(meter, loss, scores))
 
     meter.mark()
     for step in range(start_step, end_step):
