@@ -22,10 +22,15 @@
 #
 # It is a CPU-sized run, cut down further so the notebook fits CI: 200 batch-1 steps on 6 training scenes, 2
 # validation scenes (the preset itself runs 800 steps on 32 scenes). Expect geometry, not semantics.
+#
+# **Under CI** (`CI=true` in the environment, as the test suite's CI sets it) the notebook runs a 40-step schedule
+# (validation every 10 steps) on the same scenes: the test only checks that every cell runs, so the curves are
+# short and the printed numbers are those of an almost untrained model, not the 200-step run the text describes.
 
 # %%
 # %matplotlib inline
 import json
+import os
 import shutil
 import tempfile
 import time
@@ -34,6 +39,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
+from flax import nnx
 
 from voxdet_jax.configs import apply_overrides, get_experiment
 from voxdet_jax.data import render
@@ -55,13 +61,15 @@ NAMES = SEMANTIC_KITTI.class_names
 # accepts the same strings). The work directory is a fresh temporary folder, never the repository.
 
 # %%
+IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+STEPS = 40 if IN_CI else 200  # CI checks that every cell runs; the text describes the 200-step run
 cfg = apply_overrides(
     get_experiment("synthetic_study"),
     [
-        "train.steps=200",
-        "train.eval_every=50",
-        "train.log_every=10",
-        "train.checkpoint_every=200",
+        f"train.steps={STEPS}",
+        f"train.eval_every={STEPS // 4}",
+        f"train.log_every={STEPS // 20}",
+        f"train.checkpoint_every={STEPS}",
         "data.num_train_scenes=6",
         "data.num_val_scenes=2",
     ],
@@ -75,7 +83,7 @@ print(json.dumps({"model": {k: getattr(cfg.model, k) for k in ("num_classes", "s
 # ## Train
 #
 # `train` generates the scenes (in worker processes), compiles the pure sharded `train_step`, validates at step 0,
-# every 50 steps and at the end, and writes `log.jsonl`, `metrics.json` and orbax checkpoints. This is the
+# every 50 steps (10 under CI) and at the end, and writes `log.jsonl`, `metrics.json` and orbax checkpoints. This is the
 # slow cell (about 1.5 minutes on a quiet 2-core CPU, 3-4x that on a busy one: ~15 s of scene generation, ~30 s of compilation,
 # ~0.2 s per step).
 
@@ -138,7 +146,8 @@ print({n: round(100 * end[f"iou_{n}"], 1) for n in NAMES[1:] if end[f"iou_{n}"] 
 #
 # `build_run` builds the model definitions, optimiser and jitted steps from the config; the checkpoint is restored
 # into that structure and `merge_model` turns the pure state back into an NNX module (eval mode: BatchNorm running
-# statistics, no drop path).
+# statistics, no drop path). `nnx.jit` compiles its forward pass once (calling the module directly also works, but
+# runs it op by op, which takes longer than compiling it).
 
 # %%
 run = build_run(cfg)
@@ -147,7 +156,8 @@ state, _, meta = ckpt.restore(ckpt_lib.abstract_like(run.state), which="latest")
 ckpt.close()
 model = merge_model(run.defs, state, train=False)
 batch = data_lib.val_batches(cfg)[0]  # the scenes are cached in this process: no regeneration
-out = model(jnp.asarray(batch["points"]), jnp.asarray(batch["grid_ind"]), jnp.asarray(batch["point_mask"]))
+forward = nnx.jit(lambda m, points, grid_ind, mask: m(points, grid_ind, mask))  # one compilation, not op by op
+out = forward(model, jnp.asarray(batch["points"]), jnp.asarray(batch["grid_ind"]), jnp.asarray(batch["point_mask"]))
 labels = np.asarray(batch["labels"][0])
 pred = np.asarray(jnp.argmax(out["logits"][0], -1)).astype(np.uint8)
 print("step", meta["step"], {k: v.shape for k, v in out.items()})
