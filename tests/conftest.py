@@ -22,6 +22,23 @@ _CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO_ROOT / ".py
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 
+# The files that take longest on the 2-core CI machine (``--durations``), longest first. They are handed out first
+# (``--no-loadscope-reorder`` in pyproject.toml keeps this order; pytest-xdist would otherwise start the files with
+# the most tests first, leaving these one-to-three-test files for the end), so that ``--dist loadfile``'s two
+# workers finish together instead of one running a long file alone at the end. Only the order changes.
+LONG_FILES_FIRST = (
+    "notebooks/02_train_voxdet_l.ipynb",
+    "tests/train/test_distributed.py",
+    "tests/train/test_sharding.py",
+    "tests/train/test_train.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {path: i for i, path in enumerate(LONG_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))  # stable: the rest keep their order
+
+
 def fixtures_dir() -> Path:
     """The folder holding the official ``*.npz`` fixtures."""
     env = os.environ.get("VOXDET_FIXTURES")
