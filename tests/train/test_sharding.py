@@ -77,7 +77,9 @@ SCRIPT = """
 
 @pytest.fixture(scope="module")
 def four_devices():
-    return run(SCRIPT, FOUR_DEVICES)
+    # the two scenarios had 900 s each as separate subprocesses; together they keep that budget (a hang guard: the
+    # subprocess took 854 s at a load average of ~15 on the 2 cores)
+    return run(SCRIPT, FOUR_DEVICES, timeout=1800)
 
 
 def test_data_parallel_step_equals_single_device(four_devices):
