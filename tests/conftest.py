@@ -26,11 +26,19 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # (``--no-loadscope-reorder`` in pyproject.toml keeps this order; pytest-xdist would otherwise start the files with
 # the most tests first, leaving these one-to-three-test files for the end), so that ``--dist loadfile``'s two
 # workers finish together instead of one running a long file alone at the end. Only the order changes.
+# Per file on a busy day (load ~10-15, the lead's --durations=25 of the whole suite and this branch's runs):
+# test_train ~1050 s, test_voxdet_lidar ~900 s, test_sharding ~850 s, notebook 02 ~600 s, test_distributed ~550 s,
+# test_head ~450 s, test_parity_cli ~370 s, test_compile_cache ~300 s, test_torch_head ~250 s.
 LONG_FILES_FIRST = (
+    "tests/train/test_train.py",
+    "tests/models/test_voxdet_lidar.py",
+    "tests/train/test_sharding.py",
     "notebooks/02_train_voxdet_l.ipynb",
     "tests/train/test_distributed.py",
-    "tests/train/test_sharding.py",
-    "tests/train/test_train.py",
+    "tests/nn/test_head.py",
+    "tests/porting/test_parity_cli.py",
+    "tests/train/test_compile_cache.py",
+    "tests/experiments/test_torch_head.py",
 )
 
 
