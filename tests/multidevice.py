@@ -23,7 +23,7 @@ COMMON = textwrap.dedent(
     import json, sys
     import numpy as np
     import jax
-    from voxdet_jax.train.config import apply_overrides, get_experiment
+    from voxdet_jax.configs import apply_overrides, get_experiment
     from voxdet_jax.train.loop import build_run
     from voxdet_jax.train.step import put_batch
 
