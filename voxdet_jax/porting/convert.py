@@ -258,15 +258,6 @@ def to_torch(model_or_state, preset: str | VoxDetLiDARConfig | None = None, *, p
 # work directories of converted checkpoints
 
 
-def _optimizer(exp):
-    """The run's optimiser (only its state's *structure* matters here: a work directory's TrainState has one)."""
-    from voxdet_jax.train.optim import make_optimizer
-
-    t = exp.train
-    return make_optimizer(max_lr=t.max_lr, total_steps=t.total_steps, b1=t.b1, b2=t.b2, weight_decay=t.weight_decay,
-                          clip_norm=t.clip_norm, pct_start=t.pct_start)  # fmt: skip
-
-
 def save_converted(
     model,
     out: str | os.PathLike,
@@ -296,7 +287,9 @@ def save_converted(
     if exp.model != cfg:
         raise ValueError("experiment.model must be the converted model's config")
     warn_if_not_official(cfg.sampler, exp.train.loss_fidelity, where="convert")
-    tx = _optimizer(exp)
+    from voxdet_jax.train.loop import make_tx
+
+    tx = make_tx(exp)  # only its state's structure matters here: a work directory's TrainState has one
     _, state = create_train_state(model, tx)
     porting = {
         "converted_from_torch": source,
