@@ -203,6 +203,11 @@ def _resize_cases():
 
 @pytest.mark.parametrize("sp,mode,kw", _resize_cases())
 def test_resize_live_torch(sp, mode, kw):
+    assert_resize_matches_torch(sp, mode, kw)
+
+
+def assert_resize_matches_torch(sp, mode, kw):
+    """``resize`` vs ``torch.nn.functional.interpolate`` on random (2, 3, *sp) input: values and gradients."""
     torch = torch_or_skip()
     gen = torch.Generator().manual_seed(len(sp) * 100 + sum(sp))
     nd = len(sp)
@@ -233,7 +238,7 @@ def _edge_resize_cases():
 def test_resize_edge_scale_factors_live_torch(sp, mode, kw):
     """torch copies a linear axis whose size does not change, and its nearest kernels use different index rules
     in the 1-D/3-D forward than in the 2-D forward and the backward: values and gradients match it anyway."""
-    test_resize_live_torch(sp, mode, kw)
+    assert_resize_matches_torch(sp, mode, kw)
 
 
 def test_resize_head_shapes_live_torch():
