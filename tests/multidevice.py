@@ -51,7 +51,10 @@ FOUR_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PL
 
 def script_env(env_extra: dict | None = None) -> dict:
     env = dict(os.environ)
-    env.update(env_extra or {})
+    extra = dict(env_extra or {})
+    if "XLA_FLAGS" in extra:  # keep the session's flags (tests/conftest.py) beside the scenario's
+        extra["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + extra["XLA_FLAGS"]).strip()
+    env.update(extra)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     return env
 
