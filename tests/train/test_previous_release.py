@@ -11,6 +11,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 
 from voxdet_jax.configs import ExperimentConfig
 
@@ -32,7 +33,8 @@ def test_checkpoint_restores_to_the_same_outputs(tmp_path):
     model, exp, meta = load_workdir_model(workdir, which="latest")
     assert exp.name == "old_release_tiny" and int(meta["step"]) == 0
     ref = np.load(ASSET / "reference.npz")
-    out = model(jnp.asarray(ref["points"]), jnp.asarray(ref["grid_ind"]))
+    forward = nnx.jit(lambda m, points, grid_ind: m(points, grid_ind))  # one compile, not op-by-op dispatch
+    out = forward(model, jnp.asarray(ref["points"]), jnp.asarray(ref["grid_ind"]))
     np.testing.assert_allclose(np.asarray(out["logits"]), ref["logits"], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(out["offsets"]), ref["offsets"], rtol=1e-5, atol=1e-5)
     assert not np.allclose(ref["logits"], 0) and pytest.approx(0) != float(np.abs(ref["offsets"]).sum())

@@ -52,8 +52,9 @@ SCRIPT = """
         log(f"{name}: loss and grads")
         if name in ("one", "four"):
             # the train step's update, applied to these gradients (what train_step does after loss_and_grads)
-            updates, _ = run.tx.update(grads, run.state.opt_state, run.state.params)
-            out[name]["params"] = leaves(optax.apply_updates(run.state.params, updates))
+            # jitted: op-by-op dispatch of the optimiser over the ~200 leaves took longer than compiling it
+            update = jax.jit(lambda g, s, p: optax.apply_updates(p, run.tx.update(g, s, p)[0]))
+            out[name]["params"] = leaves(update(grads, run.state.opt_state, run.state.params))
             log(f"{name}: update")
         if name in ("one", "spatial"):
             cm, pred = run.eval_step(run.state, dev)
