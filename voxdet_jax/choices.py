@@ -14,6 +14,7 @@ __all__ = [
     "FIDELITIES",
     "LABEL_DOWNSAMPLES",
     "LOSS_WEIGHT_PRESETS",
+    "NONFINITE_POINTS",
     "SAMPLERS",
     "SVE_MODES",
     "check_choice",
@@ -35,6 +36,9 @@ SVE_MODES = ("decoupled", "shared", "reg", "cls", "none")
 LOSS_WEIGHT_PRESETS = ("lidar_semantickitti", "camera_semantickitti", "camera_kitti360")
 # label grid factors below the dataset's grid (1 = the dataset's own)
 LABEL_DOWNSAMPLES = (1, 2, 4)
+# what to do with a point of a velodyne file whose x, y, z or remission is NaN or infinite: drop it (counted, with
+# a warning naming the file) or refuse the file
+NONFINITE_POINTS = ("drop", "error")
 # which checkpoint of a work directory to restore
 CHECKPOINT_WHICH = ("best", "latest")
 

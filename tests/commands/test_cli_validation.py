@@ -63,6 +63,7 @@ def mistakes(tmp_path):
         (["train", "--set", "train.steps=abc"], "train", "--set train.steps: cannot parse 'abc' as int"),
         (["train", "--set", "train.steps"], "train", "--set expects key=value"),
         (["train", "--set", "model.channels=-1"], "train", "channels"),
+        (["train", "--set", "data.nonfinite_points=keep"], "train", "data.nonfinite_points must be one of"),
         (["train", "--preset", "nope"], "train", "--preset: unknown preset 'nope'"),
         (["train", "--data", str(tmp_path / "missing")], "train", "--data"),
         (["train", "--data", str(truncated)], "train", "000000.label' has 1000 bytes"),

@@ -207,6 +207,36 @@ def test_corrupted_inputs_raise_naming_the_file(tmp_path):
         P.SemanticKittiSource(tmp_path / "ds", ["09"])
 
 
+def test_nonfinite_points_are_dropped_and_counted_or_refused_naming_the_file(tmp_path):
+    """One NaN remission used to reach the features (and turn the frame's prediction into class 0); NaN / inf
+    points are dropped with a warning that names the file and counts them, or refused (``nonfinite_points``)."""
+    layout = _write_tree(tmp_path / "ds")
+    pts = tiny_scene(5)["points"].copy()
+    inside = np.flatnonzero(np.all((pts[:, :3] > SMALL_PCR[:3]) & (pts[:, :3] < SMALL_PCR[3:]), axis=1))
+    pts[inside[0], 3] = np.nan  # remission
+    pts[inside[1], 0] = np.inf
+    sk.write_points(layout.velodyne_path("08", 5), pts)
+    cfg = small_config(shuffle=False, num_epochs=1, batch_size=1, max_points=128)
+    src = P.SemanticKittiSource(tmp_path / "ds", "val", grid_shape=SMALL)
+    with pytest.warns(UserWarning, match=rf"velodyne/000005\.bin: 2 of {len(pts)} points have a non-finite.*dropped"):
+        batches = list(P.InputPipeline(src, cfg))
+    b = batches[1]
+    assert np.isfinite(b["points"]).all()
+    clean = preprocess_points(np.delete(pts, inside[:2], axis=0), max_points=128, point_cloud_range=SMALL_PCR,
+                              occ_size=SMALL)  # fmt: skip
+    assert int(b["point_mask"].sum()) == len(inside) - 2 == int(clean["point_mask"].sum())
+    np.testing.assert_array_equal(b["points"][0], clean["points"])
+    refuse = P.SemanticKittiSource(tmp_path / "ds", "val", grid_shape=SMALL, nonfinite_points="error")
+    with pytest.raises(ValueError, match=r"000005\.bin: 2 of .* non-finite"):
+        list(P.InputPipeline(refuse, cfg))
+    with pytest.raises(ValueError, match="nonfinite_points must be one of"):
+        P.SemanticKittiSource(tmp_path / "ds", "val", grid_shape=SMALL, nonfinite_points="keep")
+    # a generator's points are not read from a file: a NaN remission in range is refused, not propagated
+    with pytest.raises(ValueError, match="1 of the .* non-finite remission"):
+        preprocess_points(np.delete(pts, inside[1], axis=0), max_points=128, point_cloud_range=SMALL_PCR,
+                          occ_size=SMALL)  # fmt: skip
+
+
 def test_synthetic_tree_and_generator_agree(tmp_path):
     """A tree written by the synthetic writer reads back (through the official-format readers) to the same
     targets the in-memory generator yields."""

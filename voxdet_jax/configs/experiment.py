@@ -18,7 +18,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 
-from voxdet_jax.choices import FIDELITIES, LABEL_DOWNSAMPLES, LOSS_WEIGHT_PRESETS
+from voxdet_jax.choices import FIDELITIES, LABEL_DOWNSAMPLES, LOSS_WEIGHT_PRESETS, NONFINITE_POINTS
 from voxdet_jax.configs._fields import check, from_fields
 from voxdet_jax.configs.model import VoxDetLiDARConfig, model_config_from_dict, model_config_to_dict
 
@@ -42,6 +42,8 @@ class DataConfig:
       batch_size: global batch (split over the mesh's ``data`` axis).
       worker_count: grain worker processes (0 = in the main process).
       seed: shuffling and sampling seed.
+      nonfinite_points: points of a ``velodyne/*.bin`` with a NaN / infinite x, y, z or remission: ``"drop"``
+        (removed and counted, a warning names the file) or ``"error"`` (the file is refused).
     """
 
     root: str | None = None
@@ -54,6 +56,7 @@ class DataConfig:
     batch_size: int = 1
     worker_count: int = 0
     seed: int = 0
+    nonfinite_points: str = "drop"
 
     def __post_init__(self):
         check(self.label_downsample in LABEL_DOWNSAMPLES, "data.label_downsample", "1, 2 or 4", self.label_downsample)
@@ -62,6 +65,12 @@ class DataConfig:
         check(self.num_train_scenes > 0, "data.num_train_scenes", "> 0", self.num_train_scenes)
         check(self.num_val_scenes > 0, "data.num_val_scenes", "> 0", self.num_val_scenes)
         check(self.worker_count >= 0, "data.worker_count", ">= 0", self.worker_count)
+        check(
+            self.nonfinite_points in NONFINITE_POINTS,
+            "data.nonfinite_points",
+            f"one of {NONFINITE_POINTS}",
+            self.nonfinite_points,
+        )
 
 
 @dataclass(frozen=True)

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from voxdet_jax.data import labels as _labels
-from voxdet_jax.data.semantickitti import GRID_SHAPE, read_label, read_points, unpack_bits
+from voxdet_jax.data.semantickitti import GRID_SHAPE, finite_points, read_label, read_points, unpack_bits
 
 SPLITS: Mapping[str, tuple[str, ...]] = {
     "train": tuple(f"2013_05_28_drive_{d:04d}_sync" for d in (0, 2, 3, 4, 5, 7, 10)),
@@ -246,5 +246,8 @@ class Kitti360Layout:
             )
         return arr.astype(np.uint8)
 
-    def load_points(self, drive: int | str, frame: str | int) -> np.ndarray:
-        return read_points(self.velodyne_path(drive, frame))
+    def load_points(self, drive: int | str, frame: str | int, nonfinite: str = "drop") -> np.ndarray:
+        """``velodyne_points/data/NNNNNNNNNN.bin`` -> float32 ``(N, 4)`` (non-finite rows: see
+        :func:`voxdet_jax.data.semantickitti.finite_points`)."""
+        path = self.velodyne_path(drive, frame)
+        return finite_points(read_points(path), nonfinite, str(path))

@@ -84,6 +84,11 @@ def preprocess_points(
       dict with ``points`` float32 ``(P, 6)`` ``[x-cx, y-cy, z-cz, x, y, remission]``, ``grid_ind`` int32
       ``(P, 3)`` (x, y, z) indices into the coarse grid, ``point_mask`` bool ``(P,)`` (False on padding).
 
+    Raises:
+      ValueError: a point in range with a NaN / infinite remission (the official code would propagate it into
+        every feature of the frame; the file sources drop such points first, with a warning naming the file).
+        NaN / infinite x, y, z fall outside the strict crop, as in the official code.
+
     Official counterpart: ``LidarPointsPreProcess_SemanticKitti`` (crop, grid_ind, features).
     """
     pts = np.asarray(points)
@@ -100,6 +105,12 @@ def preprocess_points(
     xyz = pts[:, :3]
     keep = np.all((xyz > min_bound) & (xyz < max_bound), axis=1)
     pts = pts[keep]
+    if not np.isfinite(pts[:, 3]).all():
+        raise ValueError(
+            f"points: {int((~np.isfinite(pts[:, 3])).sum())} of the {len(pts)} points in range have a non-finite "
+            "remission (it would make every feature of the frame NaN); drop them first "
+            "(voxdet_jax.data.semantickitti.finite_points)"
+        )
     n = pts.shape[0]
     if max_points is not None and n > max_points:
         if rng is None:

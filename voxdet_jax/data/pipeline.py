@@ -53,6 +53,7 @@ from typing import Any
 import grain
 import numpy as np
 
+from voxdet_jax.choices import NONFINITE_POINTS, check_choice
 from voxdet_jax.data import labels as _labels
 from voxdet_jax.data.lidar import downsample_labels, grid_geometry, preprocess_points
 from voxdet_jax.data.semantickitti import GRID_SHAPE, POINT_CLOUD_RANGE, SemanticKittiLayout
@@ -104,6 +105,9 @@ class SemanticKittiSource:
         on first use, validated against the frame list after).
       with_points: read ``velodyne/*.bin`` (False for label-only uses).
       with_labels: read targets (False for the test split, which has no ``.label``).
+      nonfinite_points: ``"drop"`` (points with a NaN / infinite x, y, z or remission are removed, counted in a
+        warning naming the file) or ``"error"`` (such a file raises ``ValueError``);
+        :func:`voxdet_jax.data.semantickitti.finite_points`.
 
     Records: ``labels`` uint8 ``grid_shape`` (remap + invalid -> 255), ``points`` float32 ``(N, 4)``,
     ``index``, ``sequence``, ``frame_id``.
@@ -119,8 +123,11 @@ class SemanticKittiSource:
         cache_dir: str | os.PathLike | None = None,
         with_points: bool = True,
         with_labels: bool = True,
+        nonfinite_points: str = "drop",
     ) -> None:
+        check_choice("nonfinite_points", nonfinite_points, NONFINITE_POINTS)
         self.layout = SemanticKittiLayout(root, grid_shape=grid_shape, labelset=labelset)
+        self.nonfinite_points = nonfinite_points
         _init_frames(self, root, split, cache_dir, with_points, with_labels)
 
     def __len__(self) -> int:
@@ -140,7 +147,7 @@ class SemanticKittiSource:
             labels = self.cache[int(index)]
         else:
             labels = self.layout.load_target(seq, frame)
-        points = self.layout.load_points(seq, frame) if self.with_points else None
+        points = self.layout.load_points(seq, frame, self.nonfinite_points) if self.with_points else None
         return _record(labels, points, index=int(index), sequence=int(seq), frame_id=int(frame))
 
 
@@ -155,6 +162,7 @@ class Kitti360Source(SemanticKittiSource):
         (:func:`voxdet_jax.data.kitti360.make_target`).
       with_points: read ``data_3d_raw/<drive>/velodyne_points/data/*.bin`` (off by default: VoxDet's KITTI-360
         model is camera-only).
+      nonfinite_points: as :class:`SemanticKittiSource`.
 
     ``sequence`` in the records is the drive number (9 for ``2013_05_28_drive_0009_sync``).
     """
@@ -169,8 +177,12 @@ class Kitti360Source(SemanticKittiSource):
         cache_dir: str | os.PathLike | None = None,
         with_points: bool = False,
         with_labels: bool = True,
+        nonfinite_points: str = "drop",
     ) -> None:
         from voxdet_jax.data.kitti360 import Kitti360Layout
+
+        check_choice("nonfinite_points", nonfinite_points, NONFINITE_POINTS)
+        self.nonfinite_points = nonfinite_points
 
         if label_root is not None and cache_dir is not None:
             raise ValueError("cache_dir: not used with label_root (the preprocessed _1_1.npy already are a cache)")
@@ -193,7 +205,7 @@ class Kitti360Source(SemanticKittiSource):
             labels = self.layout.load_preprocessed(drive, frame)
         else:
             labels = self.layout.load_target(drive, frame)
-        points = self.layout.load_points(drive, frame) if self.with_points else None
+        points = self.layout.load_points(drive, frame, self.nonfinite_points) if self.with_points else None
         seq = int(drive.split("_drive_")[1][:4])
         return _record(labels, points, index=int(index), sequence=seq, frame_id=int(frame))
 

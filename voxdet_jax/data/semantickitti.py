@@ -27,11 +27,13 @@ from __future__ import annotations
 
 import os
 import re
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from voxdet_jax.choices import NONFINITE_POINTS, check_choice
 from voxdet_jax.data import labels as _labels
 from voxdet_jax.io_utils import atomic_write_bytes, atomic_write_text
 
@@ -184,6 +186,26 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
             "16 (4 float32 per point)"
         )
     return np.fromfile(path, dtype="<f4").astype(np.float32, copy=False).reshape(-1, 4)
+
+
+def finite_points(points: np.ndarray, nonfinite: str, source: str) -> np.ndarray:
+    """``points`` (N, 4) without the rows whose x, y, z or remission is NaN or infinite, by the ``nonfinite`` rule.
+
+    ``"drop"``: such rows are removed and counted, with a ``UserWarning`` naming ``source`` (the file) and the
+    count; ``"error"``: a ``ValueError`` naming ``source``. A file without such rows is returned as is. (The
+    official crop drops non-finite x, y, z silently and keeps a non-finite remission, which then turns the whole
+    frame's features into NaN.)
+    """
+    check_choice("nonfinite", nonfinite, NONFINITE_POINTS)
+    bad = ~np.isfinite(points).all(axis=1)
+    n_bad = int(bad.sum())
+    if not n_bad:
+        return points
+    what = f"{source}: {n_bad} of {len(points)} points have a non-finite x, y, z or remission"
+    if nonfinite == "error":
+        raise ValueError(f"{what} (data.nonfinite_points='error'; 'drop' drops them)")
+    warnings.warn(f"{what}; dropped them (data.nonfinite_points='drop')", UserWarning, stacklevel=2)
+    return points[~bad]
 
 
 def write_points(path: str | os.PathLike, points: np.ndarray) -> Path:
@@ -444,9 +466,11 @@ class SemanticKittiLayout:
         """Remapped target with invalid -> 255: uint8 ``grid_shape`` (see :func:`make_target`)."""
         return make_target(self.load_raw_label(seq, frame), self.load_invalid(seq, frame), self.labelset)
 
-    def load_points(self, seq: int | str, frame: str | int) -> np.ndarray:
-        """``velodyne/NNNNNN.bin`` -> float32 ``(N, 4)``."""
-        return read_points(self.velodyne_path(seq, frame))
+    def load_points(self, seq: int | str, frame: str | int, nonfinite: str = "drop") -> np.ndarray:
+        """``velodyne/NNNNNN.bin`` -> float32 ``(N, 4)``; rows with a NaN / infinite value are dropped with a
+        warning or refused (``nonfinite``, see :func:`finite_points`)."""
+        path = self.velodyne_path(seq, frame)
+        return finite_points(read_points(path), nonfinite, str(path))
 
     def load_calib(self, seq: int | str) -> dict[str, np.ndarray]:
         return read_calib(self.calib_path(seq))

@@ -83,7 +83,9 @@ def _source(cfg, *, train: bool):
     split = cfg.data.train_split if train else cfg.data.val_split
     if "," in split:
         split = [s.strip() for s in split.split(",")]
-    return pl.SemanticKittiSource(cfg.data.root, split, grid_shape=file_grid(cfg))
+    return pl.SemanticKittiSource(
+        cfg.data.root, split, grid_shape=file_grid(cfg), nonfinite_points=cfg.data.nonfinite_points
+    )
 
 
 class TrainData:
@@ -157,5 +159,6 @@ def prediction_batches(cfg):
     if "," in split:
         split = [s.strip() for s in split.split(",")]
     has_labels = split != "test"
-    src = pl.SemanticKittiSource(cfg.data.root, split, grid_shape=file_grid(cfg), with_labels=has_labels)
+    src = pl.SemanticKittiSource(cfg.data.root, split, grid_shape=file_grid(cfg), with_labels=has_labels,
+                                 nonfinite_points=cfg.data.nonfinite_points)  # fmt: skip
     return pl.InputPipeline(src, pipeline_config(cfg, train=False))
