@@ -52,6 +52,7 @@ def train_and_score(cfg, workdir: str | None = None) -> dict:
         "miou": end["miou"],
         "per_class_iou": {k[4:]: v for k, v in end.items() if k.startswith("iou_")},
         "baseline_lidar_majority": {k: report["baseline_lidar_majority"][k] for k in ("completion_iou", "miou")},
+        "grid": end["grid"],  # the label grid the scores were taken on (the dataset's)
         "train_seconds": time.time() - t0,
     }
 

@@ -39,7 +39,7 @@ def scores_at_offset_scales(cfg, workdir: Path, alphas) -> list[dict]:
     from voxdet_jax.train import data as data_lib
     from voxdet_jax.train import loop
     from voxdet_jax.train.state import merge_model
-    from voxdet_jax.train.step import put_batch
+    from voxdet_jax.train.step import put_batch, upsample_prediction
 
     run, meta, _ = loop.restore_from_workdir(workdir, "latest")
     state = run.state
@@ -50,7 +50,8 @@ def scores_at_offset_scales(cfg, workdir: Path, alphas) -> list[dict]:
         model = merge_model(run.defs, state, train=False)
         out = model(batch["points"], batch["grid_ind"], batch["point_mask"], offset_scale=alpha)
         pred = jnp.argmax(out["logits"], axis=-1)
-        return metrics.confusion_matrix(pred, batch["labels"], num_classes)
+        target = batch.get("labels_full", batch["labels"])  # the dataset's grid, as train / evaluate score
+        return metrics.confusion_matrix(upsample_prediction(pred, target.shape), target, num_classes)
 
     batches = [put_batch(b, run.mesh) for b in data_lib.val_batches(cfg)]
     names = label_tables.get_labelset(data_lib.labelset_name(cfg)).class_names

@@ -135,6 +135,12 @@ def test_downsample_on_host_and_labels_stay_unrefined():
     assert set(b) == set(P.BATCH_KEYS)
     with pytest.raises(ValueError, match=r"expected occ_size \(8, 8, 4\)"):
         next(P.InputPipeline(src, small_config(occ_size=small, shuffle=False)))
+    # validation keeps the labels at the source's grid too, for scoring there
+    full = next(P.InputPipeline(src, small_config(occ_size=small, label_downsample=2, shuffle=False,
+                                                  keep_full_labels=True)))  # fmt: skip
+    assert set(full) == set(P.BATCH_KEYS) | {"labels_full"}
+    np.testing.assert_array_equal(full["labels_full"][0], tiny_scene(0)["labels"])
+    np.testing.assert_array_equal(full["labels"], b["labels"])
 
 
 def test_state_of_an_earlier_release_restores():
@@ -150,6 +156,11 @@ def test_state_of_an_earlier_release_restores():
     assert_batches_equal(take(resumed, 2), take(pipe, 2))
     with pytest.raises(ValueError, match="host-side targets"):
         P.InputPipeline(src, cfg).restore(dict(state, config=dict(state["config"], voxnt="host")))
+    # saved before keep_full_labels existed
+    before = dict(state, config={k: v for k, v in state["config"].items() if k != "keep_full_labels"})
+    resumed = P.InputPipeline(src, cfg)
+    resumed.restore(before)
+    assert_batches_equal(take(resumed, 1), take(P.InputPipeline(src, cfg), 3)[2:])
 
 
 def test_config_errors():

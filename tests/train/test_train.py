@@ -92,25 +92,66 @@ def test_bfloat16_training_runs(tmp_path):
     assert len(losses) == 2 and all(np.isfinite(losses)) and losses[0] > 0
 
 
-def test_evaluate_and_predict_cli(full_run, tmp_path, capsys):
+def official_scores(pred_raw: np.ndarray, target: np.ndarray) -> dict:
+    """semantic-kitti-api ``evaluate_completion.py`` on one frame (spec semantickitti_format.md §2): raw ids of a
+    prediction file through the remap LUT, the target's 255 (invalid baked in) masked, ``np.add.at``, ``iouEval``."""
     from voxdet_jax.data.labels import SEMANTIC_KITTI
+
+    pred = SEMANTIC_KITTI.remap_lut[pred_raw].astype(np.int64)
+    mask = target != 255
+    conf = np.zeros((20, 20), np.int64)
+    np.add.at(conf, (pred[mask], target[mask].astype(np.int64)), 1)
+    eps = np.finfo(np.float32).eps
+    tp = np.diag(conf)
+    iou = tp / (tp + (conf.sum(1) - tp) + (conf.sum(0) - tp) + 1e-15)
+    return {
+        "completion_iou": np.sum(conf[1:, 1:]) / (np.sum(conf) - conf[0, 0]),
+        "completion_precision": np.sum(conf[1:, 1:]) / (np.sum(conf[1:, :]) + eps),
+        "completion_recall": np.sum(conf[1:, 1:]) / (np.sum(conf[:, 1:]) + eps),
+        "miou": iou[1:].mean(),
+        "iou_car": iou[1],
+    }
+
+
+def test_evaluate_and_predict_cli(full_run, tmp_path, capsys, monkeypatch):
+    """``evaluate --json`` prints one JSON document; its scores (and metrics.json's) are the official rule applied
+    to the files ``predict`` writes, at the dataset's grid (the model's 32x32x16 predictions upsampled 2x)."""
+    from voxdet_jax.data.labels import SEMANTIC_KITTI
+    from voxdet_jax.data.scene_bank import generate
     from voxdet_jax.data.submission import read_prediction
+    from voxdet_jax.train.data import VAL_SEED_OFFSET
 
     cfg, work, report = full_run
     assert (work / "predictions.png").stat().st_size > 1000
     assert main(["evaluate", "--ckpt", str(work), "--which", "latest", "--json"]) == 0
-    text = capsys.readouterr().out
-    scores = json.loads(text[text.index("{") :])
-    assert scores["miou"] == pytest.approx(report["end"]["miou"]) and scores["step"] == 4
+    scores = json.loads(capsys.readouterr().out)  # stdout is exactly one JSON document
+    assert scores["step"] == 4 and scores["which"] == "latest"
+    grid = tuple(s * cfg.data.label_downsample for s in cfg.model.label_shape)
+    assert grid == (64, 64, 32) and scores["grid"] == list(grid)
+    end = report["end"]
+    assert end["grid"] == list(grid) and json.loads((work / "metrics.json").read_text())["end"] == end
+    assert {k: scores[k] for k in end} == end  # the last validation is the latest checkpoint's
     out = tmp_path / "pred"
-    assert main(["predict", "--ckpt", str(work), "--out", str(out), "--submission"]) == 0
+    assert main(["predict", "--ckpt", str(work), "--which", "latest", "--out", str(out), "--submission"]) == 0
     assert "predict: 100%" in capsys.readouterr().err  # the bar knows its total
     files = sorted((out / "sequences" / "08" / "predictions").glob("*.label"))
     assert [f.name for f in files] == ["000000.label"]
-    grid = tuple(s * cfg.data.label_downsample for s in cfg.model.label_shape)
     pred = read_prediction(files[0], SEMANTIC_KITTI, grid_shape=grid)
     assert pred.shape == grid and pred.max() < 20
     assert (out / "submission.zip").stat().st_size > 0
+    target = generate(cfg.data.seed + VAL_SEED_OFFSET, grid)[0]  # the held-out scene at the dataset's grid
+    official = official_scores(np.fromfile(files[0], "<u2").reshape(grid), target)
+    assert 0 < official["completion_iou"] < 1
+    assert {k: scores[k] for k in official} == {k: float(v) for k, v in official.items()}
+
+    # the human report of the same scores (not computed again)
+    monkeypatch.setattr("voxdet_jax.train.loop.evaluate", lambda *a, **k: scores)
+    assert main(["evaluate", "--ckpt", str(work), "--which", "latest"]) == 0
+    text = capsys.readouterr().out
+    assert "official rule at the 64x64x32 label grid" in text
+    for name, key in (("completion IoU", "completion_iou"), ("precision", "completion_precision"),
+                      ("recall", "completion_recall"), ("mIoU", "miou"), ("car", "iou_car")):  # fmt: skip
+        assert f"{name:>14s}  {100 * scores[key]:6.2f}" in text, (name, text)
 
 
 def test_incompatible_workdir_is_refused_without_writing(full_run):

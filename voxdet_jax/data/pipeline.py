@@ -17,6 +17,10 @@ key             shape / dtype             meaning
 ``frame_id``    ``(B,)`` int32            frame number (the record index for generated records)
 ==============  ========================  =============================================================
 
+With ``config.keep_full_labels`` and ``label_downsample = f > 1`` the batches also hold ``labels_full``
+``(B, fX, fY, fZ)`` uint8: the source labels before downsampling (the dataset's grid, what benchmark scores are
+taken on).
+
 ``P = config.max_points`` (always fixed in batches). A record without points gives all-zero ``points`` /
 ``grid_ind`` and an all-False ``point_mask``.
 
@@ -273,6 +277,8 @@ class PipelineConfig:
       coarse_ratio: label voxels per feature voxel (feature grid = ``occ_size // coarse_ratio``).
       label_downsample: LMSCNet downsampling factor applied to source labels (1 = none; 2 for a
         128x128x16 preset read from 256x256x32 files).
+      keep_full_labels: with ``label_downsample > 1``, also yield the labels as read, ``labels_full`` (for
+        scoring at the dataset's grid; validation only, they are ``label_downsample**3`` times larger).
       shuffle, seed, num_epochs: sampler (``num_epochs=None`` = repeat forever).
       drop_remainder: drop the last incomplete batch (keeps shapes static).
       worker_count, worker_buffer_size: grain multiprocessing (0 = in the main process). With workers, each
@@ -289,6 +295,7 @@ class PipelineConfig:
     occ_size: tuple[int, int, int] = GRID_SHAPE
     coarse_ratio: int = 2
     label_downsample: int = 1
+    keep_full_labels: bool = False
     shuffle: bool = True
     seed: int = 0
     num_epochs: int | None = None
@@ -324,6 +331,8 @@ class _PrepareLabels(grain.transforms.Map):
                 raise ValueError(f"record {int(el['index'])}: labels must be integers in 0..255, got {labels.dtype}")
             labels = labels.astype(np.uint8)
         if cfg.label_downsample > 1:
+            if cfg.keep_full_labels:
+                el["labels_full"] = labels
             labels = downsample_labels(labels, cfg.label_downsample)
         if labels.shape != tuple(cfg.occ_size):
             raise ValueError(
@@ -434,7 +443,7 @@ class InputPipeline:
 
     def restore(self, state: dict[str, Any]) -> None:
         """Continue from a state returned by :meth:`iterator_state` (raises ``ValueError`` on a config mismatch)."""
-        saved = _without_removed_keys(state.get("config"))
+        saved = _with_added_keys(_without_removed_keys(state.get("config")))
         if saved is not None and saved != _config_json(self.config):
             raise ValueError(
                 f"state: saved with pipeline config {saved}, this pipeline has {_config_json(self.config)}"
@@ -460,6 +469,15 @@ def _config_json(config: PipelineConfig) -> dict[str, Any]:
 
 # PipelineConfig fields of earlier releases, with the value that meant "labels as read" (host-side targets are gone)
 _REMOVED_FIELDS = {"voxnt": "off", "gt_refine": False, "car_class": 1, "car_scale_filter_max": 30}
+
+
+# PipelineConfig fields added since earlier releases, with the value a state saved before them meant
+_ADDED_FIELDS = {"keep_full_labels": False}
+
+
+def _with_added_keys(saved: dict[str, Any] | None) -> dict[str, Any] | None:
+    """A saved config with the fields added since its release at the value they had then."""
+    return None if saved is None else {**_ADDED_FIELDS, **saved}
 
 
 def _without_removed_keys(saved: dict[str, Any] | None) -> dict[str, Any] | None:

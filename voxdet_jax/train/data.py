@@ -6,11 +6,14 @@ built-in synthetic benchmark: ``num_train_scenes`` / ``num_val_scenes`` scenes g
 front (:mod:`voxdet_jax.data.scene_bank`; seeds ``data.seed + i`` and ``data.seed + 100000 + i``, about a second
 each) and kept in memory, so epochs and grain workers do not regenerate them. Worker-side code lives in
 :mod:`voxdet_jax.data` (no JAX); this module is the device-facing glue. Labels are downsampled to the model's
-label grid with the LMSCNet rule when ``data.label_downsample > 1``. GT refinement and VoxNT targets are computed on device by the train step.
+label grid with the LMSCNet rule when ``data.label_downsample > 1``; the validation batches then also hold the
+labels at the dataset's grid (``labels_full``), where scores are taken. GT refinement and VoxNT targets are
+computed on device by the train step.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -36,7 +39,8 @@ def _coarse_ratio(cfg) -> int:
 
 
 def pipeline_config(cfg, *, train: bool) -> pl.PipelineConfig:
-    """The :class:`~voxdet_jax.data.pipeline.PipelineConfig` for the train or validation stream."""
+    """The :class:`~voxdet_jax.data.pipeline.PipelineConfig` for the train or validation stream (validation keeps
+    the labels at the dataset's grid too, ``labels_full``, when the model's grid is downsampled)."""
     nproc = jax.process_count()
     if cfg.data.batch_size % nproc:
         raise ValueError(f"data.batch_size {cfg.data.batch_size} must be divisible by the {nproc} processes")
@@ -47,6 +51,7 @@ def pipeline_config(cfg, *, train: bool) -> pl.PipelineConfig:
         occ_size=tuple(cfg.model.label_shape),
         coarse_ratio=_coarse_ratio(cfg),
         label_downsample=cfg.data.label_downsample,
+        keep_full_labels=not train,
         shuffle=train,
         seed=cfg.data.seed,
         num_epochs=None if train else 1,
@@ -122,7 +127,7 @@ def train_class_counts(cfg) -> np.ndarray:
     """Voxel counts per class over the training labels (on the model's label grid, 255 excluded)."""
     c = cfg.model.num_classes
     counts = np.zeros(c, np.int64)
-    pcfg = pipeline_config(cfg, train=False)
+    pcfg = dataclasses.replace(pipeline_config(cfg, train=False), keep_full_labels=False)
     pipe = pl.InputPipeline(_source(cfg, train=True), pcfg)
     for batch in pipe:
         lab = batch["labels"]
@@ -131,13 +136,14 @@ def train_class_counts(cfg) -> np.ndarray:
 
 
 def points_occupancy(batch: dict, label_shape, cfg) -> np.ndarray:
-    """``(B, X, Y, Z) bool``: label voxels that contain at least one valid LiDAR point of the batch.
+    """``(B, X, Y, Z) bool``: voxels of a ``label_shape`` grid over the model's range (the model's label grid,
+    or the dataset's) that contain at least one valid LiDAR point of the batch.
 
     Recovers absolute coordinates from the point features ``[x-cx, y-cy, z-cz, x, y, remission]`` and the
-    coarse cell index (``cz = (gz + 0.5) * grid_len + z_min``).
+    coarse cell index (``cz = (gz + 0.5) * grid_len + z_min``, the model's feature grid).
     """
     pcr = np.asarray(cfg.model.point_cloud_range, np.float32)
-    min_bound, grid_len, _ = grid_geometry(pcr, tuple(label_shape), _coarse_ratio(cfg))
+    min_bound, grid_len, _ = grid_geometry(pcr, tuple(cfg.model.label_shape), _coarse_ratio(cfg))
     feats, ind, mask = batch["points"], batch["grid_ind"], batch["point_mask"]
     centre = (ind.astype(np.float32) + 0.5) * grid_len + min_bound
     xyz = feats[..., :3] + centre
@@ -161,4 +167,4 @@ def prediction_batches(cfg):
     has_labels = split != "test"
     src = pl.SemanticKittiSource(cfg.data.root, split, grid_shape=file_grid(cfg), with_labels=has_labels,
                                  nonfinite_points=cfg.data.nonfinite_points)  # fmt: skip
-    return pl.InputPipeline(src, pipeline_config(cfg, train=False))
+    return pl.InputPipeline(src, dataclasses.replace(pipeline_config(cfg, train=False), keep_full_labels=False))

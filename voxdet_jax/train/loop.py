@@ -143,7 +143,12 @@ def compile_step(name: str, fn, *args, verbose: bool = True):
 
 
 def run_evaluation(run: Run, batches: Iterable[dict], *, progress: bool = False, keep_predictions: int = 1):
-    """Confusion matrix over ``batches`` and the first ``keep_predictions`` (labels, prediction) pairs."""
+    """Confusion matrix over ``batches`` and the first ``keep_predictions`` (labels, prediction) pairs.
+
+    The matrix is at the dataset's grid when the batches hold ``labels_full`` (as :func:`data_lib.val_batches`
+    gives them for a downsampled model grid; see :func:`voxdet_jax.train.step.eval_step`); the kept pairs are at
+    the model's grid.
+    """
     c = run.cfg.model.num_classes
     cm = np.zeros((c, c), np.int64)
     kept = []
@@ -161,13 +166,14 @@ def lidar_majority_baseline(batches: Iterable[dict], train_counts: np.ndarray, c
 
     Every label voxel that contains a LiDAR point is labelled with the most frequent non-empty class of the
     training labels; every other voxel is empty. A model that learned nothing about geometry or semantics
-    cannot beat this by much.
+    cannot beat this by much. Scored on ``labels_full`` (the dataset's grid) when the batches hold them, as the
+    model is.
     """
     c = cfg.model.num_classes
     majority = int(np.argmax(train_counts[1:]) + 1)
     cm = np.zeros((c, c), np.int64)
     for batch in batches:
-        labels = np.asarray(batch["labels"])
+        labels = np.asarray(batch.get("labels_full", batch["labels"]))
         occupied = data_lib.points_occupancy(batch, labels.shape[1:], cfg)
         pred = np.where(occupied, majority, 0).astype(np.uint8)
         cm = metrics.update(cm, pred, labels, num_classes=c)
@@ -211,12 +217,14 @@ def _py(v):
     return v
 
 
-def _scores(cm: np.ndarray, class_names) -> dict:
-    return metrics.summarize(cm, "official", class_names)
+def _scores(cm: np.ndarray, class_names, cfg: ExperimentConfig) -> dict:
+    """The official scores of ``cm`` plus ``grid``: the label grid they were taken on (the dataset's)."""
+    return {**metrics.summarize(cm, "official", class_names), "grid": list(data_lib.file_grid(cfg))}
 
 
 def _print_scores(title: str, s: dict) -> None:
-    print(f"{title}: completion IoU {100 * s['completion_iou']:.2f}  mIoU {100 * s['miou']:.2f}")
+    grid = "x".join(map(str, s["grid"]))
+    print(f"{title}: completion IoU {100 * s['completion_iou']:.2f}  mIoU {100 * s['miou']:.2f}  (at {grid})")
 
 
 class StepMeter:
@@ -297,11 +305,11 @@ def _resume(run: Run, ckpt: ckpt_lib.Checkpointer, train_data, workdir: Path) ->
 def _start_report(run: Run, val_batches, class_names, logger: _Logger) -> dict:
     """Scores of the initial model and of the trivial baseline on the validation scenes."""
     cfg = run.cfg
-    s0 = _scores(run_evaluation(run, val_batches)[0], class_names)
+    s0 = _scores(run_evaluation(run, val_batches)[0], class_names, run.cfg)
     _print_scores("start (step 0)", s0)
     logger.log(0, "val", s0)
     counts = data_lib.train_class_counts(cfg)
-    base = _scores(lidar_majority_baseline(val_batches, counts, cfg), class_names)
+    base = _scores(lidar_majority_baseline(val_batches, counts, cfg), class_names, cfg)
     _print_scores("trivial baseline (LiDAR-seen voxels -> most frequent class)", base)
     return {"start": s0, "baseline_lidar_majority": base}
 
@@ -318,7 +326,7 @@ def _log_train(run: Run, done: int, m: dict, rate: float | None, logger: _Logger
 
 
 def _validate(run: Run, done: int, val_batches, class_names, logger: _Logger) -> dict:
-    scores = _scores(run_evaluation(run, val_batches)[0], class_names)
+    scores = _scores(run_evaluation(run, val_batches)[0], class_names, run.cfg)
     logger.log(done, "val", scores)
     return scores
 
@@ -383,7 +391,7 @@ def _final_report(run: Run, val_batches, class_names, ckpt, workdir: Path, *, is
     """Final validation, ``metrics.json`` and ``predictions.png`` (process 0)."""
     cfg = run.cfg
     cm, kept = run_evaluation(run, val_batches, keep_predictions=1)
-    final = _scores(cm, class_names)
+    final = _scores(cm, class_names, cfg)
     _print_scores(f"end (step {cfg.train.steps})", final)
     out = {"end": final, "best_step": ckpt.best_step(), "latest_step": ckpt.latest_step()}
     if is_main and render and kept:
@@ -466,16 +474,26 @@ def run_lr(run: Run, step: int) -> float:
     return float(sched(jnp.asarray(step)))
 
 
-def evaluate(workdir: str | Path, *, data_root: str | None = None, which: str = "best", progress: bool = True) -> dict:
-    """Evaluate a work directory's checkpoint (``best`` or ``latest``) on the validation split."""
+def evaluate(
+    workdir: str | Path, *, data_root: str | None = None, which: str = "best", progress: bool = True,
+    verbose: bool = True,
+) -> dict:  # fmt: skip
+    """Evaluate a work directory's checkpoint (``best`` or ``latest``) on the validation split.
+
+    Returns the official scores (:func:`voxdet_jax.metrics.summarize`) at the dataset's label grid (the prediction
+    upsampled as ``predict`` writes it when the model's grid is downsampled), plus ``grid`` (that grid), ``step``
+    and ``which`` (the checkpoint read). ``verbose`` prints a one-line summary.
+    """
     run, meta, which = restore_from_workdir(
         workdir, which, data=None if data_root is None else {"root": str(data_root)}
     )
     class_names = label_tables.get_labelset(data_lib.labelset_name(run.cfg)).class_names
     cm, _ = run_evaluation(run, data_lib.val_batches(run.cfg), progress=progress)
-    scores = _scores(cm, class_names)
+    scores = _scores(cm, class_names, run.cfg)
     scores["step"] = int(meta["step"])
-    _print_scores(f"{which} checkpoint (step {meta['step']})", scores)
+    scores["which"] = which
+    if verbose:
+        _print_scores(f"{which} checkpoint (step {meta['step']})", scores)
     return scores
 
 

@@ -8,7 +8,9 @@ replicated. Under ``jit`` every reduction is global, so BatchNorm statistics are
 confusion matrix of ``eval_step`` sums exactly over devices.
 
 Batch keys (see :mod:`voxdet_jax.data.pipeline`): ``points (B, P, 6) float32``, ``grid_ind (B, P, 3) int32``,
-``point_mask (B, P) bool``, ``labels (B, X, Y, Z) uint8`` (255 = ignore).
+``point_mask (B, P) bool``, ``labels (B, X, Y, Z) uint8`` (255 = ignore), and for evaluation optionally
+``labels_full (B, fX, fY, fZ) uint8``: the dataset's labels before the ``data.label_downsample`` by ``f``, which
+``eval_step`` scores against instead.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from voxdet_jax.ops import voxnt
 from voxdet_jax.train.state import ModelDefs, TrainState, merge_model
 
 BATCH_KEYS = ("points", "grid_ind", "point_mask", "labels")
+OPTIONAL_BATCH_KEYS = ("labels_full",)
 
 
 @dataclass(frozen=True)
@@ -55,14 +58,19 @@ def make_mesh(data: int = -1, spatial: int = 1, devices=None) -> Mesh:
     return Mesh(np.asarray(devices).reshape(data, spatial), ("data", "spatial"))
 
 
-def batch_shardings(mesh: Mesh) -> dict[str, NamedSharding]:
-    """Shardings of the batch entries: batch over ``data``; label X over ``spatial``."""
-    return {
+def batch_shardings(mesh: Mesh, keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, NamedSharding]:
+    """Shardings of the batch entries ``keys``: batch over ``data``; label X (both grids) over ``spatial``."""
+    known = {
         "points": NamedSharding(mesh, P("data")),
         "grid_ind": NamedSharding(mesh, P("data")),
         "point_mask": NamedSharding(mesh, P("data")),
         "labels": NamedSharding(mesh, P("data", "spatial")),
+        "labels_full": NamedSharding(mesh, P("data", "spatial")),
     }
+    unknown = sorted(set(keys) - set(known))
+    if unknown:
+        raise ValueError(f"batch: unknown keys {unknown}; expected {list(BATCH_KEYS + OPTIONAL_BATCH_KEYS)}")
+    return {k: known[k] for k in keys}
 
 
 def replicated(mesh: Mesh) -> NamedSharding:
@@ -145,17 +153,40 @@ def jit_loss_and_grads(defs: ModelDefs, cfg: StepConfig, mesh: Mesh, state: Trai
     return jax.jit(fn, in_shardings=(s_sh, batch_shardings(mesh)))
 
 
+def upsample_prediction(pred: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """``(B, X, Y, Z)`` classes -> ``shape = (B, fX, fY, fZ)`` by repeating every voxel ``f`` times per axis.
+
+    The upsampling ``voxdet-jax predict`` writes prediction files with (``numpy.repeat`` along each axis), here
+    as one broadcast on device. ``f`` must be the same integer on the three axes (``f = 1`` returns ``pred``).
+    """
+    b, x, y, z = pred.shape
+    if len(shape) != 4 or shape[0] != b or any(t % s for s, t in zip((x, y, z), shape[1:], strict=True)):
+        raise ValueError(f"shape: expected (B, fX, fY, fZ) for predictions of shape {pred.shape}, got {shape}")
+    factors = {t // s for s, t in zip((x, y, z), shape[1:], strict=True)}
+    if len(factors) != 1:
+        raise ValueError(f"shape: {shape} is not one integer multiple of the prediction grid {pred.shape[1:]}")
+    f = factors.pop()
+    if f == 1:
+        return pred
+    up = jnp.broadcast_to(pred[:, :, None, :, None, :, None], (b, x, f, y, f, z, f))
+    return up.reshape(shape)
+
+
 def eval_step(
     defs: ModelDefs, cfg: StepConfig, state: TrainState, batch: dict[str, jax.Array]
 ) -> tuple[jax.Array, jax.Array]:
     """Forward in eval mode; returns ``(confusion matrix (C, C) int32, predictions (B, X, Y, Z) uint8)``.
 
-    Evaluated against the raw labels (no refinement), as the released validation.
+    Evaluated against the raw labels (no refinement), as the released validation. With ``batch["labels_full"]``
+    (the dataset's grid, ``f`` times the model's label grid) the matrix is taken there, on the prediction
+    upsampled as ``predict`` writes it (:func:`upsample_prediction`): the benchmark's number. Without it, against
+    ``batch["labels"]`` (the model's grid). The predictions stay at the model's grid.
     """
     model = merge_model(defs, state, train=False)
     outputs = _forward(model, batch)
     pred = jnp.argmax(outputs["logits"], axis=-1).astype(jnp.uint8)
-    cm = metrics.confusion_matrix(pred, batch["labels"], cfg.num_classes)
+    target = batch.get("labels_full", batch["labels"])
+    cm = metrics.confusion_matrix(upsample_prediction(pred, target.shape), target, cfg.num_classes)
     return cm, pred
 
 
@@ -184,30 +215,57 @@ def jit_train_step(
     )
 
 
+class _EvalStep:
+    """``jax.jit(eval_step)`` per set of batch keys (with or without ``labels_full``): call it or ``.lower`` it."""
+
+    def __init__(self, defs: ModelDefs, cfg: StepConfig, mesh: Mesh, state: TrainState):
+        self.defs, self.cfg, self.mesh = defs, cfg, mesh
+        self.state_shardings = state_shardings(state, mesh)
+        self.jitted: dict[tuple[str, ...], Callable] = {}
+
+    def _jit(self, batch) -> Callable:
+        keys = tuple(sorted(batch))
+        if keys not in self.jitted:
+
+            def step(state, batch):
+                return eval_step(self.defs, self.cfg, state, batch)
+
+            self.jitted[keys] = jax.jit(
+                step,
+                in_shardings=(self.state_shardings, batch_shardings(self.mesh, keys)),
+                out_shardings=(replicated(self.mesh), NamedSharding(self.mesh, P("data", "spatial"))),
+            )
+        return self.jitted[keys]
+
+    def __call__(self, state, batch):
+        return self._jit(batch)(state, batch)
+
+    def lower(self, state, batch):
+        return self._jit(batch).lower(state, batch)
+
+
 def jit_eval_step(defs: ModelDefs, cfg: StepConfig, mesh: Mesh, state: TrainState) -> Callable:
-    """``jax.jit(eval_step)`` with explicit shardings; the confusion matrix comes back replicated."""
-    s_sh = state_shardings(state, mesh)
-    b_sh = batch_shardings(mesh)
+    """``jax.jit(eval_step)`` with explicit shardings; the confusion matrix comes back replicated.
 
-    def step(state, batch):
-        return eval_step(defs, cfg, state, batch)
-
-    return jax.jit(
-        step,
-        in_shardings=(s_sh, b_sh),
-        out_shardings=(replicated(mesh), NamedSharding(mesh, P("data", "spatial"))),
-    )
+    Called like ``eval_step`` (``fn(state, batch)``) or lowered (``fn.lower(state, batch)``); a batch with
+    ``labels_full`` compiles its own executable.
+    """
+    return _EvalStep(defs, cfg, mesh, state)
 
 
 def put_batch(batch: dict[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Array]:
-    """Place a host batch (global arrays on every process) onto the mesh with the batch shardings."""
+    """Place a host batch (global arrays on every process) onto the mesh with the batch shardings.
+
+    Takes ``BATCH_KEYS`` (all required) and ``OPTIONAL_BATCH_KEYS`` present in ``batch``; other keys stay behind.
+    """
     missing = [k for k in BATCH_KEYS if k not in batch]
     if missing:
         raise ValueError(f"batch is missing keys {missing}; expected {list(BATCH_KEYS)}")
-    sh = batch_shardings(mesh)
+    keys = BATCH_KEYS + tuple(k for k in OPTIONAL_BATCH_KEYS if k in batch)
+    sh = batch_shardings(mesh, keys)
     if jax.process_count() == 1:
-        return {k: jax.device_put(np.asarray(batch[k]), sh[k]) for k in BATCH_KEYS}
+        return {k: jax.device_put(np.asarray(batch[k]), sh[k]) for k in keys}
     return {
         k: jax.make_array_from_callback(np.shape(batch[k]), sh[k], lambda idx, a=np.asarray(batch[k]): a[idx])
-        for k in BATCH_KEYS
+        for k in keys
     }
