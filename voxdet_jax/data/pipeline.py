@@ -17,6 +17,10 @@ key             shape / dtype             meaning
 ``frame_id``    ``(B,)`` int32            frame number (the record index for generated records)
 ==============  ========================  =============================================================
 
+With ``config.keep_full_labels`` and ``label_downsample = f > 1`` the batches also hold ``labels_full``
+``(B, fX, fY, fZ)`` uint8: the source labels before downsampling (the dataset's grid, what benchmark scores are
+taken on).
+
 ``P = config.max_points`` (always fixed in batches). A record without points gives all-zero ``points`` /
 ``grid_ind`` and an all-False ``point_mask``.
 
@@ -53,6 +57,7 @@ from typing import Any
 import grain
 import numpy as np
 
+from voxdet_jax.choices import NONFINITE_POINTS, check_choice
 from voxdet_jax.data import labels as _labels
 from voxdet_jax.data.lidar import downsample_labels, grid_geometry, preprocess_points
 from voxdet_jax.data.semantickitti import GRID_SHAPE, POINT_CLOUD_RANGE, SemanticKittiLayout
@@ -104,6 +109,9 @@ class SemanticKittiSource:
         on first use, validated against the frame list after).
       with_points: read ``velodyne/*.bin`` (False for label-only uses).
       with_labels: read targets (False for the test split, which has no ``.label``).
+      nonfinite_points: ``"drop"`` (points with a NaN / infinite x, y, z or remission are removed, counted in a
+        warning naming the file) or ``"error"`` (such a file raises ``ValueError``);
+        :func:`voxdet_jax.data.semantickitti.finite_points`.
 
     Records: ``labels`` uint8 ``grid_shape`` (remap + invalid -> 255), ``points`` float32 ``(N, 4)``,
     ``index``, ``sequence``, ``frame_id``.
@@ -119,8 +127,11 @@ class SemanticKittiSource:
         cache_dir: str | os.PathLike | None = None,
         with_points: bool = True,
         with_labels: bool = True,
+        nonfinite_points: str = "drop",
     ) -> None:
+        check_choice("nonfinite_points", nonfinite_points, NONFINITE_POINTS)
         self.layout = SemanticKittiLayout(root, grid_shape=grid_shape, labelset=labelset)
+        self.nonfinite_points = nonfinite_points
         _init_frames(self, root, split, cache_dir, with_points, with_labels)
 
     def __len__(self) -> int:
@@ -140,7 +151,7 @@ class SemanticKittiSource:
             labels = self.cache[int(index)]
         else:
             labels = self.layout.load_target(seq, frame)
-        points = self.layout.load_points(seq, frame) if self.with_points else None
+        points = self.layout.load_points(seq, frame, self.nonfinite_points) if self.with_points else None
         return _record(labels, points, index=int(index), sequence=int(seq), frame_id=int(frame))
 
 
@@ -155,6 +166,7 @@ class Kitti360Source(SemanticKittiSource):
         (:func:`voxdet_jax.data.kitti360.make_target`).
       with_points: read ``data_3d_raw/<drive>/velodyne_points/data/*.bin`` (off by default: VoxDet's KITTI-360
         model is camera-only).
+      nonfinite_points: as :class:`SemanticKittiSource`.
 
     ``sequence`` in the records is the drive number (9 for ``2013_05_28_drive_0009_sync``).
     """
@@ -169,8 +181,12 @@ class Kitti360Source(SemanticKittiSource):
         cache_dir: str | os.PathLike | None = None,
         with_points: bool = False,
         with_labels: bool = True,
+        nonfinite_points: str = "drop",
     ) -> None:
         from voxdet_jax.data.kitti360 import Kitti360Layout
+
+        check_choice("nonfinite_points", nonfinite_points, NONFINITE_POINTS)
+        self.nonfinite_points = nonfinite_points
 
         if label_root is not None and cache_dir is not None:
             raise ValueError("cache_dir: not used with label_root (the preprocessed _1_1.npy already are a cache)")
@@ -193,7 +209,7 @@ class Kitti360Source(SemanticKittiSource):
             labels = self.layout.load_preprocessed(drive, frame)
         else:
             labels = self.layout.load_target(drive, frame)
-        points = self.layout.load_points(drive, frame) if self.with_points else None
+        points = self.layout.load_points(drive, frame, self.nonfinite_points) if self.with_points else None
         seq = int(drive.split("_drive_")[1][:4])
         return _record(labels, points, index=int(index), sequence=seq, frame_id=int(frame))
 
@@ -261,6 +277,8 @@ class PipelineConfig:
       coarse_ratio: label voxels per feature voxel (feature grid = ``occ_size // coarse_ratio``).
       label_downsample: LMSCNet downsampling factor applied to source labels (1 = none; 2 for a
         128x128x16 preset read from 256x256x32 files).
+      keep_full_labels: with ``label_downsample > 1``, also yield the labels as read, ``labels_full`` (for
+        scoring at the dataset's grid; validation only, they are ``label_downsample**3`` times larger).
       shuffle, seed, num_epochs: sampler (``num_epochs=None`` = repeat forever).
       drop_remainder: drop the last incomplete batch (keeps shapes static).
       worker_count, worker_buffer_size: grain multiprocessing (0 = in the main process). With workers, each
@@ -277,6 +295,7 @@ class PipelineConfig:
     occ_size: tuple[int, int, int] = GRID_SHAPE
     coarse_ratio: int = 2
     label_downsample: int = 1
+    keep_full_labels: bool = False
     shuffle: bool = True
     seed: int = 0
     num_epochs: int | None = None
@@ -312,6 +331,8 @@ class _PrepareLabels(grain.transforms.Map):
                 raise ValueError(f"record {int(el['index'])}: labels must be integers in 0..255, got {labels.dtype}")
             labels = labels.astype(np.uint8)
         if cfg.label_downsample > 1:
+            if cfg.keep_full_labels:
+                el["labels_full"] = labels
             labels = downsample_labels(labels, cfg.label_downsample)
         if labels.shape != tuple(cfg.occ_size):
             raise ValueError(
@@ -422,7 +443,7 @@ class InputPipeline:
 
     def restore(self, state: dict[str, Any]) -> None:
         """Continue from a state returned by :meth:`iterator_state` (raises ``ValueError`` on a config mismatch)."""
-        saved = _without_removed_keys(state.get("config"))
+        saved = _with_added_keys(_without_removed_keys(state.get("config")))
         if saved is not None and saved != _config_json(self.config):
             raise ValueError(
                 f"state: saved with pipeline config {saved}, this pipeline has {_config_json(self.config)}"
@@ -448,6 +469,15 @@ def _config_json(config: PipelineConfig) -> dict[str, Any]:
 
 # PipelineConfig fields of earlier releases, with the value that meant "labels as read" (host-side targets are gone)
 _REMOVED_FIELDS = {"voxnt": "off", "gt_refine": False, "car_class": 1, "car_scale_filter_max": 30}
+
+
+# PipelineConfig fields added since earlier releases, with the value a state saved before them meant
+_ADDED_FIELDS = {"keep_full_labels": False}
+
+
+def _with_added_keys(saved: dict[str, Any] | None) -> dict[str, Any] | None:
+    """A saved config with the fields added since its release at the value they had then."""
+    return None if saved is None else {**_ADDED_FIELDS, **saved}
 
 
 def _without_removed_keys(saved: dict[str, Any] | None) -> dict[str, Any] | None:
