@@ -230,7 +230,7 @@ def audit_tree(
     for s, f in tqdm(todo, desc="audit", unit="frame", disable=not progress):
         raw = layout.load_raw_label(s, f)
         inv = layout.load_invalid(s, f) if apply_invalid and layout.voxel_path(s, f, "invalid").exists() else None
-        labels = make_target(raw, inv, ls)
+        labels = make_target(raw, inv, ls, source=layout.voxel_path(s, f, "label"))
         fpath = layout.voxel_path(s, f, "faults.npz")
         faults = load_fault_masks(fpath) if fpath.exists() else None
         row, scales = audit_frame(labels, faults, car_max=car_max)

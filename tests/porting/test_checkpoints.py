@@ -76,8 +76,9 @@ def test_pickled_objects_are_refused(tmp_path):
     path = tmp_path / "evil.ckpt"
 
     torch.save({"state_dict": {"a": _NotATensor()}}, path)
-    with pytest.raises(ValueError, match="cannot be read by torch.load"):
+    with pytest.raises(ValueError, match="refuses for safety") as info:  # not reported as "truncated or corrupt"
         read_state_dict(path)
+    assert str(path) in str(info.value) and "corrupt" not in str(info.value)
 
 
 def test_missing_and_unknown_suffix(tmp_path):

@@ -44,19 +44,20 @@ def _official_model_cfg(path: str):
     import json
     from pathlib import Path
 
-    import numpy as np
-
     f = Path(path)
     if not f.is_file():
         raise FileNotFoundError(f"--official-config {path!r} not found")
     if f.suffix == ".npz":
+        from voxdet_jax.data.npfile import load_npz
+
+        meta = load_npz(f, "--official-config", keys=["meta_json"])["meta_json"]
+        if meta.dtype.kind not in "SU" or meta.ndim != 0:
+            raise ValueError(f"--official-config {path!r}: meta_json is a {meta.dtype} {meta.shape} array, not a "
+                             "JSON string")  # fmt: skip
         try:
-            with np.load(f, allow_pickle=False) as z:
-                if "meta_json" not in z.files:
-                    raise ValueError(f"--official-config {path!r}: the .npz has no meta_json entry")
-                return json.loads(str(z["meta_json"]))
-        except (OSError, EOFError) as err:
-            raise ValueError(f"--official-config {path!r}: unreadable .npz: {err}") from None
+            return json.loads(str(meta))
+        except json.JSONDecodeError as err:
+            raise ValueError(f"--official-config {path!r}: meta_json is not valid JSON: {err}") from None
     try:
         return json.loads(f.read_text())
     except json.JSONDecodeError as err:

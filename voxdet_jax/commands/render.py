@@ -34,34 +34,48 @@ def _grid(text: str) -> tuple[int, int, int]:
 
 
 def load_volume(path: str, grid, invalid: str | None = None, use_sibling_invalid: bool = True):
-    """Learning-id volume from a ``.npy`` (returned as is, must be (X, Y, Z) integers) or a ``.label`` (raw ids
-    through the completion LUT, then ``.invalid`` -> 255 when given or found next to it)."""
+    """Learning-id volume from a ``.npy`` (an (X, Y, Z) or (1, X, Y, Z) array of SemanticKITTI learning ids
+    ``0..19`` or 255, integers or integral floats like VoxDet's ``_1_1.npy``) or a ``.label`` (raw ids through the
+    completion LUT, then ``.invalid`` -> 255 when given or found next to it). Any other value, an empty array or
+    an unreadable file raises ``ValueError`` naming the file (values are never clipped)."""
     import numpy as np
 
     from voxdet_jax.data import semantickitti as sk
+    from voxdet_jax.data.labels import IGNORE, SEMANTIC_KITTI
+    from voxdet_jax.data.npfile import load_npy
 
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"labels file {str(p)!r} not found")
     if p.suffix == ".npy":
-        arr = np.load(p, allow_pickle=False)
+        arr = load_npy(p, "labels")
         if arr.ndim == 4 and arr.shape[0] == 1:
             arr = arr[0]
-        if arr.ndim != 3:
-            raise ValueError(f"{p}: expected an (X, Y, Z) array, got shape {arr.shape}")
+        if arr.ndim != 3 or arr.size == 0:
+            raise ValueError(f"{str(p)!r}: expected a non-empty (X, Y, Z) array, got shape {arr.shape}")
         if np.issubdtype(arr.dtype, np.floating):  # VoxDet's _1_1.npy targets are float32
+            if not np.isfinite(arr).all() or not np.array_equal(arr, np.round(arr)):
+                raise ValueError(f"{str(p)!r}: expected integral learning ids, found non-integer or NaN values")
             arr = arr.astype(np.int64)
         if not np.issubdtype(arr.dtype, np.integer):
-            raise ValueError(f"{p}: expected integer learning ids, got dtype {arr.dtype}")
-        return np.clip(arr, 0, 255).astype(np.uint8)
+            raise ValueError(f"{str(p)!r}: expected integer learning ids, got dtype {arr.dtype}")
+        c = SEMANTIC_KITTI.num_classes
+        bad = (arr < 0) | ((arr >= c) & (arr != IGNORE))
+        if bad.any():
+            vals = np.unique(arr[bad])[:10].tolist()
+            raise ValueError(
+                f"{str(p)!r}: {int(bad.sum())} voxels hold {vals}, not learning ids 0..{c - 1} or {IGNORE} "
+                "(raw ids? give the .label file instead)"
+            )
+        return arr.astype(np.uint8)
     if p.suffix == ".label":
         raw = sk.read_label(p, grid)
         inv_path = Path(invalid) if invalid else (p.with_suffix(".invalid") if use_sibling_invalid else None)
         if invalid and not inv_path.is_file():
             raise FileNotFoundError(f"invalid file {str(inv_path)!r} not found")
         inv = sk.read_bitfile(inv_path, grid) if inv_path is not None and inv_path.is_file() else None
-        return sk.make_target(raw, inv)
-    raise ValueError(f"{p}: expected a .npy or .label file")
+        return sk.make_target(raw, inv, source=p)
+    raise ValueError(f"{str(p)!r}: expected a .npy or .label file")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -75,16 +89,24 @@ def run(args: argparse.Namespace) -> int:
             check_input_file(getattr(args, flag), f"--{flag}")
     if Path(args.out).is_dir():
         raise IsADirectoryError(f"--out {args.out!r}: expected a .png file name, got a directory")
+    from voxdet_jax.commands._validate import check_output_dir
+
+    check_output_dir(str(Path(args.out).parent), "--out")
     from voxdet_jax.data import render
 
     t0 = time.perf_counter()
     gt = load_volume(args.labels, grid, args.invalid, not args.no_invalid)
     title = args.title or Path(args.labels).name
     if args.offsets:
-        import numpy as np
+        from voxdet_jax.data.npfile import load_npy
 
-        off = np.load(args.offsets, allow_pickle=False)
-        out = render.save_offsets(args.out, off, labels=gt, title=args.title)
+        off = load_npy(args.offsets, "--offsets")
+        if off.size == 0:
+            raise ValueError(f"--offsets {args.offsets!r}: empty array of shape {off.shape}")
+        try:
+            out = render.save_offsets(args.out, off, labels=gt, title=args.title)
+        except ValueError as err:
+            raise ValueError(f"--offsets {args.offsets!r}: {err}") from None
     elif args.pred:
         try:
             pred = load_volume(args.pred, grid, None, False)

@@ -37,7 +37,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _load_labels(path: str, grid: str):
-    import numpy as np
 
     from voxdet_jax.commands._validate import check_input_file
 
@@ -51,12 +50,9 @@ def _load_labels(path: str, grid: str):
             raise ValueError(f"--labels: {err}") from None
     if p.suffix != ".npy":
         raise ValueError(f"--labels: expected a .npy label array or a SemanticKITTI voxel .label, got {str(p)!r}")
-    try:
-        arr = np.load(p, allow_pickle=False)
-    except Exception as err:  # noqa: BLE001 - any unreadable file is a user error here
-        raise ValueError(f"--labels: {str(p)!r} is not a readable .npy array ({err})") from None
-    if not isinstance(arr, np.ndarray):
-        raise ValueError(f"--labels: {str(p)!r} holds several arrays (.npz); give one (X, Y, Z) or (B, X, Y, Z) .npy")
+    from voxdet_jax.data.npfile import load_npy
+
+    arr = load_npy(p, "--labels")
     if arr.ndim not in (3, 4):
         raise ValueError(f"--labels: expected an (X, Y, Z) or (B, X, Y, Z) label array, got shape {arr.shape}")
     return arr

@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from voxdet_jax.data import labels as _labels
-from voxdet_jax.data.semantickitti import GRID_SHAPE, read_label, read_points, unpack_bits
+from voxdet_jax.data.npfile import load_npy
+from voxdet_jax.data.semantickitti import GRID_SHAPE, read_label, read_points, remap_label_file, unpack_bits
 
 SPLITS: Mapping[str, tuple[str, ...]] = {
     "train": tuple(f"2013_05_28_drive_{d:04d}_sync" for d in (0, 2, 3, 4, 5, 7, 10)),
@@ -127,13 +128,18 @@ def read_voxel_mask(
 
 
 def make_target(
-    raw_label: np.ndarray, invalid: np.ndarray | None, labelset: _labels.LabelSet | str = _labels.KITTI360
+    raw_label: np.ndarray,
+    invalid: np.ndarray | None,
+    labelset: _labels.LabelSet | str = _labels.KITTI360,
+    *,
+    source: str | os.PathLike | None = None,
 ) -> np.ndarray:
     """SSCBench-KITTI-360 target: clear invalid where ``raw != 0``, ``remap_lut[raw]``, invalid -> 255.
 
     Args:
       raw_label: uint16 ``(X, Y, Z)`` raw ids (``voxels/*.label``).
       invalid: ``(X, Y, Z)`` uint8 (non-zero = invalid), or None.
+      source: the ``.label`` file ``raw_label`` was read from, named in errors (raw ids ``>= 359``).
 
     Returns:
       uint8 ``(X, Y, Z)`` with values ``0..18`` or 255.
@@ -141,7 +147,7 @@ def make_target(
     Official counterpart: SSCBench ``label_preprocess`` for KITTI-360 (kitti360.yaml map).
     """
     raw_label = np.asarray(raw_label)
-    target = _labels.remap_raw_to_learning(raw_label, labelset)
+    target = remap_label_file(raw_label, labelset, source)
     if invalid is not None:
         invalid = np.asarray(invalid)
         if invalid.shape != raw_label.shape:
@@ -224,14 +230,18 @@ class Kitti360Layout:
 
     def load_target(self, drive: int | str, frame: str | int) -> np.ndarray:
         """Target from the raw voxel files with SSCBench's rules (:func:`make_target`), uint8 ``grid_shape``."""
-        return make_target(self.load_raw_label(drive, frame), self.load_invalid(drive, frame), self.labelset)
+        return make_target(self.load_raw_label(drive, frame), self.load_invalid(drive, frame), self.labelset,
+                           source=self.voxel_path(drive, frame, "label"))  # fmt: skip
 
     def load_preprocessed(self, drive: int | str, frame: str | int, scale: str = "1_1") -> np.ndarray:
-        """``LABELS/<drive>/NNNNNN_1_1.npy`` (what VoxDet trains on) as uint8, values checked to be 0..18/255."""
+        """``LABELS/<drive>/NNNNNN_1_1.npy`` (what VoxDet trains on) as uint8, values checked to be 0..18/255.
+
+        An unreadable file, one holding Python objects (refused for safety) or a wrong shape raise ``ValueError``
+        naming it (:func:`voxdet_jax.data.npfile.load_npy`)."""
         path = self.preprocessed_path(drive, frame, scale)
         if not path.is_file():
             raise FileNotFoundError(f"preprocessed KITTI-360 label {str(path)!r} not found")
-        arr = np.load(path, allow_pickle=False)
+        arr = load_npy(path, "preprocessed KITTI-360 label")
         if scale == "1_1" and arr.shape != self.grid_shape:
             raise ValueError(f"preprocessed label {str(path)!r}: expected shape {self.grid_shape}, got {arr.shape}")
         vals = np.unique(arr)

@@ -169,10 +169,17 @@ def write_label(path: str | os.PathLike, raw: np.ndarray) -> Path:
     return atomic_write_bytes(path, np.ascontiguousarray(raw, dtype="<u2").tobytes())
 
 
+MAX_POINT_RANGE: float = 1.0e4
+"""Metres: a velodyne coordinate beyond this is not a LiDAR return (used to tell float64 files from float32)."""
+
+
 def read_points(path: str | os.PathLike) -> np.ndarray:
     """Read ``velodyne/NNNNNN.bin``: float32 little-endian rows (x, y, z, remission) -> float32 ``(N, 4)``.
 
-    Raises ``ValueError`` if the size is not a multiple of 16 bytes (a truncated file).
+    Raises ``ValueError`` naming the file if the size is not a multiple of 16 bytes (a truncated file), or if
+    the file is float64 rows: a size that is a multiple of 32 bytes fits both layouts, so there the values
+    decide -- read as float32, a float64 file gives twice the points with coordinates beyond
+    :data:`MAX_POINT_RANGE` (the halves of each double), while read as float64 it gives plausible ones.
     """
     path = Path(path)
     if not path.is_file():
@@ -183,7 +190,24 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
             f"velodyne point file {str(path)!r} is truncated or corrupt: {size} bytes is not a multiple of "
             "16 (4 float32 per point)"
         )
-    return np.fromfile(path, dtype="<f4").astype(np.float32, copy=False).reshape(-1, 4)
+    data = np.fromfile(path, dtype=np.uint8)
+    points = data.view("<f4").astype(np.float32, copy=False).reshape(-1, 4)
+    if size and size % 32 == 0 and _beyond_range(points).any():
+        as64 = data.view("<f8").reshape(-1, 4)
+        if np.isfinite(as64).all() and not _beyond_range(as64).any():
+            raise ValueError(
+                f"velodyne point file {str(path)!r} holds float64 rows: read as float32 (x, y, z, remission) it "
+                f"gives {len(points)} points with coordinates up to {float(np.nanmax(np.abs(points[:, :3]))):.3g} "
+                f"m, read as float64 {len(as64)} points within {MAX_POINT_RANGE:g} m; write it with "
+                "points.astype(np.float32).tofile(...)"
+            )
+    return points
+
+
+def _beyond_range(points: np.ndarray) -> np.ndarray:
+    """Rows whose x, y or z is beyond :data:`MAX_POINT_RANGE` (infinities included, NaN not)."""
+    with np.errstate(invalid="ignore"):
+        return (np.abs(points[:, :3]) > MAX_POINT_RANGE).any(axis=1)
 
 
 def write_points(path: str | os.PathLike, points: np.ndarray) -> Path:
@@ -274,7 +298,9 @@ def write_calib(path: str | os.PathLike, calib: Mapping[str, np.ndarray]) -> Pat
 
 
 def read_poses(path: str | os.PathLike) -> np.ndarray:
-    """Read ``poses.txt`` (one 3x4 row-major cam0 pose per scan) -> float64 ``(N, 4, 4)``."""
+    """Read ``poses.txt`` (one 3x4 row-major cam0 pose per scan) -> float64 ``(N, 4, 4)``.
+
+    Raises ``ValueError`` naming the file and line when a line does not hold 12 numbers."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"poses file {str(path)!r} not found")
@@ -285,7 +311,10 @@ def read_poses(path: str | os.PathLike) -> np.ndarray:
         vals = line.split()
         if len(vals) != 12:
             raise ValueError(f"poses file {str(path)!r} line {lineno}: expected 12 numbers, found {len(vals)}")
-        rows.append(_pad44(np.array(vals, np.float64)))
+        try:
+            rows.append(_pad44(np.array([float(v) for v in vals], np.float64)))
+        except ValueError as e:
+            raise ValueError(f"poses file {str(path)!r} line {lineno}: {e}") from None
     return np.stack(rows) if rows else np.zeros((0, 4, 4))
 
 
@@ -309,7 +338,11 @@ def poses_in_velodyne(poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
 
 
 def make_target(
-    raw_label: np.ndarray, invalid: np.ndarray | None, labelset: _labels.LabelSet | str = _labels.SEMANTIC_KITTI
+    raw_label: np.ndarray,
+    invalid: np.ndarray | None,
+    labelset: _labels.LabelSet | str = _labels.SEMANTIC_KITTI,
+    *,
+    source: str | os.PathLike | None = None,
 ) -> np.ndarray:
     """Training / evaluation target: ``remap_lut[raw]``, then ``target[invalid == 1] = 255``.
 
@@ -317,6 +350,7 @@ def make_target(
       raw_label: uint16 ``(X, Y, Z)`` raw ids (``voxels/*.label``).
       invalid: 0/1 ``(X, Y, Z)`` (``voxels/*.invalid``) or None.
       labelset: class table (SemanticKITTI by default).
+      source: the ``.label`` file ``raw_label`` was read from, named in errors (raw ids ``>= 359``).
 
     Returns:
       uint8 ``(X, Y, Z)``: learning ids ``0..C-1`` or 255.
@@ -324,13 +358,32 @@ def make_target(
     Official counterpart: ``tools/preprocess.py`` (MonoScene / VoxDet / CGFormer); their ``_1_1.npy`` is the
     same values as float32.
     """
-    target = _labels.remap_raw_to_learning(raw_label, labelset)
+    target = remap_label_file(raw_label, labelset, source)
     if invalid is not None:
         invalid = np.asarray(invalid)
         if invalid.shape != target.shape:
             raise ValueError(f"invalid: expected shape {target.shape}, got {invalid.shape}")
         target = np.where(invalid == 1, np.uint8(_labels.IGNORE), target)
     return target
+
+
+def remap_label_file(raw: np.ndarray, labelset: _labels.LabelSet | str, source: str | os.PathLike | None) -> np.ndarray:
+    """:func:`voxdet_jax.data.labels.remap_raw_to_learning` whose error names the file ``source`` (if given)."""
+    try:
+        return _labels.remap_raw_to_learning(raw, labelset)
+    except ValueError as err:
+        if source is None:
+            raise
+        ls = _labels.get_labelset(labelset)
+        raw = np.asarray(raw)
+        bad = np.unique(raw[(raw < 0) | (raw >= ls.remap_lut.size)])[:10].tolist() if raw.dtype.kind in "iu" else []
+        if not bad:
+            raise ValueError(f"voxel label file {str(source)!r}: {err}") from None
+        raise ValueError(
+            f"voxel label file {str(source)!r} holds raw ids {bad} outside 0..{ls.remap_lut.size - 1} of the "
+            f"{ls.name} remap LUT (not {ls.name} raw ids: another dataset's or learning-id-shifted labels, or "
+            "a corrupt file)"
+        ) from None
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -381,6 +434,10 @@ class SemanticKittiLayout:
     def velodyne_path(self, seq: int | str, frame: str | int) -> Path:
         return self.sequence_dir(seq) / "velodyne" / f"{frame_name(frame)}.bin"
 
+    def point_label_path(self, seq: int | str, frame: str | int) -> Path:
+        """``sequences/SS/labels/NNNNNN.label`` (per-point uint32 labels, SemanticKITTI's segmentation task)."""
+        return self.sequence_dir(seq) / "labels" / f"{frame_name(frame)}.label"
+
     def calib_path(self, seq: int | str) -> Path:
         return self.sequence_dir(seq) / "calib.txt"
 
@@ -423,6 +480,55 @@ class SemanticKittiLayout:
             seqs = [sequence_name(s) for s in items]
         return [(s, f) for s in seqs for f in self.frames(s)]
 
+    def check_frames(
+        self, frames: Iterable[tuple[str, str]], *, labels: bool = True, points: bool = True
+    ) -> dict[str, list[Path]]:
+        """Check the files of ``frames`` by stat only (no read): what a reader would refuse, up front.
+
+        Raises ``FileNotFoundError`` / ``ValueError`` naming the first bad file: with ``labels`` a missing
+        ``voxels/NNNNNN.label`` or one that is not 2 bytes per voxel, a missing ``.invalid`` or one that is not
+        1 bit per voxel; with ``points`` a missing ``velodyne/NNNNNN.bin`` or one whose size is not a multiple of
+        16 bytes. Returns what is readable but suspicious, for the caller to warn about: ``{"empty_scans": [...]
+        (0-point velodyne files), "bad_occupancy": [...] (voxels/NNNNNN.bin not 1 bit per voxel; the LiDAR model
+        does not read them)}``.
+        """
+        x, y, z = self.grid_shape
+        label_bytes, bit_bytes = x * y * z * 2, x * y * z // 8
+        grid = f"{x}x{y}x{z}"
+        empty_scans: list[Path] = []
+        bad_occupancy: list[Path] = []
+        for seq, frame in frames:
+            if labels:
+                label = self.voxel_path(seq, frame, "label")
+                if not label.is_file():
+                    raise FileNotFoundError(f"label file {str(label)!r} missing")
+                if label.stat().st_size != label_bytes:
+                    raise ValueError(
+                        f"{str(label)!r} has {label.stat().st_size} bytes, expected {label_bytes} (uint16 per voxel "
+                        f"of a {grid} grid): truncated or another grid"
+                    )
+                invalid = self.voxel_path(seq, frame, "invalid")
+                if not invalid.is_file() or invalid.stat().st_size != bit_bytes:
+                    what = (
+                        "missing" if not invalid.is_file() else f"{invalid.stat().st_size} bytes, expected {bit_bytes}"
+                    )
+                    raise ValueError(f"{str(invalid)!r} {what} (1 bit per voxel of a {grid} grid)")
+            if points:
+                scan = self.velodyne_path(seq, frame)
+                if not scan.is_file():
+                    raise FileNotFoundError(f"velodyne scan {str(scan)!r} missing")
+                size = scan.stat().st_size
+                if size % 16:
+                    raise ValueError(
+                        f"{str(scan)!r} has {size} bytes, not a multiple of 16 (float32 x, y, z, remission): truncated"
+                    )
+                if size == 0:
+                    empty_scans.append(scan)
+            occ = self.voxel_path(seq, frame, "bin")
+            if occ.stat().st_size != bit_bytes:
+                bad_occupancy.append(occ)
+        return {"empty_scans": empty_scans, "bad_occupancy": bad_occupancy}
+
     # readers
     def load_input_occupancy(self, seq: int | str, frame: str | int) -> np.ndarray:
         """``voxels/NNNNNN.bin`` -> uint8 0/1 ``grid_shape``."""
@@ -442,11 +548,25 @@ class SemanticKittiLayout:
 
     def load_target(self, seq: int | str, frame: str | int) -> np.ndarray:
         """Remapped target with invalid -> 255: uint8 ``grid_shape`` (see :func:`make_target`)."""
-        return make_target(self.load_raw_label(seq, frame), self.load_invalid(seq, frame), self.labelset)
+        return make_target(self.load_raw_label(seq, frame), self.load_invalid(seq, frame), self.labelset,
+                           source=self.voxel_path(seq, frame, "label"))  # fmt: skip
 
     def load_points(self, seq: int | str, frame: str | int) -> np.ndarray:
-        """``velodyne/NNNNNN.bin`` -> float32 ``(N, 4)``."""
-        return read_points(self.velodyne_path(seq, frame))
+        """``velodyne/NNNNNN.bin`` -> float32 ``(N, 4)`` (:func:`read_points`).
+
+        When the scan's per-point ``labels/NNNNNN.label`` exists (4 bytes per point), its point count must match:
+        ``ValueError`` naming both files otherwise.
+        """
+        path = self.velodyne_path(seq, frame)
+        points = read_points(path)
+        per_point = self.point_label_path(seq, frame)
+        if per_point.is_file() and per_point.stat().st_size != 4 * len(points):
+            n = per_point.stat().st_size / 4
+            raise ValueError(
+                f"velodyne point file {str(path)!r} holds {len(points)} float32 points but its per-point labels "
+                f"{str(per_point)!r} have {n:g} (4 bytes each): one of them is truncated or of another scan"
+            )
+        return points
 
     def load_calib(self, seq: int | str) -> dict[str, np.ndarray]:
         return read_calib(self.calib_path(seq))

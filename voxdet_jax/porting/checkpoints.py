@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from voxdet_jax.data.npfile import read_error
 from voxdet_jax.io_utils import atomic_write_bytes
 
 __all__ = [
@@ -128,9 +129,7 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
         try:
             obj = torch.load(src, map_location="cpu", weights_only=True)
         except Exception as err:  # noqa: BLE001 - torch raises RuntimeError/UnpicklingError/EOFError/...
-            raise ValueError(
-                f"checkpoint {src!r} cannot be read by torch.load (truncated or corrupt?): {err}"
-            ) from None
+            raise _torch_load_error(src, err) from None
     elif suffix == ".safetensors":
         from safetensors.numpy import load_file
 
@@ -148,8 +147,25 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, np.ndarray]:
                     names = [k for k in names if k.startswith(FIXTURE_PREFIX)]  # a reference fixture: its sd/*
                 obj = {k.removeprefix(FIXTURE_PREFIX): f[k] for k in names}
         except (zipfile.BadZipFile, OSError, EOFError, ValueError) as err:
-            raise ValueError(f"checkpoint {src!r} is not a readable .npz (truncated or corrupt?): {err}") from None
+            raise read_error(src, err, "checkpoint") from None
     return normalize_state_dict(obj, source=src)
+
+
+def _torch_load_error(src: str, err: Exception) -> ValueError:
+    """One line for a failed ``torch.load(weights_only=True)``: a refused pickle (the file holds code or objects
+    other than tensors and plain containers) is said to be refused for safety, anything else unreadable."""
+    import pickle
+
+    text = str(err)
+    if isinstance(err, pickle.UnpicklingError) or "Weights only load failed" in text:
+        detail = [ln.strip() for ln in text.splitlines() if "GLOBAL" in ln or "Unsupported" in ln]
+        what = f" ({detail[0]})" if detail else ""
+        return ValueError(
+            f"checkpoint {src!r} holds Python code or objects besides tensors, which torch.load(weights_only=True) "
+            f"refuses for safety: loading them could run code{what}; only plain state dicts are read"
+        )
+    first = text.strip().splitlines()[0] if text.strip() else type(err).__name__
+    return ValueError(f"checkpoint {src!r} cannot be read by torch.load (truncated or corrupt?): {first}")
 
 
 def read_export_config(path: str | os.PathLike) -> dict | None:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections.abc import Mapping
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -67,14 +66,9 @@ def load_reference(reference: str | os.PathLike | Mapping[str, np.ndarray]) -> d
     """The reference ``.npz`` as a dict (``FileNotFoundError``/``ValueError`` naming the file when unreadable)."""
     if isinstance(reference, Mapping):
         return dict(reference)
-    path = Path(reference)
-    if not path.is_file():
-        raise FileNotFoundError(f"reference {str(path)!r} not found")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
-    except Exception as err:  # noqa: BLE001 - zipfile/OSError/ValueError for truncated or pickled files
-        raise ValueError(f"reference {str(path)!r} is not a readable .npz: {err}") from None
+    from voxdet_jax.data.npfile import load_npz
+
+    return load_npz(reference, "reference")
 
 
 def reference_inputs(ref: Mapping[str, np.ndarray]) -> tuple[jax.Array, jax.Array]:
