@@ -20,7 +20,8 @@ from collections.abc import Sequence
 
 from voxdet_jax import __version__, commands
 
-USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError, KeyError)
+USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError, KeyError,
+               PermissionError)  # fmt: skip
 # libraries whose Python warnings are hidden without --verbose (voxdet_jax's own are never filtered)
 QUIET_LIBRARIES = ("absl", "chex", "etils", "flax", "grain", "jax", "jaxlib", "optax", "orbax", "tensorstore")
 

@@ -22,6 +22,34 @@ def _umask() -> int:
     return mask
 
 
+def check_writable_dir(path: str | os.PathLike, what: str = "output folder") -> Path:
+    """Check, before any expensive work, that files can be created in the folder ``path`` (made later if missing).
+
+    Probes the folder itself or, when it does not exist yet, its nearest existing parent (where ``mkdir -p``
+    would start) by creating and removing a temporary file there: that is what the later writes need, and
+    unlike ``os.access`` it also sees read-only mounts and holds for root. Raises ``NotADirectoryError`` when
+    ``path`` or a parent is a file and ``PermissionError`` (one line, naming the folder) when it cannot be
+    written. Nothing is left behind.
+    """
+    p = Path(path)
+    probe = p
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        where = "" if probe == p else f" ({str(probe)!r} is a file)"
+        raise NotADirectoryError(f"{what} {str(p)!r}: expected a directory, got a file{where}")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".voxdet-write-check.", dir=probe)
+    except OSError as err:
+        where = "" if probe == p else f" (its parent {str(probe)!r} is not writable, so it cannot be created)"
+        raise PermissionError(f"{what} {str(p)!r} is not writable{where}: {err.strerror or err}") from None
+    os.close(fd)
+    os.unlink(tmp)
+    return p
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, rename).
 

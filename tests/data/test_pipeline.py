@@ -189,12 +189,14 @@ def test_semantickitti_source_with_and_without_cache(tmp_path):
 def test_corrupted_inputs_raise_naming_the_file(tmp_path):
     layout = _write_tree(tmp_path / "ds")
     cfg = small_config(shuffle=False, num_epochs=1, batch_size=1)
-    # truncated velodyne .bin
+    src = P.SemanticKittiSource(tmp_path / "ds", "val", grid_shape=SMALL)  # built while the files are good
+    # truncated velodyne .bin: refused when read, and when a source is built (every frame checked by stat)
     vp = layout.velodyne_path("08", 5)
     vp.write_bytes(vp.read_bytes()[:-3])
-    src = P.SemanticKittiSource(tmp_path / "ds", "val", grid_shape=SMALL)
     with pytest.raises(ValueError, match=r"000005\.bin.*multiple of 16"):
         list(P.InputPipeline(src, cfg))
+    with pytest.raises(ValueError, match=r"000005\.bin.*multiple of 16"):
+        P.SemanticKittiSource(tmp_path / "ds", "val", grid_shape=SMALL)
     # wrong-size .label
     lp = layout.voxel_path("08", 10, "label")
     lp.write_bytes(lp.read_bytes() + b"\0\0")

@@ -11,9 +11,6 @@ from pathlib import Path
 
 __all__ = ["check_dataset", "check_input_file", "check_output_dir", "check_run_data", "warn"]
 
-# a velodyne row: x, y, z, remission as float32
-_POINT_BYTES = 16
-
 
 def warn(command: str, message: str) -> None:
     print(f"voxdet-jax {command}: warning: {message}", file=sys.stderr)
@@ -30,7 +27,10 @@ def check_input_file(path: str, arg: str) -> Path:
 
 
 def check_output_dir(path: str, arg: str) -> Path:
-    """An output folder may be missing (it is created) or a directory, never a file."""
+    """An output folder may be missing (it is created) or a directory, never a file, and must be writable
+    (:func:`voxdet_jax.io_utils.check_writable_dir`: a probe file in it, or in its nearest existing parent)."""
+    from voxdet_jax.io_utils import check_writable_dir
+
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise NotADirectoryError(f"{arg} {str(p)!r}: expected a directory, got a file")
@@ -39,18 +39,21 @@ def check_output_dir(path: str, arg: str) -> Path:
             if not parent.is_dir():
                 raise NotADirectoryError(f"{arg} {str(p)!r}: {str(parent)!r} is a file, not a directory")
             break
-    return p
+    return check_writable_dir(p, arg)
 
 
-def check_dataset(root: str, splits: dict[str, str], grid, command: str, arg: str = "--data") -> dict[str, int]:
+def check_dataset(
+    root: str, splits: dict[str, str], grid, command: str, arg: str = "--data", *, labels: bool = True
+) -> dict[str, int]:
     """Check a SemanticKITTI-layout tree for the given splits (``{"train": "train", "val": "08"}``) by stat only.
 
     Errors (one line, naming ``arg``): the folder or its ``sequences/`` is missing, a split has no sequence or no
-    frame, a frame's ``voxels/NNNNNN.label``, ``voxels/NNNNNN.invalid`` or ``velodyne/NNNNNN.bin`` is missing or
-    has the wrong size. Warnings
-    (:func:`warn`, the count and the first file): empty velodyne scans (they train on no points) and
-    ``voxels/NNNNNN.bin`` files of the wrong size (input occupancy: the LiDAR model does not read them, but they
-    list the frames). Returns the frame count per split.
+    frame, a frame's ``voxels/NNNNNN.label`` or ``voxels/NNNNNN.invalid`` (only with ``labels``: ``predict``
+    reads none) or ``velodyne/NNNNNN.bin`` is missing or has the wrong size
+    (:meth:`~voxdet_jax.data.semantickitti.SemanticKittiLayout.check_frames`). Warnings (:func:`warn`, the count
+    and the first file): empty velodyne scans (they train on no points) and ``voxels/NNNNNN.bin`` files of the
+    wrong size (input occupancy: the LiDAR model does not read them, but they list the frames). Returns the frame
+    count per split.
     """
     from voxdet_jax.data.semantickitti import SemanticKittiLayout
 
@@ -61,7 +64,6 @@ def check_dataset(root: str, splits: dict[str, str], grid, command: str, arg: st
     if not (r / "sequences").is_dir():
         raise FileNotFoundError(f"{arg} {root!r}: no sequences/ folder (expected ROOT/sequences/SS/voxels/...)")
     x, y, z = grid
-    label_bytes, bit_bytes = x * y * z * 2, x * y * z // 8
     layout = SemanticKittiLayout(r, grid_shape=grid)
     counts = {}
     empty_scans: list[Path] = []
@@ -74,48 +76,28 @@ def check_dataset(root: str, splits: dict[str, str], grid, command: str, arg: st
             raise FileNotFoundError(f"{arg} {root!r}: {name} split {split!r}: {err}") from None
         if not frames:
             raise FileNotFoundError(f"{arg} {root!r}: {name} split {split!r} has no frame (no voxels/NNNNNN.bin)")
-        for seq, frame in frames:
-            label = layout.voxel_path(seq, frame, "label")
-            if not label.is_file():
-                raise FileNotFoundError(f"{arg} {root!r}: label file {str(label)!r} missing")
-            if label.stat().st_size != label_bytes:
-                raise ValueError(
-                    f"{arg} {root!r}: {str(label)!r} has {label.stat().st_size} bytes, expected {label_bytes} "
-                    f"(uint16 per voxel of a {x}x{y}x{z} grid): truncated or another grid"
-                )
-            invalid = layout.voxel_path(seq, frame, "invalid")
-            if not invalid.is_file() or invalid.stat().st_size != bit_bytes:
-                what = "missing" if not invalid.is_file() else f"{invalid.stat().st_size} bytes, expected {bit_bytes}"
-                raise ValueError(f"{arg} {root!r}: {str(invalid)!r} {what} (1 bit per voxel of a {x}x{y}x{z} grid)")
-            scan = layout.velodyne_path(seq, frame)
-            if not scan.is_file():
-                raise FileNotFoundError(f"{arg} {root!r}: velodyne scan {str(scan)!r} missing")
-            size = scan.stat().st_size
-            if size % _POINT_BYTES:
-                raise ValueError(
-                    f"{arg} {root!r}: {str(scan)!r} has {size} bytes, not a multiple of {_POINT_BYTES} "
-                    "(float32 x, y, z, remission): truncated"
-                )
-            if size == 0:
-                empty_scans.append(scan)
-            occ = layout.voxel_path(seq, frame, "bin")
-            if occ.stat().st_size != bit_bytes:
-                bad_bits.append(occ)
+        try:
+            found = layout.check_frames(frames, labels=labels)
+        except (FileNotFoundError, ValueError) as err:
+            raise type(err)(f"{arg} {root!r}: {err}") from None
+        empty_scans += found["empty_scans"]
+        bad_bits += found["bad_occupancy"]
         counts[name] = len(frames)
     if empty_scans:
         warn(command, f"{len(empty_scans)} empty velodyne scan(s) (0 points; those frames train on no input), "
                       f"first {str(empty_scans[0])!r}")  # fmt: skip
     if bad_bits:
-        warn(command, f"{len(bad_bits)} voxels/*.bin file(s) not {bit_bytes} bytes (truncated input occupancy; the "
-                      f"LiDAR model does not read it, so training goes on), first {str(bad_bits[0])!r}")  # fmt: skip
+        warn(command, f"{len(bad_bits)} voxels/*.bin file(s) not {x * y * z // 8} bytes (truncated input occupancy; "
+                      f"the LiDAR model does not read it, so training goes on), first {str(bad_bits[0])!r}")  # fmt: skip
     return counts
 
 
-def check_run_data(exp, data: str | None, splits: dict[str, str], command: str) -> None:
+def check_run_data(exp, data: str | None, splits: dict[str, str], command: str, *, labels: bool = True) -> None:
     """:func:`check_dataset` of ``data`` (the ``--data`` flag) or else the experiment's ``data.root``, at the file
-    grid (the model's label grid times ``data.label_downsample``); nothing to check for synthetic data."""
+    grid (the model's label grid times ``data.label_downsample``); nothing to check for synthetic data. Without
+    ``labels`` the ground-truth files are not required (``predict``)."""
     root = data if data is not None else exp.data.root
     if root is None:
         return
     grid = tuple(s * exp.data.label_downsample for s in exp.model.label_shape)
-    check_dataset(root, splits, grid, command, "--data" if data is not None else "data.root")
+    check_dataset(root, splits, grid, command, "--data" if data is not None else "data.root", labels=labels)

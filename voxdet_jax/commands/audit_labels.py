@@ -33,7 +33,10 @@ def run(args: argparse.Namespace) -> int:
     seqs = [s.strip() for s in args.sequences.split(",") if s.strip()] if args.sequences else None
     if seqs is not None and not all(s.isdigit() for s in seqs):
         raise ValueError(f"--sequences: expected numbers like 00,08, got {args.sequences!r}")
+    from voxdet_jax.commands._validate import check_output_dir
     from voxdet_jax.commands.render import _grid
+
+    check_output_dir(args.out, "--out")
 
     result = audit.audit_tree(args.root, sequences=seqs, max_frames=args.max_frames,
                               apply_invalid=not args.no_invalid, car_max=args.car_max,

@@ -105,6 +105,10 @@ class SemanticKittiSource:
       with_points: read ``velodyne/*.bin`` (False for label-only uses).
       with_labels: read targets (False for the test split, which has no ``.label``).
 
+    The files of every frame are checked by stat when the source is built
+    (:meth:`~voxdet_jax.data.semantickitti.SemanticKittiLayout.check_frames`): a missing or wrong-size one raises
+    ``FileNotFoundError`` / ``ValueError`` naming it, before any record is read.
+
     Records: ``labels`` uint8 ``grid_shape`` (remap + invalid -> 255), ``points`` float32 ``(N, 4)``,
     ``index``, ``sequence``, ``frame_id``.
     """
@@ -122,6 +126,8 @@ class SemanticKittiSource:
     ) -> None:
         self.layout = SemanticKittiLayout(root, grid_shape=grid_shape, labelset=labelset)
         _init_frames(self, root, split, cache_dir, with_points, with_labels)
+        # every frame's files by stat now, so a missing or truncated one fails here, before a run writes anything
+        self.layout.check_frames(self.frames, labels=with_labels and self.cache is None, points=with_points)
 
     def __len__(self) -> int:
         return len(self.frames)
