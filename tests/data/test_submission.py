@@ -98,3 +98,30 @@ def test_submission_missing_prediction_and_bad_zips(tmp_path):
         zf.writestr("sequences/11/predictions/000010.label", b"\0" * 512)
     with pytest.raises(ValueError, match=r"000000\.label' should have 256 labels, found 5.*unneeded.*000010"):
         sub.validate_submission_zip(wrong, data, sequences=["11"])
+
+
+def test_synth_test_sequences_hold_no_ground_truth_and_their_zip_validates(tmp_path):
+    """`synth` writes the test sequences 11..21 as the public test set has them (voxels/*.bin, velodyne): the
+    official validator counts every entry of voxels/ as a needed prediction, so a .label/.invalid/.occluded
+    there made it reject the zip ("unneeded predictions") while this validator accepted it."""
+    from voxdet_jax.data.synthetic import write_sequences
+
+    grid = (32, 32, 16)
+    spec = ",".join(f"{s}:1" for s in sub.TEST_SEQUENCES) + ",08:1"
+    write_sequences(tmp_path / "ds", spec, progress=False, grid_shape=grid, num_scan_positions=1, faults=True)
+    seq = tmp_path / "ds" / "sequences"
+    assert sorted(p.name for p in (seq / "11" / "voxels").iterdir()) == ["000000.bin"]
+    assert (seq / "11" / "velodyne" / "000000.bin").stat().st_size > 0
+    assert {p.suffix for p in (seq / "08" / "voxels").iterdir()} == {".bin", ".label", ".invalid", ".occluded", ".npz"}
+    for s in sub.TEST_SEQUENCES:
+        sub.write_prediction(tmp_path / "pred", s, 0, np.zeros(grid, np.uint8), grid_shape=grid)
+    z = sub.make_submission_zip(tmp_path / "pred", tmp_path / "s.zip", dataset_root=tmp_path / "ds")
+    assert sub.validate_submission_zip(z, tmp_path / "ds") == len(sub.TEST_SEQUENCES)
+    # the same zip against a tree whose test sequences hold ground truth is rejected, as officially
+    sk.SemanticKittiLayout(tmp_path / "ds", grid_shape=grid).write_frame(
+        "11", 0, raw_label=np.zeros(grid, np.uint16), invalid=np.zeros(grid)
+    )
+    with pytest.raises(ValueError, match=r"unneeded predictions: 11 files for 13 needed names"):
+        sub.validate_submission_zip(z, tmp_path / "ds")
+    with pytest.raises(ValueError, match=r"11/voxels' holds 2 entries besides the \.bin files"):
+        sub.make_submission_zip(tmp_path / "pred", tmp_path / "t.zip", dataset_root=tmp_path / "ds")

@@ -104,13 +104,30 @@ def test_evaluate_and_predict_cli(full_run, tmp_path, capsys):
     assert scores["miou"] == pytest.approx(report["end"]["miou"]) and scores["step"] == 4
     out = tmp_path / "pred"
     assert main(["predict", "--ckpt", str(work), "--out", str(out), "--submission"]) == 0
-    assert "predict: 100%" in capsys.readouterr().err  # the bar knows its total
+    err = capsys.readouterr().err
+    assert "predict: 100%" in err  # the bar knows its total
+    assert "warning: --submission" in err and "will reject submission.zip" in err  # 08 is not the test split
     files = sorted((out / "sequences" / "08" / "predictions").glob("*.label"))
     assert [f.name for f in files] == ["000000.label"]
     grid = tuple(s * cfg.data.label_downsample for s in cfg.model.label_shape)
     pred = read_prediction(files[0], SEMANTIC_KITTI, grid_shape=grid)
     assert pred.shape == grid and pred.max() < 20
     assert (out / "submission.zip").stat().st_size > 0
+
+    # the test sequences named explicitly, holding no ground truth (voxels/*.bin and velodyne only)
+    from voxdet_jax.data.semantickitti import SemanticKittiLayout
+    from voxdet_jax.data.submission import TEST_SEQUENCES, validate_submission_zip
+
+    layout = SemanticKittiLayout(tmp_path / "test_set", grid_shape=grid)
+    for s in TEST_SEQUENCES:
+        layout.write_frame(s, 0, occupancy=np.zeros(grid), points=np.array([[3.0, 0.5, 0.0, 0.4]], np.float32))
+    out = tmp_path / "pred_test"
+    argv = ["predict", "--ckpt", str(work), "--which", "latest", "--data", str(layout.root), "--out", str(out),
+            "--split", ",".join(TEST_SEQUENCES), "--submission"]  # fmt: skip
+    assert main(argv) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert len(list(out.glob("sequences/*/predictions/000000.label"))) == len(TEST_SEQUENCES)
+    assert validate_submission_zip(out / "submission.zip", layout.root) == len(TEST_SEQUENCES)
 
 
 def test_incompatible_workdir_is_refused_without_writing(full_run):

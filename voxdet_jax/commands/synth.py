@@ -12,7 +12,8 @@ HELP = "write a synthetic street-scene benchmark in the SemanticKITTI layout (vo
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output root (gets sequences/SS/...); built atomically")
     p.add_argument("--sequences", default="00:8,08:2",
-                   help="sequences and labelled frame counts, 'SS:N,...' (default 00:8,08:2)")  # fmt: skip
+                   help="sequences and frame counts, 'SS:N,...' (default 00:8,08:2); test sequences 11-21 get no "
+                        "ground truth, like the public test set (voxels/*.bin and velodyne only)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--faults", action="store_true",
                    help="inject label faults (car smears, isolated voxels); masks in voxels/NNNNNN.faults.npz")  # fmt: skip

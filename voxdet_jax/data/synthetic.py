@@ -47,7 +47,6 @@ import math
 import os
 import time
 from collections.abc import Iterable
-from pathlib import Path
 
 import numpy as np
 
@@ -1047,11 +1046,15 @@ def nominal_poses(num_scans: int, step: float = 1.0) -> np.ndarray:
     return poses
 
 
-def save_frame(layout, seq: str, frame: str, scene: SyntheticScene, faults: bool) -> None:
+def save_frame(layout, seq: str, frame: str, scene: SyntheticScene, faults: bool, *, ground_truth: bool = True) -> None:
     """Write one frame through the official writers (``semantickitti.SemanticKittiLayout.write_frame``):
     ``voxels/FRAME.{bin,label,invalid,occluded}``, ``velodyne/FRAME.bin``, and with ``faults`` the side file
     ``voxels/FRAME.faults.npz`` (bool ``smear``, ``isolated`` of shape ``(X, Y, Z)``). ``.label`` holds raw ids
-    (learning_map_inv) of ``scene.labels_annotated``."""
+    (learning_map_inv) of ``scene.labels_annotated``. Without ``ground_truth`` only ``voxels/FRAME.bin`` and
+    the velodyne scan are written (what a test sequence of the public dataset holds)."""
+    if not ground_truth:
+        layout.write_frame(seq, frame, occupancy=scene.occupancy, points=scene.points)
+        return
     layout.write_frame(
         seq,
         frame,
@@ -1086,7 +1089,10 @@ def write_sequences(
     of the annotation (truth + faults, invalid not applied, like the real files); ``.bin``/``.invalid``/
     ``.occluded`` are bit-packed, first voxel in the MSB (spec §1.3); ``velodyne`` exists only for the labelled
     scans; ``poses.txt`` has one nominal line per scan ``0 .. 5*(N-1)``. Frame ``f`` of sequence ``SS`` is
-    ``generate_scene(frame_seed(seed, SS, f))``, so trees are reproducible frame by frame.
+    ``generate_scene(frame_seed(seed, SS, f))``, so trees are reproducible frame by frame. The test sequences
+    11..21 (``semantickitti.SPLITS["test"]``) get what the public test set holds: ``voxels/NNNNNN.bin``,
+    ``velodyne``, ``calib.txt`` and ``poses.txt``, no ground truth (no ``.label``/``.invalid``/``.occluded``/
+    ``.faults.npz``), so ``predict --submission`` on them writes a zip the official validator accepts.
 
     Args:
       out_dir: output root (built in a temporary sibling and renamed, ``io_utils.atomic_directory``).
@@ -1100,7 +1106,7 @@ def write_sequences(
     """
     from tqdm.auto import tqdm
 
-    from voxdet_jax.data.semantickitti import SemanticKittiLayout, write_calib, write_poses
+    from voxdet_jax.data.semantickitti import SPLITS, SemanticKittiLayout, write_calib, write_poses
     from voxdet_jax.io_utils import atomic_directory
 
     seqs = parse_sequence_spec(spec)
@@ -1117,22 +1123,21 @@ def write_sequences(
                 t0 = time.perf_counter()
                 scene = generate_scene(frame_seed(seed, name, f), faults=faults, **scene_kwargs)
                 gen_time += time.perf_counter() - t0
-                save_frame(layout, name, f"{5 * f:06d}", scene, faults)
+                save_frame(layout, name, f"{5 * f:06d}", scene, faults, ground_truth=name not in SPLITS["test"])
                 bar.update(1)
         bar.close()
     return {"frames": total, "seconds_per_scene": gen_time / max(1, total), "out": str(out_dir)}
 
 
 def load_fault_masks(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Read a ``voxels/NNNNNN.faults.npz`` side file -> ``{"smear": bool (X,Y,Z), "isolated": ...}``."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"fault mask file {str(path)!r} not found")
-    with np.load(path, allow_pickle=False) as z:
-        missing = [k for k in FAULT_NAMES if k not in z.files]
-        if missing:
-            raise ValueError(f"{path}: missing fault masks {missing}")
-        return {k: z[k].astype(bool) for k in FAULT_NAMES}
+    """Read a ``voxels/NNNNNN.faults.npz`` side file -> ``{"smear": bool (X,Y,Z), "isolated": ...}``.
+
+    A missing mask, an unreadable archive or one holding Python objects (refused for safety) raise ``ValueError``
+    naming the file (:func:`voxdet_jax.data.npfile.load_npz`)."""
+    from voxdet_jax.data.npfile import load_npz
+
+    masks = load_npz(path, "fault mask", keys=FAULT_NAMES)
+    return {k: v.astype(bool) for k, v in masks.items()}
 
 
 def iter_scenes(seeds: Iterable[int], **kwargs):

@@ -81,9 +81,7 @@ def _source(cfg, *, train: bool):
         fn = SceneList(seed, count, grid, "train" if train else "val")
         return pl.GeneratorSource(fn, count, name=repr(fn))
     split = cfg.data.train_split if train else cfg.data.val_split
-    if "," in split:
-        split = [s.strip() for s in split.split(",")]
-    return pl.SemanticKittiSource(cfg.data.root, split, grid_shape=file_grid(cfg))
+    return pl.SemanticKittiSource(cfg.data.root, _split(split), grid_shape=file_grid(cfg))
 
 
 class TrainData:
@@ -149,13 +147,26 @@ def points_occupancy(batch: dict, label_shape, cfg) -> np.ndarray:
     return out
 
 
+def _split(split: str):
+    return [s.strip() for s in split.split(",")] if "," in split else split
+
+
 def prediction_batches(cfg):
-    """Batches (batch 1, in order) of the ``val_split`` to predict; labels are not required (test split)."""
+    """Batches (batch 1, in order) of the ``val_split`` to predict. No ground truth is read, whatever the split
+    (a test split has none; the ``labels`` of the batches are zeros), so only ``voxels/*.bin`` (the frame list)
+    and the velodyne scans need to exist."""
     if cfg.data.root is None:
         return val_batches(cfg)
-    split = cfg.data.val_split
-    if "," in split:
-        split = [s.strip() for s in split.split(",")]
-    has_labels = split != "test"
-    src = pl.SemanticKittiSource(cfg.data.root, split, grid_shape=file_grid(cfg), with_labels=has_labels)
+    src = pl.SemanticKittiSource(cfg.data.root, _split(cfg.data.val_split), grid_shape=file_grid(cfg),
+                                 with_labels=False)  # fmt: skip
     return pl.InputPipeline(src, pipeline_config(cfg, train=False))
+
+
+def prediction_sequences(cfg) -> list[str]:
+    """The sequences :func:`prediction_batches` covers (``["08"]`` for the built-in synthetic scenes)."""
+    if cfg.data.root is None:
+        return ["08"]
+    from voxdet_jax.data.semantickitti import SemanticKittiLayout
+
+    frames = SemanticKittiLayout(cfg.data.root, grid_shape=file_grid(cfg)).frame_list(_split(cfg.data.val_split))
+    return sorted({s for s, _ in frames})

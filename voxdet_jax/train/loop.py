@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 from voxdet_jax import losses, metrics
 from voxdet_jax.configs import ExperimentConfig
 from voxdet_jax.data import labels as label_tables
-from voxdet_jax.io_utils import atomic_write_text
+from voxdet_jax.io_utils import atomic_write_text, check_writable_dir
 from voxdet_jax.models import build_model
 from voxdet_jax.train import checkpoint as ckpt_lib
 from voxdet_jax.train import data as data_lib
@@ -96,6 +96,15 @@ def build_run(cfg: ExperimentConfig, devices=None, *, abstract: bool = False) ->
     )
 
 
+def workdir_config(workdir: str | Path, data: dict | None = None) -> ExperimentConfig:
+    """The :class:`ExperimentConfig` of a work directory's ``config.json``, with ``data`` overriding ``cfg.data``
+    fields (e.g. ``{"root": ..., "val_split": ...}``); reads one small file."""
+    cfg = ExperimentConfig.from_dict(ckpt_lib.read_config(Path(workdir)))
+    if data:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **data))
+    return cfg
+
+
 def restore_from_workdir(
     workdir: str | Path, which: str = "best", *, data: dict | None = None, devices=None
 ) -> tuple[Run, dict, str]:
@@ -113,9 +122,7 @@ def restore_from_workdir(
     if which not in ("best", "latest"):
         raise ValueError(f"which: expected 'best' or 'latest', got {which!r}")
     workdir = Path(workdir)
-    cfg = ExperimentConfig.from_dict(ckpt_lib.read_config(workdir))
-    if data:
-        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **data))
+    cfg = workdir_config(workdir, data)
     run = build_run(cfg, devices, abstract=True)
     ckpt = ckpt_lib.Checkpointer(workdir, keep=cfg.train.keep_checkpoints, read_only=True)
     try:
@@ -421,8 +428,9 @@ def train(
     """
     workdir = Path(workdir)
     is_main = jax.process_index() == 0
+    check_writable_dir(workdir, "workdir")
     _check_workdir(workdir, cfg)
-    # Data first: a bad --data fails here, before anything is written.
+    # Data first: a missing or truncated file fails here (every frame checked by stat), before anything is written.
     train_data = data_lib.train_iterator(cfg)
     val_batches = data_lib.val_batches(cfg)
     run = build_run(cfg)
@@ -467,12 +475,14 @@ def run_lr(run: Run, step: int) -> float:
 
 
 def evaluate(workdir: str | Path, *, data_root: str | None = None, which: str = "best", progress: bool = True) -> dict:
-    """Evaluate a work directory's checkpoint (``best`` or ``latest``) on the validation split."""
-    run, meta, which = restore_from_workdir(
-        workdir, which, data=None if data_root is None else {"root": str(data_root)}
-    )
+    """Evaluate a work directory's checkpoint (``best`` or ``latest``) on the validation split.
+
+    The validation data is read first (a bad file fails, naming it, before the model is restored)."""
+    data = None if data_root is None else {"root": str(data_root)}
+    batches = data_lib.val_batches(workdir_config(workdir, data))
+    run, meta, which = restore_from_workdir(workdir, which, data=data)
     class_names = label_tables.get_labelset(data_lib.labelset_name(run.cfg)).class_names
-    cm, _ = run_evaluation(run, data_lib.val_batches(run.cfg), progress=progress)
+    cm, _ = run_evaluation(run, batches, progress=progress)
     scores = _scores(cm, class_names)
     scores["step"] = int(meta["step"])
     _print_scores(f"{which} checkpoint (step {meta['step']})", scores)
@@ -493,16 +503,24 @@ def predict(
 
     Predictions of presets on a downsampled label grid are upsampled by voxel repetition to the file grid.
     Without ``data_root`` the run's own data is used (the synthetic validation scenes are written as sequence
-    ``08``, frames ``000000, 000005, ...``). With ``submission`` a CodaLab zip ``OUT/submission.zip`` is built
-    (checked against the dataset's ``voxels/*.bin`` when a real data root is given).
+    ``08``, frames ``000000, 000005, ...``). No ground truth is read (a test split has none). With ``submission``
+    a CodaLab zip ``OUT/submission.zip`` is built (checked against the dataset's ``voxels/*.bin`` when a real data
+    root is given; only a prediction of all the test sequences 11..21 can pass the official validator).
+
+    Before the model is restored: ``OUT`` must be writable, the split's frames must exist and, for a submission,
+    the voxel folders of the predicted test sequences must be ones the validator accepts
+    (:func:`voxdet_jax.data.submission.check_submission_dataset`).
     """
     from voxdet_jax.data import submission as sub
 
-    out = Path(out)
+    out = check_writable_dir(out, "out")
     repl = {k: str(v) for k, v in (("root", data_root), ("val_split", split)) if v is not None}
-    run, _, _ = restore_from_workdir(workdir, which, data=repl)
-    cfg = run.cfg
+    cfg = workdir_config(workdir, repl)
     pipe = data_lib.prediction_batches(cfg)
+    if submission and cfg.data.root is not None:
+        test = [s for s in data_lib.prediction_sequences(cfg) if s in sub.TEST_SEQUENCES]
+        sub.check_submission_dataset(cfg.data.root, test)
+    run, _, _ = restore_from_workdir(workdir, which, data=repl)
     f = cfg.data.label_downsample
     sequences = set()
     for batch in tqdm(pipe, desc="predict", total=len(pipe), disable=not progress):
