@@ -309,6 +309,9 @@ CASES: list[Case] = [
          call=lambda bad, tmp: _lidar().preprocess_points(np.zeros((5, 3), np.float32), max_points=4)),
     Case("render-labels-shape", lambda t: t, "labels: expected shape (X, Y, Z)", names="labels",
          call=lambda bad, tmp: _render().render_bev(np.zeros((4, 4), np.uint8))),
+    Case("render-labels-out-of-range", lambda t: t, "got values in [-1, 300]", names="pred",
+         call=lambda bad, tmp: _render().error_volume(np.zeros(G, np.int32), np.r_[-1, 300, np.zeros(510, int)]
+                                                      .reshape(G))),
     # voxdet_jax.porting readers
     Case("porting-state-dict-pickle", _evil_ckpt, "refuses for safety",
          call=_lib(lambda p: _checkpoints().read_state_dict(p))),

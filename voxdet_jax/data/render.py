@@ -37,6 +37,11 @@ def _check_labels(labels, name="labels") -> np.ndarray:
         raise ValueError(f"{name}: expected shape (X, Y, Z), got {labels.shape}")
     if not np.issubdtype(labels.dtype, np.integer):
         raise ValueError(f"{name}: expected an integer array of learning ids, got dtype {labels.dtype}")
+    if labels.size == 0:
+        raise ValueError(f"{name}: empty volume of shape {labels.shape}")
+    lo, hi = int(labels.min()), int(labels.max())
+    if lo < 0 or hi > 255:  # never clipped into range: such values are not labels
+        raise ValueError(f"{name}: expected learning ids (255 = ignore), got values in [{lo}, {hi}]")
     return labels
 
 
