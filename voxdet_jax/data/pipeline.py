@@ -113,6 +113,10 @@ class SemanticKittiSource:
         warning naming the file) or ``"error"`` (such a file raises ``ValueError``);
         :func:`voxdet_jax.data.semantickitti.finite_points`.
 
+    The files of every frame are checked by stat when the source is built
+    (:meth:`~voxdet_jax.data.semantickitti.SemanticKittiLayout.check_frames`): a missing or wrong-size one raises
+    ``FileNotFoundError`` / ``ValueError`` naming it, before any record is read.
+
     Records: ``labels`` uint8 ``grid_shape`` (remap + invalid -> 255), ``points`` float32 ``(N, 4)``,
     ``index``, ``sequence``, ``frame_id``.
     """
@@ -133,6 +137,8 @@ class SemanticKittiSource:
         self.layout = SemanticKittiLayout(root, grid_shape=grid_shape, labelset=labelset)
         self.nonfinite_points = nonfinite_points
         _init_frames(self, root, split, cache_dir, with_points, with_labels)
+        # every frame's files by stat now, so a missing or truncated one fails here, before a run writes anything
+        self.layout.check_frames(self.frames, labels=with_labels and self.cache is None, points=with_points)
 
     def __len__(self) -> int:
         return len(self.frames)
