@@ -253,3 +253,63 @@ def test_kitti360_source(tmp_path):
     assert (pre[0]["labels"] == 7).all() and "points" not in pre[0]
     with pytest.raises(ValueError, match="cache_dir"):
         P.Kitti360Source(tmp_path, "test", grid_shape=grid, label_root=tmp_path / "labels", cache_dir=tmp_path / "c")
+
+
+_ORPHAN_SCRIPT = """
+import time
+import numpy as np
+from voxdet_jax.data import pipeline as P
+
+def scene(index):
+    return {"labels": np.zeros((16, 16, 8), np.uint8), "points": np.zeros((8, 4), np.float32)}
+
+cfg = P.PipelineConfig(batch_size=1, max_points=8, point_cloud_range=%r, occ_size=(16, 16, 8), worker_count=2,
+                       read_threads=1, prefetch_buffer_size=1)
+pipe = P.InputPipeline(P.GeneratorSource(scene, 4, name="zeros"), cfg)
+next(pipe)
+print("ready", flush=True)
+time.sleep(600)
+"""
+
+
+def test_workers_exit_when_the_parent_is_killed(tmp_path):
+    """``kill -9`` of a process iterating a pipeline with 2 workers: the workers (and multiprocessing's resource
+    tracker, which exits once no process holds its pipe) are gone within seconds instead of running on."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    psutil = pytest.importorskip("psutil")
+    (tmp_path / "jax").mkdir()  # no JAX in these processes (grain would load it): starts in ~1 s instead of ~7
+    (tmp_path / "jax" / "__init__.py").write_text("raise ImportError('jax is blocked in this test')\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), *sys.path]))
+
+    def gone(p) -> bool:
+        try:
+            return p.status() == psutil.STATUS_ZOMBIE  # exited, not yet reaped by init
+        except psutil.NoSuchProcess:
+            return True
+
+    with open(tmp_path / "stderr.txt", "w") as err:
+        proc = subprocess.Popen([sys.executable, "-c", _ORPHAN_SCRIPT % (SMALL_PCR,)], stdout=subprocess.PIPE,
+                                stderr=err, env=env, text=True)  # fmt: skip
+    children = []
+    try:
+        assert proc.stdout.readline().strip() == "ready", (tmp_path / "stderr.txt").read_text()
+        children = psutil.Process(proc.pid).children(recursive=True)
+        assert len(children) >= 3, children  # 2 grain workers + the resource tracker
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + 10
+        while not all(map(gone, children)) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        alive = [p.pid for p in children if not gone(p)]
+        assert not alive, f"processes {alive} still run after their parent was killed"
+    finally:
+        proc.kill()
+        proc.wait(10)
+        for p in children:
+            if not gone(p):
+                p.kill()

@@ -35,6 +35,9 @@ Transforms (pure NumPy, in workers): label downsampling (LMSCNet rule, small pre
 fixed P (grain ``RandomMap``: the sampling rng is derived by grain from the seed and the record, so each record's
 content is deterministic and independent of worker count; batch composition does depend on ``worker_count``).
 
+Worker processes (``worker_count > 0``) exit as soon as the process that started them is gone, however it ended
+(``kill -9`` included): grain's workers otherwise wait for a stop event that a killed parent never sets.
+
 Resumption: ``state = pipe.iterator_state()`` (a JSON-able dict holding grain's iterator state) and
 ``pipe.restore(state)`` continue exactly where the saved iterator was. Grain refuses a state saved with a
 different sampler or source ``repr``.
@@ -45,7 +48,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import multiprocessing
 import os
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -346,9 +351,43 @@ class _PreprocessPoints(grain.transforms.RandomMap):
         return el
 
 
+_watching_parent = False
+_watch_lock = threading.Lock()
+
+
+def exit_with_parent() -> None:
+    """In a ``multiprocessing`` child: end this process (``os._exit(1)``) as soon as its parent process is gone.
+
+    A daemon thread waits on the parent's sentinel (a pipe the parent holds open while it lives, so a ``kill -9``
+    of the parent wakes it too; a parent already gone ends the process at once). Idempotent; does nothing in a
+    process that multiprocessing did not start.
+    """
+    global _watching_parent
+    parent = multiprocessing.parent_process()
+    with _watch_lock:
+        if _watching_parent or parent is None:
+            return
+        _watching_parent = True
+
+    def watch() -> None:
+        parent.join()  # returns once the parent has exited
+        os._exit(1)
+
+    threading.Thread(target=watch, name="voxdet-exit-with-parent", daemon=True).start()
+
+
+class _ExitWithParent(grain.transforms.Map):
+    """First operation of a pipeline with workers (operations run in the workers): :func:`exit_with_parent`."""
+
+    def map(self, element: dict) -> dict:
+        exit_with_parent()
+        return element
+
+
 def make_operations(config: PipelineConfig) -> list:
-    """The grain operations of the pipeline: labels, points, then ``Batch``."""
+    """The grain operations of the pipeline: (with workers) exit with the parent, labels, points, then ``Batch``."""
     return [
+        *([_ExitWithParent()] if config.worker_count > 0 else []),
         _PrepareLabels(config),
         _PreprocessPoints(config),
         grain.transforms.Batch(config.batch_size, drop_remainder=config.drop_remainder),
