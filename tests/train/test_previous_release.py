@@ -1,6 +1,6 @@
 """A work directory written by the previous release (tests/assets/previous_release, see its README) restores with
 today's code: its config.json (no ``model.kind``, ``data.gt_refine``) and its orbax checkpoint give the same model
-outputs as the old code did."""
+outputs as the old code did (unverified, with a warning: it has no checksums)."""
 
 from __future__ import annotations
 
@@ -26,10 +26,12 @@ def test_config_json_loads_with_its_old_keys():
 
 def test_checkpoint_restores_to_the_same_outputs(tmp_path):
     from voxdet_jax.porting.convert import load_workdir_model
+    from voxdet_jax.train.checkpoint import UnverifiedCheckpointWarning
 
     workdir = tmp_path / "workdir"
     shutil.copytree(ASSET / "workdir", workdir)  # the asset stays untouched whatever restore writes
-    model, exp, meta = load_workdir_model(workdir, which="latest")
+    with pytest.warns(UnverifiedCheckpointWarning, match="step 0 .* no recorded checksums.* restored unverified"):
+        model, exp, meta = load_workdir_model(workdir, which="latest")  # written before checksums were recorded
     assert exp.name == "old_release_tiny" and int(meta["step"]) == 0
     ref = np.load(ASSET / "reference.npz")
     out = model(jnp.asarray(ref["points"]), jnp.asarray(ref["grid_ind"]))
