@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +56,12 @@ def full_run(tmp_path_factory):
     return cfg, work, report
 
 
+def _records(workdir: Path) -> list[dict]:
+    """``log.jsonl`` without its wall-clock fields."""
+    lines = (workdir / "log.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(r).items() if k not in ("time", "steps_per_s")} for r in lines]
+
+
 def test_resume_equals_uninterrupted_and_best_checkpoint(full_run, tmp_path, capsys):
     cfg, full, report = full_run
     split = tmp_path / "split"
@@ -62,12 +69,26 @@ def test_resume_equals_uninterrupted_and_best_checkpoint(full_run, tmp_path, cap
     out = capsys.readouterr().out
     assert "compiling eval step ... done in" in out and "compiling train step ... done in" in out
     assert [r["step"] for r in _log(split, "train")] == [1, 2]
+    # as if killed during step 3, after logging it and before its checkpoint: step 3 (and a torn line) is logged
+    # but the run resumes from checkpoint 2
+    step3 = [line for line in (full / "log.jsonl").read_text().splitlines() if json.loads(line)["step"] == 3]
+    with open(split / "log.jsonl", "a") as f:
+        f.write("\n".join(step3) + '\n{"step": 4, "kind": "tr')
     train(cfg, split, progress=False, render=False)
 
-    full_losses = [(r["step"], r["loss"]) for r in _log(full, "train")]
-    split_losses = [(r["step"], r["loss"]) for r in _log(split, "train")]
-    assert [s for s, _ in split_losses] == [1, 2, 3, 4]
-    np.testing.assert_allclose([v for _, v in split_losses], [v for _, v in full_losses], rtol=1e-5)
+    # the resumed run's log reads like the uninterrupted run's: each step once, the same values
+    full_log, split_log = _records(full), _records(split)
+    assert [(r["step"], r["kind"]) for r in split_log] == [(r["step"], r["kind"]) for r in full_log]
+    assert [(r["step"], r["kind"]) for r in split_log][:4] == [(0, "val"), (1, "train"), (1, "val"), (2, "train")]
+    for a, b in zip(full_log, split_log, strict=True):
+        assert a.keys() == b.keys()
+        keys = [k for k in a if k != "kind"]
+        np.testing.assert_allclose([b[k] for k in keys], [a[k] for k in keys], rtol=1e-5, atol=1e-6, err_msg=str(a))
+    # and so does its metrics.json: the step-0 and baseline scores of its first part are kept
+    full_metrics, split_metrics = (json.loads((w / "metrics.json").read_text()) for w in (full, split))
+    assert split_metrics.keys() == full_metrics.keys()
+    for key in ("start", "baseline_lidar_majority"):
+        assert split_metrics[key] == pytest.approx(full_metrics[key], nan_ok=True)
     step_a, pa = _params(full)
     step_b, pb = _params(split)
     assert step_a == step_b == 4
@@ -111,6 +132,25 @@ def test_evaluate_and_predict_cli(full_run, tmp_path, capsys):
     pred = read_prediction(files[0], SEMANTIC_KITTI, grid_shape=grid)
     assert pred.shape == grid and pred.max() < 20
     assert (out / "submission.zip").stat().st_size > 0
+
+
+def test_evaluate_refuses_a_corrupted_checkpoint(full_run, tmp_path, capsys):
+    """4 KiB flipped inside the checkpoint's largest data file: a one-line error naming the step, not scores."""
+    _, work, _ = full_run
+    bad = tmp_path / "bad"
+    shutil.copytree(work, bad, ignore=shutil.ignore_patterns("tb", "*.png"))
+    step_dir = bad / "checkpoints" / "latest" / "4"
+    f = max((p for p in (step_dir / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    data = bytearray(f.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 4096] = bytes(b ^ 0xFF for b in data[mid : mid + 4096])
+    f.write_bytes(bytes(data))
+    assert main(["evaluate", "--ckpt", str(bad), "--which", "latest", "--json"]) == 2
+    out = capsys.readouterr()
+    assert "{" not in out.out  # no scores
+    assert (
+        f"voxdet-jax evaluate: error: checkpoint step 4 in '{step_dir}' is corrupt" in out.err.strip().splitlines()[-1]
+    )
 
 
 def test_incompatible_workdir_is_refused_without_writing(full_run):

@@ -175,19 +175,39 @@ def lidar_majority_baseline(batches: Iterable[dict], train_counts: np.ndarray, c
 
 
 class _Logger:
-    """JSON lines (``log.jsonl``) plus TensorBoard scalars (``tb/``), written by process 0 only."""
+    """JSON lines (``log.jsonl``) plus TensorBoard scalars (``tb/``), written by process 0 only.
 
-    def __init__(self, workdir: Path, enabled: bool):
+    A run continuing from checkpoint ``start_step`` first drops what an interrupted earlier run logged after that
+    step (it is logged again), so a resumed run's logs read like an uninterrupted run's: ``log.jsonl`` keeps its
+    records of steps ``<= start_step`` (none for a fresh start, ``start_step == 0``, which logs step 0 again) and
+    TensorBoard hides the events of later steps (``purge_step``).
+    """
+
+    def __init__(self, workdir: Path, enabled: bool, start_step: int = 0):
         self.enabled = enabled
         self.path = workdir / "log.jsonl"
         self.tb = None
         if enabled:
+            self._keep_through(start_step if start_step > 0 else -1)
             try:
                 from tensorboardX import SummaryWriter
 
-                self.tb = SummaryWriter(str(workdir / "tb"))
+                self.tb = SummaryWriter(str(workdir / "tb"), purge_step=start_step + 1 if start_step > 0 else 0)
             except Exception as err:  # TensorBoard is optional at runtime
                 print(f"tensorboardX unavailable ({err}); logging JSON lines only")
+
+    def _keep_through(self, step: int) -> None:
+        """Rewrite ``log.jsonl`` (atomically) with its records of steps ``<= step``; a torn last line goes too."""
+        if not self.path.exists():
+            return
+        kept = []
+        for line in self.path.read_text().splitlines():
+            try:
+                if int(json.loads(line)["step"]) <= step:
+                    kept.append(line + "\n")
+            except (ValueError, KeyError, TypeError):  # a line cut short by a kill
+                continue
+        atomic_write_text(self.path, "".join(kept))
 
     def log(self, step: int, kind: str, values: dict) -> None:
         if not self.enabled:
@@ -284,14 +304,15 @@ def _check_workdir(workdir: Path, cfg: ExperimentConfig) -> None:
             )
 
 
-def _resume(run: Run, ckpt: ckpt_lib.Checkpointer, train_data, workdir: Path) -> int:
-    """Restore the latest checkpoint into ``run`` and ``train_data``; the step to continue from (0: none)."""
+def _resume(run: Run, ckpt: ckpt_lib.Checkpointer, train_data, workdir: Path) -> tuple[int, dict]:
+    """Restore the latest checkpoint into ``run`` and ``train_data``: the step to continue from (0: none) and the
+    checkpoint's ``meta``."""
     if ckpt.latest_step() is None:
-        return 0
+        return 0, {}
     run.state, data_state, meta = ckpt.restore(ckpt_lib.abstract_like(run.state))
     train_data.restore(data_state)
     print(f"resumed from step {int(meta['step'])} in {workdir}")
-    return int(meta["step"])
+    return int(meta["step"]), meta
 
 
 def _start_report(run: Run, val_batches, class_names, logger: _Logger) -> dict:
@@ -323,15 +344,20 @@ def _validate(run: Run, done: int, val_batches, class_names, logger: _Logger) ->
     return scores
 
 
-def _save(ckpt: ckpt_lib.Checkpointer, run: Run, done: int, train_data, scores: dict | None) -> None:
-    """Checkpoint step ``done``; ``scores`` (validation at this very step, or ``None``) rank the best one."""
+def _save(ckpt: ckpt_lib.Checkpointer, run: Run, done: int, train_data, scores: dict | None,
+          start_report: dict) -> None:  # fmt: skip
+    """Checkpoint step ``done``; ``scores`` (validation at this very step, or ``None``) rank the best one.
+
+    ``start_report`` (the scores at step 0 and of the baseline) travels in the checkpoint's meta, so a resumed
+    run's ``metrics.json`` reports them as an uninterrupted run's does.
+    """
     val_metrics = {"miou": scores["miou"]} if scores is not None else None
-    meta = {"step": done, "config": run.cfg.name, "metrics": val_metrics or {}}
+    meta = {"step": done, "config": run.cfg.name, "metrics": val_metrics or {}, "start_report": start_report}
     ckpt.save(done, run.state, train_data.state(), meta, val_metrics)
 
 
 def _train_steps(run, train_fn, first_batch, train_data, val_batches, ckpt, logger, class_names, *, start_step,
-                 end_step, show: bool) -> None:  # fmt: skip
+                 end_step, show: bool, start_report: dict) -> None:  # fmt: skip
     """Steps ``start_step + 1 .. end_step`` with validation, logging and checkpoints at their intervals.
 
     Step ``k`` is dispatched before step ``k - 1`` is waited on, so the device always has the next step queued;
@@ -372,7 +398,7 @@ def _train_steps(run, train_fn, first_batch, train_data, val_batches, ckpt, logg
                 )
                 bar.set_postfix_str(progress_postfix(meter, loss, scores))
             if checkpoint:
-                _save(ckpt, run, done, train_data, scores if validate else None)
+                _save(ckpt, run, done, train_data, scores if validate else None, start_report)
             meter.mark()
     if pending is not None:
         finish(*pending)
@@ -431,20 +457,25 @@ def train(
     if is_main:
         ckpt_lib.write_config(workdir, cfg.to_json())
     ckpt = ckpt_lib.Checkpointer(workdir, keep=cfg.train.keep_checkpoints)
-    logger = _Logger(workdir, is_main)
+    logger = None
     try:
-        start_step = _resume(run, ckpt, train_data, workdir) if resume else 0
+        start_step, meta = _resume(run, ckpt, train_data, workdir) if resume else (0, {})
+        logger = _Logger(workdir, is_main, start_step)
         end_step = cfg.train.steps if stop_at is None else min(stop_at, cfg.train.steps)
         report: dict = {"config": cfg.name, "steps": cfg.train.steps}
         run.eval_step = compile_step("eval step", run.eval_step, run.state, put_batch(val_batches[0], run.mesh),
                                      verbose=is_main)  # fmt: skip
         if start_step == 0:
-            report.update(_start_report(run, val_batches, class_names, logger))
+            start_report = _start_report(run, val_batches, class_names, logger)
+        else:  # the step-0 and baseline scores of the first run (checkpoints of earlier releases have none)
+            start_report = meta.get("start_report", {})
+        report.update(start_report)
         if start_step < end_step:
             first = put_batch(next(train_data), run.mesh)
             train_fn = compile_step("train step", run.train_step, run.state, first, verbose=is_main)
             _train_steps(run, train_fn, first, train_data, val_batches, ckpt, logger, class_names,
-                         start_step=start_step, end_step=end_step, show=progress and is_main)  # fmt: skip
+                         start_step=start_step, end_step=end_step, show=progress and is_main,
+                         start_report=start_report)  # fmt: skip
         if end_step < cfg.train.steps:
             print(f"stopped at step {end_step} (checkpoint saved); run again to resume")
             report["stopped_at"] = end_step
@@ -454,7 +485,8 @@ def train(
             atomic_write_text(workdir / "metrics.json", json.dumps(report, indent=2, sort_keys=True))
         return report
     finally:
-        logger.close()
+        if logger is not None:
+            logger.close()
         ckpt.close()
 
 
