@@ -82,13 +82,16 @@ def test_resume_equals_uninterrupted_and_best_checkpoint(full_run, tmp_path, cap
     assert [(r["step"], r["kind"]) for r in split_log][:4] == [(0, "val"), (1, "train"), (1, "val"), (2, "train")]
     for a, b in zip(full_log, split_log, strict=True):
         assert a.keys() == b.keys()
-        keys = [k for k in a if k != "kind"]
+        keys = [k for k in a if isinstance(a[k], float | int)]
         np.testing.assert_allclose([b[k] for k in keys], [a[k] for k in keys], rtol=1e-5, atol=1e-6, err_msg=str(a))
+        assert {k: b[k] for k in a if k not in keys} == {k: a[k] for k in a if k not in keys}  # kind, grid
     # and so does its metrics.json: the step-0 and baseline scores of its first part are kept
     full_metrics, split_metrics = (json.loads((w / "metrics.json").read_text()) for w in (full, split))
     assert split_metrics.keys() == full_metrics.keys()
     for key in ("start", "baseline_lidar_majority"):
-        assert split_metrics[key] == pytest.approx(full_metrics[key], nan_ok=True)
+        got, want = split_metrics[key], full_metrics[key]
+        assert got.pop("grid") == want.pop("grid")
+        assert got == pytest.approx(want, nan_ok=True)
     step_a, pa = _params(full)
     step_b, pb = _params(split)
     assert step_a == step_b == 4
