@@ -137,6 +137,40 @@ def _float64_scan(tmp: Path) -> Path:
     return p
 
 
+def _nan_remission(tmp: Path) -> Path:
+    pts = np.array([[5.0, 0.0, 0.0, np.nan], [10.0, 2.0, 1.0, 0.2]], np.float32)  # in range, remission NaN
+    return _frame(tmp / "ds", points=pts).velodyne_path("08", 0)
+
+
+_TINY_STATE = {"w": np.linspace(-1, 1, 4096, dtype=np.float32).reshape(64, 64), "b": np.arange(8, dtype=np.float32)}
+
+
+def _flipped_checkpoint(tmp: Path) -> Path:
+    """A checkpoint (step 1) with 4 KiB flipped in the middle of its largest data file."""
+    from voxdet_jax.train.checkpoint import Checkpointer
+
+    ck = Checkpointer(tmp / "run")
+    ck.save(1, _TINY_STATE, {"pos": 1}, {"step": 1})
+    ck.close()
+    step = tmp / "run" / "checkpoints" / "latest" / "1"
+    data = max((p for p in (step / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    raw = bytearray(data.read_bytes())
+    mid = len(raw) // 2
+    raw[mid : mid + 4096] = bytes(b ^ 0xFF for b in raw[mid : mid + 4096])
+    data.write_bytes(bytes(raw))
+    return step
+
+
+def _restore_tiny(tmp: Path):
+    from voxdet_jax.train.checkpoint import Checkpointer, abstract_like
+
+    ck = Checkpointer(tmp / "run", read_only=True)
+    try:
+        return ck.restore(abstract_like(_TINY_STATE))
+    finally:
+        ck.close()
+
+
 def _point_label_mismatch(tmp: Path) -> Path:
     layout = _frame(tmp / "ds")
     sk.write_point_labels(layout.point_label_path("08", 0), np.zeros(5, np.uint16))  # the scan has 2 points
@@ -379,6 +413,10 @@ CASES: list[Case] = [
          argv=lambda bad, tmp: ["train", "--workdir", str(bad)]),
     Case("cli-train-empty-scan-warns", lambda t: _sparse_scan(t, 0), "1 empty velodyne scan(s)", warning=True,
          call=lambda bad, tmp: _train_validate(_train_args(tmp / "tree", tmp))),
+    Case("semantickitti-nonfinite-remission-refused", _nan_remission, "non-finite x, y, z or remission",
+         call=lambda bad, tmp: sk.SemanticKittiLayout(tmp / "ds", grid_shape=G).load_points("08", 0, "error")),
+    Case("checkpoint-flipped-bytes", _flipped_checkpoint, "is corrupt", call=lambda bad, tmp: _restore_tiny(tmp),
+         error=ValueError),
 ]  # fmt: skip
 
 
