@@ -227,7 +227,9 @@ def test_official_separable_matches_grid_sample_with_gradients(shape, lo, hi):
         return out, jax.jit(jax.grad(loss, argnums=(0, 1)))(f, off)
 
     (sa, (gfa, goa)), (sb, (gfb, gob)) = run("grid_sample"), run("separable")
-    np.testing.assert_allclose(np.asarray(sb), np.asarray(sa), rtol=1e-5, atol=1e-6)
+    # atol: each float32 implementation is up to 1.8e-6 off a float64 evaluation of these cases (either LLVM
+    # optimisation level), so 1e-6 between the two held by the luck of the rounding
+    np.testing.assert_allclose(np.asarray(sb), np.asarray(sa), rtol=1e-5, atol=4e-6)
     np.testing.assert_allclose(np.asarray(gfb), np.asarray(gfa), rtol=1e-5, atol=1e-5)
     scale = float(np.abs(np.asarray(goa)).max())
     np.testing.assert_allclose(np.asarray(gob), np.asarray(goa), rtol=1e-4, atol=1e-5 * scale)
