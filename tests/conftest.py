@@ -21,11 +21,16 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 _CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO_ROOT / ".pytest_cache" / "jax"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
-# Tests run small shapes, where XLA:CPU's LLVM code generation is most of the time and the run itself is
+# Tests run small shapes, where XLA:CPU's code generation is most of the time and the run itself is
 # milliseconds: compile without LLVM's expensive passes (a test compiling the tiny model's train step went from
-# 113 s to 64 s). The arithmetic is unchanged (no fast-math); benchmarks and experiments never see these flags.
+# 113 s to 64 s), with the classic loop emitters (the tiny train step's compile a further ~30 % shorter) and
+# single-threaded codegen (two test workers already fill the two cores). No fast-math: float results differ from
+# the default flags only by rounding. Benchmarks and experiments never see these flags.
 # VOXDET_TEST_FULL_OPT=1 turns them off. Appended, so a test's own XLA_FLAGS (device count) keep them.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+TEST_XLA_FLAGS = (
+    "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    " --xla_cpu_use_fusion_emitters=false --xla_cpu_parallel_codegen_split_count=1"
+)
 if os.environ.get("VOXDET_TEST_FULL_OPT", "") != "1" and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
 

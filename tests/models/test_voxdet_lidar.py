@@ -229,14 +229,15 @@ def test_train_mode_aux_and_drop_path(tiny_full):
     cfg = _TINY.replace(drop_path_rate=0.9)  # block rates up to 0.6: some sample path is dropped
     m = build_model(cfg)
     inputs = _tiny_inputs()
+    forward = nnx.jit(lambda model, *a: model(*a))  # one compile per mode instead of op-by-op dispatch
     m.train()
-    a = m(*inputs)
-    b = m(*inputs)
+    a = forward(m, *inputs)
+    b = forward(m, *inputs)
     assert a["aux_logits"].shape == a["logits"].shape
     assert not np.allclose(a["logits"], b["logits"])  # drop path draws new masks each call
     m.eval()
     assert m.deterministic
-    c, d = m(*inputs), m(*inputs)
+    c, d = forward(m, *inputs), forward(m, *inputs)
     assert "aux_logits" not in c
     np.testing.assert_array_equal(c["logits"], d["logits"])
 
