@@ -1,4 +1,5 @@
-"""VoxDet-L point preprocessing (vs live torch float32 arithmetic) and LMSCNet label downsampling (vs loop)."""
+"""VoxDet-L point preprocessing (vs live torch float32 arithmetic), LMSCNet label downsampling (vs loop), the
+left-right mirror augmentation."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import torch_or_skip
 
-from voxdet_jax.data.lidar import downsample_labels, grid_geometry, preprocess_points
+from voxdet_jax.data.lidar import downsample_labels, grid_geometry, mirror_y, preprocess_points
 
 PCR = (0.0, -25.6, -2.0, 51.2, 25.6, 4.4)
 
@@ -146,3 +147,44 @@ def test_downsample_labels_errors():
         downsample_labels(np.zeros((6, 6, 5), np.uint8), 2)
     with pytest.raises(ValueError, match="integer"):
         downsample_labels(np.zeros((4, 4, 4), np.float32), 2)
+
+
+def _voxel_class(labels, points, pcr, voxel=0.2):
+    idx = np.floor((points[:, :3] - np.asarray(pcr[:3], np.float32)) / np.float32(voxel)).astype(int)
+    return labels[idx[:, 0], idx[:, 1], idx[:, 2]]
+
+
+def test_mirror_keeps_every_synthetic_point_on_its_surface():
+    """A synthetic scan's points lie in the occupied voxels they hit: mirrored, each still lies in a voxel of the
+    class it hit, and the mirrored grid is the original read right to left."""
+    from voxdet_jax.data.synthetic import generate_scene
+
+    scene = generate_scene(3, grid_shape=(48, 64, 16), num_scan_positions=1)
+    pcr = (0.0, -6.4, -2.0, 9.6, 6.4, 1.2)  # the grid's metric range (sensor at y = 0)
+    pts = scene.points[np.all((scene.points[:, :3] > pcr[:3]) & (scene.points[:, :3] < pcr[3:]), axis=1)]
+    hit = _voxel_class(scene.labels_clean, pts, pcr)
+    assert len(pts) > 1000 and (hit > 0).all()
+    labels, mirrored = mirror_y(scene.labels_clean, pts, pcr)
+    np.testing.assert_array_equal(_voxel_class(labels, mirrored, pcr), hit)
+    np.testing.assert_array_equal(labels[:, 63 - 5], scene.labels_clean[:, 5])
+    np.testing.assert_array_equal(mirrored[:, 1], -pts[:, 1])
+    np.testing.assert_array_equal(mirrored[:, [0, 2, 3]], pts[:, [0, 2, 3]])
+    twice = mirror_y(labels, mirrored, pcr)
+    np.testing.assert_array_equal(twice[0], scene.labels_clean)
+    np.testing.assert_allclose(twice[1], pts, atol=1e-6)
+
+
+def test_mirror_about_an_off_centre_range():
+    """A y interval that is not centred on 0 (-25.6 .. -22.4): points reflect about its centre, -24.0."""
+    pcr = (0.0, -25.6, -2.0, 3.2, -22.4, -0.4)
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 20, (16, 16, 8)).astype(np.uint8)
+    cells = rng.integers(0, 16, (50, 3)) % np.array([16, 16, 8])
+    pts = np.concatenate([np.asarray(pcr[:3]) + (cells + 0.25 + 0.5 * rng.random((50, 3))) * 0.2,
+                          rng.random((50, 1))], axis=1).astype(np.float32)  # fmt: skip
+    out_labels, out_pts = mirror_y(labels, pts, pcr)
+    np.testing.assert_allclose(out_pts[:, 1], -48.0 - pts[:, 1], atol=1e-5)
+    np.testing.assert_array_equal(_voxel_class(out_labels, out_pts, pcr), _voxel_class(labels, pts, pcr))
+    assert mirror_y(labels, None, pcr)[1] is None
+    with pytest.raises(ValueError, match="labels"):
+        mirror_y(labels[0], pts, pcr)

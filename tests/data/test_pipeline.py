@@ -8,7 +8,7 @@ import pytest
 
 from voxdet_jax.data import pipeline as P
 from voxdet_jax.data import semantickitti as sk
-from voxdet_jax.data.lidar import downsample_labels, preprocess_points
+from voxdet_jax.data.lidar import downsample_labels, mirror_y, preprocess_points
 
 SMALL = (16, 16, 8)
 # metric range of a 16x16x8 grid of 0.2 m voxels starting at the usual origin
@@ -143,6 +143,29 @@ def test_downsample_on_host_and_labels_stay_unrefined():
     np.testing.assert_array_equal(full["labels"], b["labels"])
 
 
+def test_flip_y_mirrors_about_half_the_records_the_same_way_every_run():
+    src = P.GeneratorSource(tiny_scene, 24, name="tiny")
+    cfg = small_config(batch_size=1, max_points=256, shuffle=False, num_epochs=1, flip_y=True)
+    batches = list(P.InputPipeline(src, cfg))
+    flipped = []
+    for i, b in enumerate(batches):
+        rec = tiny_scene(i)
+        plain = preprocess_points(rec["points"], max_points=256, point_cloud_range=SMALL_PCR, occ_size=SMALL)
+        labels, pts = mirror_y(rec["labels"], rec["points"], SMALL_PCR)
+        mirrored = preprocess_points(pts, max_points=256, point_cloud_range=SMALL_PCR, occ_size=SMALL)
+        is_flipped = np.array_equal(b["labels"][0], labels)
+        if is_flipped:
+            np.testing.assert_array_equal(b["points"][0], mirrored["points"])
+        else:
+            np.testing.assert_array_equal(b["labels"][0], rec["labels"])
+            np.testing.assert_array_equal(b["points"][0], plain["points"])
+        flipped.append(is_flipped)
+    assert 6 <= sum(flipped) <= 18  # p = 1/2 per record
+    assert_batches_equal(list(P.InputPipeline(src, cfg)), batches)
+    unflipped = list(P.InputPipeline(src, small_config(batch_size=1, max_points=256, shuffle=False, num_epochs=1)))
+    assert all(np.array_equal(b["labels"][0], tiny_scene(i)["labels"]) for i, b in enumerate(unflipped))
+
+
 def test_state_of_an_earlier_release_restores():
     """States saved when the config still had the (unused) host-target fields restore; ones that used them fail."""
     src = P.GeneratorSource(tiny_scene, 7, name="tiny")
@@ -156,8 +179,8 @@ def test_state_of_an_earlier_release_restores():
     assert_batches_equal(take(resumed, 2), take(pipe, 2))
     with pytest.raises(ValueError, match="host-side targets"):
         P.InputPipeline(src, cfg).restore(dict(state, config=dict(state["config"], voxnt="host")))
-    # saved before keep_full_labels existed
-    before = dict(state, config={k: v for k, v in state["config"].items() if k != "keep_full_labels"})
+    # saved before keep_full_labels and flip_y existed
+    before = dict(state, config={k: v for k, v in state["config"].items() if k not in ("keep_full_labels", "flip_y")})
     resumed = P.InputPipeline(src, cfg)
     resumed.restore(before)
     assert_batches_equal(take(resumed, 1), take(P.InputPipeline(src, cfg), 3)[2:])

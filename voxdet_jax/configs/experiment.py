@@ -39,6 +39,8 @@ class DataConfig:
       num_train_scenes / num_val_scenes: synthetic scenes (seeds ``seed + i`` and ``seed + 100000 + i``).
       label_downsample: 1 = the dataset's label grid; 2 or 4 = LMSCNet-style downsampled labels (small presets).
       max_points: points per sample after cropping (padding + validity mask, random subset when more).
+      flip_y: augment the training samples: each mirrored left-right with probability 1/2
+        (:func:`voxdet_jax.data.lidar.mirror_y`); validation is never flipped.
       batch_size: global batch (split over the mesh's ``data`` axis).
       worker_count: grain worker processes (0 = in the main process).
       seed: shuffling and sampling seed.
@@ -53,6 +55,7 @@ class DataConfig:
     num_val_scenes: int = 8
     label_downsample: int = 1
     max_points: int = 120_000
+    flip_y: bool = False
     batch_size: int = 1
     worker_count: int = 0
     seed: int = 0

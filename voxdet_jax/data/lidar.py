@@ -18,6 +18,7 @@ first; that has no effect on its max-pool, so it is not reproduced. ``voxel_posi
 the model and not produced.
 
 :func:`downsample_labels` is LMSCNet's ``_downsample_label`` (MonoScene/VoxDet ``_1_2.npy``), vectorised.
+:func:`mirror_y` is a training augmentation (not in the released code): a sample mirrored left-right.
 """
 
 from __future__ import annotations
@@ -138,6 +139,34 @@ def preprocess_points(
     out_ind[:n] = grid_ind
     mask[:n] = True
     return {"points": out_points, "grid_ind": out_ind, "point_mask": mask}
+
+
+def mirror_y(
+    labels: np.ndarray, points: np.ndarray | None, point_cloud_range: Sequence[float] = POINT_CLOUD_RANGE
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """One sample mirrored left-right: the label grid reversed along Y, each point's ``y`` reflected about the
+    centre of the range's y interval (``y -> y_min + y_max - y``), so every point stays in the voxel it was in.
+
+    Args:
+      labels: ``(X, Y, Z)`` labels (any dtype, 255 kept).
+      points: ``(N, C)`` with ``y`` in column 1 (``(x, y, z, remission)`` velodyne points), or ``None``.
+      point_cloud_range: ``(x_min, y_min, z_min, x_max, y_max, z_max)`` the label grid covers.
+
+    Returns:
+      ``(labels, points)`` new arrays (the inputs are not modified); ``points`` float32 (``None`` stays ``None``).
+    """
+    labels = np.asarray(labels)
+    if labels.ndim != 3:
+        raise ValueError(f"labels: expected shape (X, Y, Z), got {labels.shape}")
+    flipped = np.ascontiguousarray(labels[:, ::-1, :])
+    if points is None:
+        return flipped, None
+    pts = np.array(points, np.float32, copy=True)
+    if pts.ndim != 2 or pts.shape[1] < 2:
+        raise ValueError(f"points: expected shape (N, C >= 2), got {pts.shape}")
+    pcr = np.asarray(point_cloud_range, np.float32)
+    pts[:, 1] = (pcr[1] + pcr[4]) - pts[:, 1]
+    return flipped, pts
 
 
 def downsample_labels(labels: np.ndarray, factor: int = 2) -> np.ndarray:

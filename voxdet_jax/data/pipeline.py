@@ -64,7 +64,7 @@ import numpy as np
 
 from voxdet_jax.choices import NONFINITE_POINTS, check_choice
 from voxdet_jax.data import labels as _labels
-from voxdet_jax.data.lidar import downsample_labels, grid_geometry, preprocess_points
+from voxdet_jax.data.lidar import downsample_labels, grid_geometry, mirror_y, preprocess_points
 from voxdet_jax.data.semantickitti import GRID_SHAPE, POINT_CLOUD_RANGE, SemanticKittiLayout
 
 BATCH_KEYS: tuple[str, ...] = ("points", "grid_ind", "point_mask", "labels", "index", "sequence", "frame_id")
@@ -290,6 +290,9 @@ class PipelineConfig:
         128x128x16 preset read from 256x256x32 files).
       keep_full_labels: with ``label_downsample > 1``, also yield the labels as read, ``labels_full`` (for
         scoring at the dataset's grid; validation only, they are ``label_downsample**3`` times larger).
+      flip_y: augmentation (training only): each record mirrored left-right (:func:`voxdet_jax.data.lidar.mirror_y`
+        about the centre of ``point_cloud_range``'s y interval) with probability 1/2, drawn from grain's per-record
+        rng (deterministic, like the point sampling).
       shuffle, seed, num_epochs: sampler (``num_epochs=None`` = repeat forever).
       drop_remainder: drop the last incomplete batch (keeps shapes static).
       worker_count, worker_buffer_size: grain multiprocessing (0 = in the main process). With workers, each
@@ -307,6 +310,7 @@ class PipelineConfig:
     coarse_ratio: int = 2
     label_downsample: int = 1
     keep_full_labels: bool = False
+    flip_y: bool = False
     shuffle: bool = True
     seed: int = 0
     num_epochs: int | None = None
@@ -351,6 +355,20 @@ class _PrepareLabels(grain.transforms.Map):
                 f"{cfg.label_downsample}, expected occ_size {tuple(cfg.occ_size)}"
             )
         el["labels"] = labels
+        return el
+
+
+class _RandomFlipY(grain.transforms.RandomMap):
+    """Mirror the record left-right with probability 1/2 (``PipelineConfig.flip_y``)."""
+
+    def __init__(self, config: PipelineConfig) -> None:
+        self.config = config
+
+    def random_map(self, element: dict, rng: np.random.Generator) -> dict:
+        if rng.random() < 0.5:
+            return element
+        el = dict(element)
+        el["labels"], el["points"] = mirror_y(el["labels"], el.get("points"), self.config.point_cloud_range)
         return el
 
 
@@ -412,9 +430,11 @@ class _ExitWithParent(grain.transforms.Map):
 
 
 def make_operations(config: PipelineConfig) -> list:
-    """The grain operations of the pipeline: (with workers) exit with the parent, labels, points, then ``Batch``."""
+    """The grain operations of the pipeline: (with workers) exit with the parent, (``flip_y``) the random mirror,
+    labels, points, then ``Batch``."""
     return [
         *([_ExitWithParent()] if config.worker_count > 0 else []),
+        *([_RandomFlipY(config)] if config.flip_y else []),
         _PrepareLabels(config),
         _PreprocessPoints(config),
         grain.transforms.Batch(config.batch_size, drop_remainder=config.drop_remainder),
@@ -517,7 +537,7 @@ _REMOVED_FIELDS = {"voxnt": "off", "gt_refine": False, "car_class": 1, "car_scal
 
 
 # PipelineConfig fields added since earlier releases, with the value a state saved before them meant
-_ADDED_FIELDS = {"keep_full_labels": False}
+_ADDED_FIELDS = {"keep_full_labels": False, "flip_y": False}
 
 
 def _with_added_keys(saved: dict[str, Any] | None) -> dict[str, Any] | None:

@@ -52,6 +52,7 @@ def pipeline_config(cfg, *, train: bool) -> pl.PipelineConfig:
         coarse_ratio=_coarse_ratio(cfg),
         label_downsample=cfg.data.label_downsample,
         keep_full_labels=not train,
+        flip_y=cfg.data.flip_y and train,
         shuffle=train,
         seed=cfg.data.seed,
         num_epochs=None if train else 1,
