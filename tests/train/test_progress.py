@@ -33,5 +33,7 @@ def test_postfix_text():
     meter.complete(now=0.5)
     text = progress_postfix(meter, 0.12345, {"completion_iou": 0.5371, "miou": 0.0121})
     assert text == "sps 2.00 | eta 33:20 | loss 0.123 | val IoU 53.71 mIoU 1.21"
+    text = progress_postfix(meter, 0.12345, {"completion_iou": 0.5371, "miou": 0.0121}, val_step=400)
+    assert text.endswith("loss 0.123 | val@400 IoU 53.71 mIoU 1.21")
     meter.durations[0] = 5.0
     assert progress_postfix(meter).startswith("sps 0.20 | eta 5:33:15")

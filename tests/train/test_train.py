@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from voxdet_jax.train.loop import train
 # 32x32x16 labels (64x64x32 synthetic files downsampled 2x), 8 channels: compiles and runs in seconds.
 TINY = [
     "model.label_shape=(32,32,16)",
+    "data.label_downsample=2",
     "model.point_cloud_range=(0,-6.4,-2,12.8,6.4,4.4)",
     "model.channels=8",
     "model.num_groups=2",
@@ -74,7 +76,11 @@ def test_resume_equals_uninterrupted_and_best_checkpoint(full_run, tmp_path, cap
     step3 = [line for line in (full / "log.jsonl").read_text().splitlines() if json.loads(line)["step"] == 3]
     with open(split / "log.jsonl", "a") as f:
         f.write("\n".join(step3) + '\n{"step": 4, "kind": "tr')
-    train(cfg, split, progress=False, render=False)
+    train(cfg, split, progress=True, render=False)
+    # the progress line a person follows: steps/s, ETA, loss and the last validation, with its step
+    line = [x for x in capsys.readouterr().err.replace("\r", "\n").splitlines() if x.strip()][-1]
+    pattern = r"train: 100%.* 4/4 .*sps [\d.]+ \| eta 0:00 \| loss [\d.]+ \| val@4 IoU [\d.]+ mIoU [\d.]+"
+    assert re.search(pattern, line), line
 
     # the resumed run's log reads like the uninterrupted run's: each step once, the same values
     full_log, split_log = _records(full), _records(split)

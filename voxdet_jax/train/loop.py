@@ -288,15 +288,20 @@ class StepMeter:
         return None if rate is None else max(self.total - self.done, 0) / rate
 
 
-def progress_postfix(meter: StepMeter, loss: float | None = None, scores: dict | None = None) -> str:
-    """The progress line's tail: ``sps 1.85 | eta 1:02:03 | loss 0.123 | val IoU 53.71 mIoU 1.21``."""
+def progress_postfix(
+    meter: StepMeter, loss: float | None = None, scores: dict | None = None, val_step: int | None = None
+) -> str:
+    """The progress line's tail: ``sps 1.85 | eta 1:02:03 | loss 0.123 | val@400 IoU 53.71 mIoU 1.21``.
+
+    ``scores`` are the last validation's (taken at step ``val_step``, named after ``val@`` when given)."""
     rate, eta = meter.rate, meter.eta_s
     parts = [f"sps {rate:.2f}" if rate is not None else "sps ?"]
     parts.append(f"eta {_hms(eta)}" if eta is not None else "eta ?")
     if loss is not None:
         parts.append(f"loss {loss:.3f}")
     if scores is not None:
-        parts.append(f"val IoU {100 * scores['completion_iou']:.2f} mIoU {100 * scores['miou']:.2f}")
+        at = "" if val_step is None else f"@{val_step}"
+        parts.append(f"val{at} IoU {100 * scores['completion_iou']:.2f} mIoU {100 * scores['miou']:.2f}")
     return " | ".join(parts)
 
 
@@ -382,7 +387,7 @@ def _train_steps(run, train_fn, first_batch, train_data, val_batches, ckpt, logg
     meter = StepMeter(t.steps, start_step)
     bar = tqdm(total=t.steps, initial=start_step, desc="train", disable=not show, bar_format=_BAR_FORMAT)
     bar.set_postfix_str(progress_postfix(meter))
-    loss, scores, pending = None, None, None
+    loss, scores, val_step, pending = None, None, None, None
 
     def finish(done: int, m: dict) -> None:
         nonlocal loss
@@ -390,7 +395,7 @@ def _train_steps(run, train_fn, first_batch, train_data, val_batches, ckpt, logg
         meter.complete()
         if done % t.log_every == 0 or done == t.steps:
             loss = _log_train(run, done, m, meter.rate, logger)
-        bar.set_postfix_str(progress_postfix(meter, loss, scores), refresh=False)
+        bar.set_postfix_str(progress_postfix(meter, loss, scores, val_step), refresh=False)
         bar.update(1)
 
     meter.mark()
@@ -407,11 +412,11 @@ def _train_steps(run, train_fn, first_batch, train_data, val_batches, ckpt, logg
             finish(*pending)
             pending = None
             if validate:
-                scores = _validate(run, done, val_batches, class_names, logger)
+                scores, val_step = _validate(run, done, val_batches, class_names, logger), done
                 bar.write(
                     f"step {done}: val completion IoU {100 * scores['completion_iou']:.2f} mIoU {100 * scores['miou']:.2f}"
                 )
-                bar.set_postfix_str(progress_postfix(meter, loss, scores))
+                bar.set_postfix_str(progress_postfix(meter, loss, scores, val_step))
             if checkpoint:
                 _save(ckpt, run, done, train_data, scores if validate else None, start_report)
             meter.mark()
