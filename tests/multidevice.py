@@ -31,6 +31,7 @@ COMMON = textwrap.dedent(
         "model.label_shape=(32,32,16)", "model.point_cloud_range=(0,-6.4,-2,12.8,6.4,4.4)",
         "model.channels=8", "model.num_groups=2", "model.head_channels=8", "model.num_inst_layer=1",
         "model.drop_path_rate=0.0", "data.batch_size=4", "train.steps=10",
+        "data.label_downsample=2", "train.max_lr=3e-3",  # as before issue 18's main-job preset (same programs)
     ]
 
     def make_batch(b=4, p=512, seed=0):

@@ -19,7 +19,7 @@ from voxdet_jax.cli import build_parser, main
 
 ERROR_SECONDS = 10.0  # generous: the real figures are ~0.3-1.5 s at load 10 on 2 cores
 HELP_SECONDS = 5.0  # generous: the real figures are ~0.1-0.3 s
-GRID = (256, 256, 32)  # the file grid of tiny_synthetic (128x128x16 labels, downsample 2)
+GRID = (256, 256, 32)  # the file grid of tiny_synthetic (64x64x8 labels, downsample 4)
 
 
 def _cli(args, cwd=None):

@@ -12,8 +12,8 @@ from voxdet_jax.configs.model import model_config_to_dict
 def test_get_model_config_and_replace():
     assert set(PRESETS) >= {"voxdet_l_semantickitti", "tiny_synthetic"}
     tiny = get_model_config("tiny_synthetic")
-    assert tiny.label_shape == (128, 128, 16) and tiny.feature_shape == (64, 64, 8)
-    assert tiny.channels == 32 and tiny.num_groups == 8
+    assert tiny.label_shape == (64, 64, 8) and tiny.feature_shape == (32, 32, 4)
+    assert tiny.channels == 16 and tiny.num_groups == 4
     with pytest.raises(ValueError, match="tiny_synthetic"):
         get_model_config("nope")
     with pytest.raises(ValueError, match="unknown VoxDetLiDARConfig field"):

@@ -26,22 +26,25 @@ __all__ = ["PRESETS", "get_experiment", "get_model_config", "preset_names"]
 # docs/performance.md and experiments/bench_model.py).
 _RELEASED_MODEL = VoxDetLiDARConfig()
 
-# The main job's network: 32 channels, 64x64x8 features, 128x128x16 labels. The auxiliary OccHead is off: its
-# three full-resolution losses double the step time of this small model.
+# The main job's network: 16 channels, 32x32x4 features, 64x64x8 labels (0.8 m voxels, the synthetic 256x256x32
+# scenes downsampled 4x). The auxiliary OccHead is off: its three full-resolution losses double the step time of
+# this small model. Why this grid and not 128x128x16 (experiments/results/main_job_recipe.md): at 0.3 s per step
+# 1500 steps fit the 10 minutes and the classes appear; 128x128x16 costs ~0.8 s per step, and its ~500 steps
+# leave a ground slab of road and sidewalk.
 _TINY_MODEL = VoxDetLiDARConfig(
-    channels=32,
-    label_shape=(128, 128, 16),
+    channels=16,
+    label_shape=(64, 64, 8),
     backbone_layers=(1, 1, 1),
     occ_encoder_layers=(1, 1, 1),
     drop_path_rate=0.1,
-    num_groups=8,
-    head_channels=16,
+    num_groups=4,
+    head_channels=8,
     num_inst_layer=2,
     aux_head=False,
     conv_impl="fold",
 )
 
-# The studies' network: the tiny one at half its width on 64x64x8 labels (0.8 m voxels).
+# The studies' network: the same, 16 channels on 64x64x8 labels (0.8 m voxels).
 _STUDY_MODEL = _TINY_MODEL.replace(label_shape=(64, 64, 8), channels=16, head_channels=8, num_groups=4)
 
 
@@ -55,13 +58,13 @@ def _voxdet_l_semantickitti(model: VoxDetLiDARConfig = _RELEASED_MODEL, name: st
 
 
 def _tiny_synthetic(model: VoxDetLiDARConfig = _TINY_MODEL, name: str = "tiny_synthetic"):
-    # fits 10 minutes on a 2-core CPU including scene generation and compilation
+    # fits 10 minutes on a 2-core CPU including scene generation and compilation (main_job_recipe.md)
     return ExperimentConfig(
         name=name,
         model=model,
-        data=DataConfig(num_train_scenes=32, num_val_scenes=4, label_downsample=2, max_points=16_384, batch_size=1),
+        data=DataConfig(num_train_scenes=64, num_val_scenes=8, label_downsample=4, max_points=16_384, batch_size=1),
         train=TrainConfig(
-            steps=200, max_lr=3e-3, pct_start=0.1, eval_every=100, checkpoint_every=100, log_every=10, seed=0
+            steps=1500, max_lr=8e-3, pct_start=0.1, eval_every=250, checkpoint_every=750, log_every=10, seed=0
         ),
     )
 
