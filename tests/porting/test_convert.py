@@ -104,7 +104,7 @@ def test_wrong_preset_reports_shapes(official_sd):
     report = convert.check_state_dict(official_sd, "tiny_synthetic")
     lateral = [m for m in report.mismatched if m.startswith("voxel_neck.lateral_convs.0.conv.weight:")]
     assert lateral == [
-        "voxel_neck.lateral_convs.0.conv.weight: expected torch shape (32, 64, 1, 1, 1), got (128, 256, 1, 1, 1)"
+        "voxel_neck.lateral_convs.0.conv.weight: expected torch shape (16, 32, 1, 1, 1), got (128, 256, 1, 1, 1)"
     ]
     assert "... and " in report.message()  # long lists are shortened in the message, complete in the report
     assert not report.ok and report.unexpected  # tiny has fewer blocks: the extra blocks' keys are unexpected
