@@ -184,14 +184,7 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
     :data:`MAX_POINT_RANGE` (the halves of each double), while read as float64 it gives plausible ones.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"velodyne point file {str(path)!r} not found")
-    size = path.stat().st_size
-    if size % 16:
-        raise ValueError(
-            f"velodyne point file {str(path)!r} is truncated or corrupt: {size} bytes is not a multiple of "
-            "16 (4 float32 per point)"
-        )
+    size = scan_size(path)
     data = np.fromfile(path, dtype=np.uint8)
     points = data.view("<f4").astype(np.float32, copy=False).reshape(-1, 4)
     if size and size % 32 == 0 and _beyond_range(points).any():
@@ -204,6 +197,20 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
                 "points.astype(np.float32).tofile(...)"
             )
     return points
+
+
+def scan_size(path: Path) -> int:
+    """The byte size of the velodyne file ``path``, checked by size alone (nothing decoded): ``FileNotFoundError``
+    when it is missing, ``ValueError`` naming it when the size is not a multiple of 16 (4 float32 per point)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"velodyne point file {str(path)!r} not found")
+    size = path.stat().st_size
+    if size % 16:
+        raise ValueError(
+            f"velodyne point file {str(path)!r} is truncated or corrupt: {size} bytes is not a multiple of "
+            "16 (4 float32 per point)"
+        )
+    return size
 
 
 def _beyond_range(points: np.ndarray) -> np.ndarray:
@@ -537,14 +544,7 @@ class SemanticKittiLayout:
                     raise ValueError(f"{str(invalid)!r} {what} (1 bit per voxel of a {grid} grid)")
             if points:
                 scan = self.velodyne_path(seq, frame)
-                if not scan.is_file():
-                    raise FileNotFoundError(f"velodyne scan {str(scan)!r} missing")
-                size = scan.stat().st_size
-                if size % 16:
-                    raise ValueError(
-                        f"{str(scan)!r} has {size} bytes, not a multiple of 16 (float32 x, y, z, remission): truncated"
-                    )
-                if size == 0:
+                if scan_size(scan) == 0:
                     empty_scans.append(scan)
             occ = self.voxel_path(seq, frame, "bin")
             if occ.stat().st_size != bit_bytes:
