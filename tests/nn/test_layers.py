@@ -15,8 +15,11 @@ from voxdet_jax.nn.layers import (
     Conv2d,
     Conv3d,
     ConvModule,
+    ConvTranspose2d,
+    ConvTranspose3d,
     DropPath,
     GroupNorm,
+    LayerNorm,
     Linear,
     count_params,
     remat_call,
@@ -155,6 +158,63 @@ def test_linear_and_roundtrip():
         )
     back = export_torch_state_dict(lin)
     assert set(back) == set(sd) and all(np.array_equal(back[k], sd[k]) for k in sd)
+
+
+@pytest.mark.parametrize(
+    "ndim,k,stride,padding,output_padding,bias",
+    [
+        (2, 2, 2, 0, 0, False),
+        (2, 4, 4, 0, 0, False),
+        (2, 1, 1, 0, 0, True),
+        (2, 3, 2, 1, 1, False),
+        (3, 3, 2, 1, 1, True),
+    ],
+)
+def test_conv_transpose_matches_torch(ndim, k, stride, padding, output_padding, bias):
+    """SECONDFPN's k=s deconvs and the U-Nets' 3x3 s2 p1 output_padding=1 ones: values, input and weight grads,
+    and the state-dict round trip (torch weight ``(I, O, k...)``)."""
+    torch = torch_or_skip()
+    cls_t = torch.nn.ConvTranspose2d if ndim == 2 else torch.nn.ConvTranspose3d
+    cls_j = ConvTranspose2d if ndim == 2 else ConvTranspose3d
+    kw = dict(stride=stride, padding=padding, output_padding=output_padding)
+    tc = cls_t(5, 3, k, bias=bias, **kw)
+    layer = cls_j(5, 3, k, use_bias=bias, rngs=nnx.Rngs(0), **kw)
+    sd = {n: v.detach().numpy() for n, v in tc.state_dict().items()}
+    load_torch_state_dict(layer, sd)
+    shape = (2, 4, 5) if ndim == 2 else (2, 3, 4, 2)
+    x = np.random.default_rng(4).standard_normal((*shape, 5)).astype(np.float32)
+    xt = _to_t(torch, x).requires_grad_(True)
+    yt = tc(xt)
+    w = np.random.default_rng(5).standard_normal(_from_t(yt).shape).astype(np.float32)
+    (yt * _to_t(torch, w)).sum().backward()
+
+    def loss(m, x):
+        return jnp.sum(m(x) * w)
+
+    with jax.default_matmul_precision("highest"):
+        y = layer(jnp.asarray(x))
+        g_layer, gx = nnx.grad(loss, argnums=(0, 1))(layer, jnp.asarray(x))
+    gw = g_layer["weight"][...]
+    np.testing.assert_allclose(np.asarray(y), _from_t(yt), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(gx), _from_t(xt.grad), rtol=1e-5, atol=1e-4)
+    gw_t = np.moveaxis(tc.weight.grad.numpy(), (0, 1), (-2, -1))
+    np.testing.assert_allclose(np.asarray(gw), gw_t, rtol=1e-5, atol=1e-4)
+    back = export_torch_state_dict(layer)
+    assert set(back) == set(sd) and all(np.array_equal(back[n], sd[n]) for n in sd)
+
+
+def test_layer_norm_matches_torch():
+    torch = torch_or_skip()
+    tl = torch.nn.LayerNorm(6)
+    with torch.no_grad():
+        tl.weight.normal_()
+        tl.bias.normal_()
+    ln = LayerNorm(6)
+    load_torch_state_dict(ln, tl.state_dict())
+    x = (np.random.default_rng(6).standard_normal((3, 4, 6)) * 2 + 5).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(ln(jnp.asarray(x))), tl(torch.from_numpy(x)).detach().numpy(), 1e-5, 1e-5)
+    with pytest.raises(ValueError, match="last axis 6"):
+        ln(jnp.zeros((2, 5)))
 
 
 def test_group_norm_two_pass_matches_torch():

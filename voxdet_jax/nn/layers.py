@@ -23,7 +23,7 @@ from flax import nnx
 
 from voxdet_jax.choices import CONV_IMPLS, check_choice
 from voxdet_jax.nn.options import BuildOptions
-from voxdet_jax.ops.conv import conv, ntuple
+from voxdet_jax.ops.conv import conv, conv_transpose, ntuple
 from voxdet_jax.ops.norm import group_norm
 from voxdet_jax.ops.schedule import after
 
@@ -142,6 +142,75 @@ class Conv3d(Conv):
         super().__init__(in_channels, out_channels, kernel_size, ndim=3, **kw)
 
 
+class ConvTranspose(nnx.Module):
+    """N-d transposed convolution, channel-last, torch ``nn.ConvTranspose2d/3d`` semantics (groups 1, dilation 1).
+
+    Args:
+      in_channels, out_channels, kernel_size, stride, padding, output_padding: as torch.
+      use_bias: torch ``bias=``.
+
+    Weight ``(k..., I, O)`` here, ``(I, O, k...)`` in torch (layout ``"conv_transpose"``); torch's default init
+    (U(+-1/sqrt(fan_in)) with torch's fan_in of the transposed weight, ``O * prod(k)``).
+    Input ``(B, *spatial, I)`` -> ``(B, *spatial_out, O)``, see :func:`voxdet_jax.ops.conv.conv_transpose`.
+    """
+
+    TORCH_LAYOUT = {
+        "weight": ("weight", "conv_transpose"),
+        "bias": ("bias", "identity"),
+    }
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int | Sequence[int],
+        *,
+        ndim: int,
+        stride: int | Sequence[int] = 1,
+        padding: int | Sequence[int] = 0,
+        output_padding: int | Sequence[int] = 0,
+        use_bias: bool = True,
+        rngs: nnx.Rngs,
+    ):
+        self.ndim = ndim
+        self.in_channels = in_channels
+        self.out_channels = out_channels
+        self.kernel_size = ntuple(kernel_size, ndim, "kernel_size")
+        self.stride = ntuple(stride, ndim, "stride")
+        self.padding = ntuple(padding, ndim, "padding")
+        self.output_padding = ntuple(output_padding, ndim, "output_padding")
+        fan_in = out_channels * int(np.prod(self.kernel_size))  # torch: weight.size(1) * receptive field
+        shape = (*self.kernel_size, in_channels, out_channels)
+        self.weight = nnx.Param(_torch_default_uniform(rngs.params(), shape, fan_in))
+        self.bias = nnx.Param(_torch_default_uniform(rngs.params(), (out_channels,), fan_in)) if use_bias else None
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if x.ndim != self.ndim + 2 or x.shape[-1] != self.in_channels:
+            raise ValueError(
+                f"{type(self).__name__} expects x of shape (B, {self.ndim} spatial dims, {self.in_channels}), "
+                f"got {x.shape}"
+            )
+        w = self.weight[...].astype(x.dtype)
+        y = conv_transpose(x, w, stride=self.stride, padding=self.padding, output_padding=self.output_padding)
+        if self.bias is not None:
+            y = y + self.bias[...].astype(y.dtype)
+        return y
+
+
+class ConvTranspose2d(ConvTranspose):
+    """2-D transposed convolution on ``(B, H, W, C)``; torch ``nn.ConvTranspose2d``. See :class:`ConvTranspose`."""
+
+    def __init__(self, in_channels, out_channels, kernel_size, **kw):
+        super().__init__(in_channels, out_channels, kernel_size, ndim=2, **kw)
+
+
+class ConvTranspose3d(ConvTranspose):
+    """3-D transposed convolution on ``(B, X, Y, Z, C)``; torch ``nn.ConvTranspose3d``. See :class:`ConvTranspose`."""
+
+    def __init__(self, in_channels, out_channels, kernel_size, **kw):
+        super().__init__(in_channels, out_channels, kernel_size, ndim=3, **kw)
+
+
 class Linear(nnx.Module):
     """``y = x @ W + b`` on the last axis; torch ``nn.Linear`` (weight ``(O, I)`` there, ``(I, O)`` here)."""
 
@@ -195,6 +264,33 @@ class GroupNorm(nnx.Module):
         if x.shape[-1] != self.num_channels:
             raise ValueError(f"GroupNorm expects {self.num_channels} channels, got x of shape {x.shape}")
         return group_norm(x, self.weight[...], self.bias[...], self.num_groups, self.eps)
+
+
+class LayerNorm(nnx.Module):
+    """LayerNorm over the last axis; torch ``nn.LayerNorm(C, eps=1e-5)`` (biased variance, float32 statistics).
+
+    ``x (..., C)`` -> same shape and dtype.
+    """
+
+    TORCH_LAYOUT = {
+        "weight": ("weight", "identity"),
+        "bias": ("bias", "identity"),
+    }
+
+    def __init__(self, num_features: int, *, eps: float = 1e-5, rngs: nnx.Rngs | None = None):
+        self.num_features = num_features
+        self.eps = eps
+        self.weight = nnx.Param(jnp.ones((num_features,), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((num_features,), jnp.float32))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if x.shape[-1] != self.num_features:
+            raise ValueError(f"LayerNorm expects last axis {self.num_features}, got x of shape {x.shape}")
+        xf = x.astype(jnp.float32)
+        mean = jnp.mean(xf, axis=-1, keepdims=True)
+        var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
+        y = (xf - mean) * jax.lax.rsqrt(var + self.eps) * self.weight[...] + self.bias[...]
+        return y.astype(x.dtype)
 
 
 class BatchNorm(nnx.Module):

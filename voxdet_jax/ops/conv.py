@@ -25,6 +25,7 @@ __all__ = [
     "conv",
     "conv3d_folded",
     "conv3d_winograd_z",
+    "conv_transpose",
     "ntuple",
     "winograd_z_applies",
     "winograd_z_tile",
@@ -93,6 +94,50 @@ def conv(
         rhs_dilation=dilation,
         dimension_numbers=_DIMENSION_NUMBERS[nd],
         feature_group_count=groups,
+    )
+
+
+def conv_transpose(
+    x: jax.Array,
+    w: jax.Array,
+    *,
+    stride: int | Sequence[int] = 1,
+    padding: int | Sequence[int] = 0,
+    output_padding: int | Sequence[int] = 0,
+) -> jax.Array:
+    """N-d transposed convolution without bias, channel-last; torch ``F.conv_transpose1d/2d/3d(x, w, None,
+    stride, padding, output_padding)`` with groups 1 and dilation 1 (weight ``(I, O, k...)`` there).
+
+    Args:
+      x: ``(B, *spatial, I)`` with 1 to 3 spatial axes, float.
+      w: ``(*kernel, I, O)`` (the torch weight ``(I, O, k...)`` moved channel-last, not flipped).
+      stride, padding, output_padding: ints or per-axis tuples; ``output_padding < stride`` as in torch.
+
+    Returns ``(B, *spatial_out, O)`` with ``out = (in - 1) * stride - 2 * padding + k + output_padding``: the
+    gradient of the strided conv, i.e. an input-dilated conv with the spatially flipped kernel.
+    """
+    nd = x.ndim - 2
+    if nd not in _DIMENSION_NUMBERS or w.ndim != x.ndim:
+        raise ValueError(f"x must be (B, 1 to 3 spatial axes, C) and w of the same rank, got {x.shape} and {w.shape}")
+    if w.shape[-2] != x.shape[-1]:
+        raise ValueError(f"w {w.shape} needs x with {w.shape[-2]} channels, got {x.shape}")
+    kernel = tuple(w.shape[:nd])
+    stride, padding = ntuple(stride, nd, "stride"), ntuple(padding, nd, "padding")
+    output_padding = ntuple(output_padding, nd, "output_padding")
+    for s_, op in zip(stride, output_padding, strict=True):
+        if not 0 <= op < s_:
+            raise ValueError(f"output_padding must be in [0, stride), got {output_padding} with stride {stride}")
+    for k, p in zip(kernel, padding, strict=True):
+        if not 0 <= p <= k - 1:
+            raise ValueError(f"padding must be in [0, kernel_size - 1], got {padding} with kernel {kernel}")
+    flipped = jnp.flip(w, axis=tuple(range(nd)))
+    return jax.lax.conv_general_dilated(
+        x,
+        flipped,
+        window_strides=(1,) * nd,
+        padding=[(k - 1 - p, k - 1 - p + op) for k, p, op in zip(kernel, padding, output_padding, strict=True)],
+        lhs_dilation=stride,
+        dimension_numbers=_DIMENSION_NUMBERS[nd],
     )
 
 

@@ -16,6 +16,8 @@ __all__ = [
     "LAYOUTS",
     "conv_weight_from_torch",
     "conv_weight_to_torch",
+    "conv_transpose_weight_from_torch",
+    "conv_transpose_weight_to_torch",
     "layout_transforms",
     "linear_weight_from_torch",
     "linear_weight_to_torch",
@@ -42,6 +44,18 @@ def linear_weight_from_torch(w: np.ndarray) -> np.ndarray:
 linear_weight_to_torch = linear_weight_from_torch
 
 
+def conv_transpose_weight_from_torch(w: np.ndarray) -> np.ndarray:
+    """torch transposed-conv weight ``(I, O, k1..kn)`` -> ``(k1..kn, I, O)``."""
+    nd = w.ndim - 2
+    return np.transpose(w, tuple(range(2, 2 + nd)) + (0, 1))
+
+
+def conv_transpose_weight_to_torch(w: np.ndarray) -> np.ndarray:
+    """``(k1..kn, I, O)`` -> torch ``(I, O, k1..kn)``."""
+    nd = w.ndim - 2
+    return np.transpose(w, (nd, nd + 1) + tuple(range(nd)))
+
+
 def _identity(w: np.ndarray) -> np.ndarray:
     return w
 
@@ -50,6 +64,7 @@ LAYOUTS: dict[str, tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarra
     "identity": (_identity, _identity),
     "conv": (conv_weight_from_torch, conv_weight_to_torch),
     "linear": (linear_weight_from_torch, linear_weight_to_torch),
+    "conv_transpose": (conv_transpose_weight_from_torch, conv_transpose_weight_to_torch),
 }
 """layout name -> ``(from_torch, to_torch)``."""
 
