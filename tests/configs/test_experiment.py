@@ -12,7 +12,7 @@ def test_presets_build_and_roundtrip_json():
         cfg = get_experiment(name)
         assert cfg.name == name
         d = json.loads(cfg.to_json())
-        assert d["model"]["kind"] == "voxdet_l"
+        assert d["model"]["kind"] == ("voxdet_c" if "camera" in name or name.startswith("voxdet_c_") else "voxdet_l")
         assert ExperimentConfig.from_dict(d) == cfg
 
 
@@ -21,6 +21,22 @@ def test_released_training_setup():
     assert cfg.train.total_steps == 25010
     assert (cfg.train.b1, cfg.train.b2, cfg.train.weight_decay, cfg.train.clip_norm) == (0.9, 0.999, 0.01, None)
     assert cfg.train.max_lr == 3e-4 and cfg.data.batch_size == 4
+
+
+def test_released_camera_training_setup():
+    sk, k360 = get_experiment("voxdet_c_semantickitti"), get_experiment("voxdet_c_kitti360")
+    assert (sk.train.total_steps, sk.train.max_lr, sk.data.batch_size) == (25010, 3e-4, 4)  # 2 GPUs x 2 (spec §7)
+    assert (sk.train.loss_weights, sk.train.gt_refine) == ("camera_semantickitti", True)
+    assert (k360.train.total_steps, k360.train.max_lr) == (27010, 2e-4)
+    assert (k360.train.loss_weights, k360.train.gt_refine) == ("camera_kitti360", False)  # no car filter (§2.8)
+
+
+def test_camera_overrides_parse_tuples():
+    cfg = apply_overrides(
+        get_experiment("tiny_camera_synthetic"), ["model.input_size=(128, 320)", "model.dbound=(2, 58, 0.5)"]
+    )
+    assert cfg.model.input_size == (128, 320) and cfg.model.feature_map_shape == (16, 40)
+    assert cfg.model.dbound == (2.0, 58.0, 0.5) and cfg.model.depth_bins == 112
 
 
 def test_overrides_parse_types():

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 from voxdet_jax.choices import FIDELITIES, LABEL_DOWNSAMPLES, LOSS_WEIGHT_PRESETS, NONFINITE_POINTS
 from voxdet_jax.configs._fields import check, from_fields
-from voxdet_jax.configs.model import VoxDetLiDARConfig, model_config_from_dict, model_config_to_dict
+from voxdet_jax.configs.model import OccupancyConfig, model_config_from_dict, model_config_to_dict
 
 __all__ = ["DataConfig", "ExperimentConfig", "TrainConfig", "apply_overrides", "override_keys"]
 
@@ -149,7 +149,7 @@ class ExperimentConfig:
     """
 
     name: str
-    model: VoxDetLiDARConfig
+    model: OccupancyConfig  # VoxDetLiDARConfig or VoxDetCameraConfig (MODEL_CONFIGS)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 

@@ -11,6 +11,11 @@ the row mapping is our reading of the table, spec §4.8 / open question 6):
   separate cls/reg FPN branches, each with TPV modules), ``"shared"`` (one FPN branch with TPV modules feeding
   both tasks), ``"cls"`` / ``"reg"`` (TPV modules only in that branch), ``"none"`` (one plain FPN branch).
 
+:class:`VoxDetCameraConfig` (``kind = "voxdet_c"``): the camera VoxDet (official ``VoxDet`` with
+``configs/voxdet-semantickitti-cam.py`` / ``voxdet-kitt360-cam.py``), spec §2, §4.8. Both extend
+:class:`OccupancyConfig`, the one home of the fields of the shared 3-D half (occupancy encoder, SD-FPN, heads),
+and both take the ablation switches above.
+
 :data:`MODEL_CONFIGS` maps each ``kind`` to its class; :func:`model_config_from_dict` reads a ``config.json``
 model section (files written before the tag existed have no ``kind`` and are VoxDet-L).
 """
@@ -18,38 +23,87 @@ model section (files written before the tag existed have no ``kind`` and are Vox
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from voxdet_jax.choices import CONV_IMPLS, DTYPES, SAMPLERS, SVE_MODES, check_choice
 from voxdet_jax.configs._fields import from_fields, int_tuple
 
-__all__ = ["ABLATION_ROWS", "MODEL_CONFIGS", "VoxDetLiDARConfig", "model_config_from_dict", "model_config_to_dict"]
+__all__ = [
+    "ABLATION_ROWS",
+    "MODEL_CONFIGS",
+    "OccupancyConfig",
+    "VoxDetCameraConfig",
+    "VoxDetLiDARConfig",
+    "model_config_from_dict",
+    "model_config_to_dict",
+]
+
+
+def _check_occupancy(cfg) -> None:
+    """Validate and normalise (in place: the dataclass is frozen) the shared 3-D-half fields of ``cfg``."""
+    set_ = object.__setattr__
+    set_(cfg, "label_shape", int_tuple(cfg.label_shape, 3, "label_shape"))
+    set_(cfg, "occ_encoder_layers", int_tuple(cfg.occ_encoder_layers, 3, "occ_encoder_layers"))
+    pcr = tuple(float(v) for v in cfg.point_cloud_range)
+    if len(pcr) != 6 or any(pcr[i] >= pcr[i + 3] for i in range(3)):
+        raise ValueError(f"point_cloud_range must be (xmin, ymin, zmin, xmax, ymax, zmax), got {pcr}")
+    set_(cfg, "point_cloud_range", pcr)
+    if cfg.num_classes < 2:
+        raise ValueError(f"num_classes must be >= 2, got {cfg.num_classes}")
+    if any(s <= 0 or s % 8 for s in cfg.label_shape):
+        raise ValueError(f"label_shape entries must be positive multiples of 8, got {cfg.label_shape}")
+    if cfg.channels <= 0 or cfg.channels % cfg.num_groups:
+        raise ValueError(f"channels ({cfg.channels}) must be a positive multiple of num_groups ({cfg.num_groups})")
+    hc = cfg.head_width
+    if hc <= 0 or hc % cfg.num_groups:
+        raise ValueError(f"head_channels ({hc}) must be a positive multiple of num_groups ({cfg.num_groups})")
+    if min(cfg.occ_encoder_layers) < 1:
+        raise ValueError(f"every ResNet3D stage needs >= 1 block, got occ_encoder_layers={cfg.occ_encoder_layers}")
+    if not 0.0 <= cfg.drop_path_rate < 1.0:
+        raise ValueError(f"drop_path_rate must be in [0, 1), got {cfg.drop_path_rate}")
+    if cfg.num_inst_layer < 0:
+        raise ValueError(f"num_inst_layer must be >= 0, got {cfg.num_inst_layer}")
+    for name, value, allowed in (
+        ("sampler", cfg.sampler, SAMPLERS),
+        ("sve", cfg.sve, SVE_MODES),
+        ("conv_impl", cfg.conv_impl, CONV_IMPLS),
+        ("dtype", cfg.dtype, DTYPES),
+    ):
+        check_choice(name, value, allowed)
+    if cfg.use_cls_aggregation and not cfg.use_reg_branch:
+        raise ValueError("use_cls_aggregation=True needs use_reg_branch=True (it samples at the regressed offsets)")
+    if not cfg.use_reg_branch and cfg.sve not in ("shared", "none"):
+        raise ValueError(
+            f"sve={cfg.sve!r} builds a separate regression FPN branch; without use_reg_branch use sve='shared' "
+            "or 'none'"
+        )
 
 
 @dataclass(frozen=True)
-class VoxDetLiDARConfig:
-    """Hyper-parameters of :class:`voxdet_jax.models.voxdet_lidar.VoxDetLiDAR` (released values as defaults).
+class OccupancyConfig:
+    """The fields of the 3-D half every detector shares (:mod:`voxdet_jax.models.occupancy`), one home.
 
-    ``kind = "voxdet_l"`` tags it in ``config.json`` and :data:`MODEL_CONFIGS`.
+    Not a model config by itself (no ``kind``): :class:`VoxDetLiDARConfig` and :class:`VoxDetCameraConfig` extend
+    it with their front end's fields. Defaults are the released values (spec §1.5-1.7, §2.7).
 
     Fields:
-      num_classes: semantic classes incl. empty (20 for SemanticKITTI).
-      channels: feature width of every 3-D stage (128).
-      label_shape: label grid ``(X, Y, Z)`` (256, 256, 32); the feature grid is ``label_shape // 2`` (the LiDAR
-        encoder's ``coarse_ratio=2``), the offsets live at ``label_shape // 4``. Must be divisible by 8.
-      point_cloud_range: ``(xmin, ymin, zmin, xmax, ymax, zmax)`` metres (for the data pipeline's ``grid_ind``).
-      point_in_channels: per-point features (6).
-      backbone_layers: blocks per stage of ``voxel_backbone`` (ResNet3D, BN downsample) (2, 2, 2).
-      occ_encoder_layers: blocks per stage of ``local_encoder_backbone`` (ResNet3D, GN downsample) (3, 3, 3).
-      drop_path_rate: max drop-path rate of both ResNet3Ds (0.3).
-      num_groups: GroupNorm groups everywhere (32).
+      num_classes: semantic classes incl. empty (20 for SemanticKITTI, 19 for KITTI-360).
+      channels: feature width of every 3-D stage (128); the camera model's context / VoxFormer width too.
+      label_shape: label grid ``(X, Y, Z)`` (256, 256, 32); the feature grid is ``label_shape // 2``, the offsets
+        live at ``label_shape // 4``. Must be divisible by 8.
+      point_cloud_range: ``(xmin, ymin, zmin, xmax, ymax, zmax)`` metres of the label grid.
+      occ_encoder_layers: blocks per stage of ``local_encoder_backbone`` (ResNet3D, GN downsample): LiDAR
+        (3, 3, 3), camera (2, 2, 2).
+      drop_path_rate: max drop-path rate of the ResNet3Ds (0.3).
+      num_groups: GroupNorm groups of the 3-D half (32).
       head_channels: hidden width of the head / aux head conv branches; ``None`` = ``channels // 2`` (the
         official rule, 64 at 128).
       num_inst_layer: offset-guided aggregation layers (4).
       sampler: ``"official"`` / ``"paper"`` aggregation sampling (spec §10).
       use_reg_branch, use_cls_aggregation, sve: ablation switches (module docstring, :data:`ABLATION_ROWS`).
-      aux_head: build the auxiliary OccHead on the LSS-FPN output (training only).
+      aux_head: build the auxiliary OccHead (training only).
       conv_impl: one of :data:`voxdet_jax.choices.CONV_IMPLS` (``"xla"`` portable; ``"fold"`` / ``"winograd"``
         written for XLA:CPU, same numbers up to float32 rounding; ``docs/performance.md`` compares them).
       dtype: compute dtype ``"float32"`` / ``"bfloat16"`` (parameters stay float32).
@@ -57,14 +111,10 @@ class VoxDetLiDARConfig:
         stage: less memory, more compute.
     """
 
-    kind: ClassVar[str] = "voxdet_l"
-
     num_classes: int = 20
     channels: int = 128
     label_shape: tuple[int, int, int] = (256, 256, 32)
     point_cloud_range: tuple[float, float, float, float, float, float] = (0.0, -25.6, -2.0, 51.2, 25.6, 4.4)
-    point_in_channels: int = 6
-    backbone_layers: tuple[int, ...] = (2, 2, 2)
     occ_encoder_layers: tuple[int, ...] = (3, 3, 3)
     drop_path_rate: float = 0.3
     num_groups: int = 32
@@ -80,49 +130,7 @@ class VoxDetLiDARConfig:
     remat: bool = False
 
     def __post_init__(self):
-        set_ = object.__setattr__  # frozen: normalise lists to tuples in place
-        set_(self, "label_shape", int_tuple(self.label_shape, 3, "label_shape"))
-        set_(self, "backbone_layers", int_tuple(self.backbone_layers, 3, "backbone_layers"))
-        set_(self, "occ_encoder_layers", int_tuple(self.occ_encoder_layers, 3, "occ_encoder_layers"))
-        pcr = tuple(float(v) for v in self.point_cloud_range)
-        if len(pcr) != 6 or any(pcr[i] >= pcr[i + 3] for i in range(3)):
-            raise ValueError(f"point_cloud_range must be (xmin, ymin, zmin, xmax, ymax, zmax), got {pcr}")
-        set_(self, "point_cloud_range", pcr)
-        if self.num_classes < 2:
-            raise ValueError(f"num_classes must be >= 2, got {self.num_classes}")
-        if any(s <= 0 or s % 8 for s in self.label_shape):
-            raise ValueError(f"label_shape entries must be positive multiples of 8, got {self.label_shape}")
-        if self.channels <= 0 or self.channels % self.num_groups:
-            raise ValueError(
-                f"channels ({self.channels}) must be a positive multiple of num_groups ({self.num_groups})"
-            )
-        hc = self.head_width
-        if hc <= 0 or hc % self.num_groups:
-            raise ValueError(f"head_channels ({hc}) must be a positive multiple of num_groups ({self.num_groups})")
-        if min(self.backbone_layers) < 1 or min(self.occ_encoder_layers) < 1:
-            raise ValueError(
-                f"every ResNet3D stage needs >= 1 block, got {self.backbone_layers} / {self.occ_encoder_layers}"
-            )
-        if not 0.0 <= self.drop_path_rate < 1.0:
-            raise ValueError(f"drop_path_rate must be in [0, 1), got {self.drop_path_rate}")
-        if self.num_inst_layer < 0:
-            raise ValueError(f"num_inst_layer must be >= 0, got {self.num_inst_layer}")
-        if self.point_in_channels < 1:
-            raise ValueError(f"point_in_channels must be >= 1, got {self.point_in_channels}")
-        for name, value, allowed in (
-            ("sampler", self.sampler, SAMPLERS),
-            ("sve", self.sve, SVE_MODES),
-            ("conv_impl", self.conv_impl, CONV_IMPLS),
-            ("dtype", self.dtype, DTYPES),
-        ):
-            check_choice(name, value, allowed)
-        if self.use_cls_aggregation and not self.use_reg_branch:
-            raise ValueError("use_cls_aggregation=True needs use_reg_branch=True (it samples at the regressed offsets)")
-        if not self.use_reg_branch and self.sve not in ("shared", "none"):
-            raise ValueError(
-                f"sve={self.sve!r} builds a separate regression FPN branch; without use_reg_branch use sve='shared' "
-                "or 'none'"
-            )
+        _check_occupancy(self)
 
     # derived shapes ------------------------------------------------------------------------------------------
     @property
@@ -146,13 +154,145 @@ class VoxDetLiDARConfig:
         r = self.point_cloud_range
         return tuple((r[i + 3] - r[i]) / self.label_shape[i] for i in range(3))  # type: ignore[return-value]
 
-    def replace(self, **overrides) -> VoxDetLiDARConfig:
+    def replace(self, **overrides):
         """A copy with ``overrides`` applied (validated again); unknown names raise ``ValueError``."""
         names = {f.name for f in dataclasses.fields(self)}
         bad = sorted(set(overrides) - names)
         if bad:
-            raise ValueError(f"unknown VoxDetLiDARConfig field(s) {bad}; valid: {sorted(names)}")
+            raise ValueError(f"unknown {type(self).__name__} field(s) {bad}; valid: {sorted(names)}")
         return dataclasses.replace(self, **overrides)
+
+
+@dataclass(frozen=True)
+class VoxDetLiDARConfig(OccupancyConfig):
+    """Hyper-parameters of :class:`voxdet_jax.models.voxdet_lidar.VoxDetLiDAR` (released values as defaults).
+
+    ``kind = "voxdet_l"`` tags it in ``config.json`` and :data:`MODEL_CONFIGS`. The shared 3-D-half fields are
+    those of :class:`OccupancyConfig` (occupancy encoder ``(3, 3, 3)`` here); the LiDAR front end adds:
+
+      point_in_channels: per-point features (6).
+      backbone_layers: blocks per stage of ``voxel_backbone`` (ResNet3D, BN downsample) (2, 2, 2).
+
+    The feature grid ``label_shape // 2`` is the LiDAR encoder's ``coarse_ratio=2``.
+    """
+
+    kind: ClassVar[str] = "voxdet_l"
+
+    point_in_channels: int = 6
+    backbone_layers: tuple[int, ...] = (2, 2, 2)
+
+    def __post_init__(self):
+        object.__setattr__(self, "backbone_layers", int_tuple(self.backbone_layers, 3, "backbone_layers"))
+        if min(self.backbone_layers) < 1:
+            raise ValueError(f"every ResNet3D stage needs >= 1 block, got backbone_layers={self.backbone_layers}")
+        if self.point_in_channels < 1:
+            raise ValueError(f"point_in_channels must be >= 1, got {self.point_in_channels}")
+        super().__post_init__()
+
+
+# The camera model's fixed structure (spec §2): the depth net's camera vector, the SECONDFPN strides (stage
+# strides 4, 8, 16, 32 -> all at 1/8), the feature stride.
+CAMERA_CHANNELS = 33
+IMG_NECK_UPSAMPLE_STRIDES = (0.5, 1, 2, 4)
+IMG_DOWNSAMPLE = 8
+
+
+@dataclass(frozen=True)
+class VoxDetCameraConfig(OccupancyConfig):
+    """Hyper-parameters of :class:`voxdet_jax.models.voxdet_camera.VoxDetCamera` (official ``VoxDet`` with
+    ``configs/voxdet-semantickitti-cam.py``; released values as defaults, spec §2, §4.8).
+
+    ``kind = "voxdet_c"``. The shared 3-D-half fields are those of :class:`OccupancyConfig` (occupancy encoder
+    ``(2, 2, 2)`` here; ``channels`` is also the depth net's context width ``numC_Trans`` and the VoxFormer
+    ``embed_dims``). The camera front end (CGFormer's lifting) adds:
+
+      input_size: network input ``(H, W)`` (384, 1280) (KITTI-360: (384, 1408)); multiples of 32 whose feature
+        map ``(H / 8, W / 8)`` is a multiple of 4 (the stereo and 3-D U-Nets halve it twice).
+      dbound: ``(min, max, step)`` depth bins in metres (2, 58, 0.5) -> :attr:`depth_bins` = 112 (the depth
+        aggregation's ``Attention(112)`` is hard-coded to this count in the official code).
+      img_stem_width: ResNet-50d deep-stem width (timm ``stem_width``, 32).
+      img_widths: bottleneck widths per stage (timm ``channels``, (64, 128, 256, 512)); the stage outputs are 4x.
+      img_layers: bottlenecks per stage ((3, 4, 6, 3): ResNet-50).
+      img_drop_path_rate: timm ``drop_path_rate`` of the image backbone (0.5, the ``CustomResNet`` default).
+      neck_channels: ``SECONDFPN`` output width per level (128; concatenated 4 x 128 = ``numC_input`` 512).
+      depth_agg_channels: ``DepthAggregation`` embed width (32).
+      voxformer_layers, voxformer_heads, voxformer_points: VoxFormer encoder layers (3), DFA3D heads (8) and
+        sampling points (8) (one level, one camera).
+
+    Derived: :attr:`feature_map_shape` (48, 160), :attr:`depth_bins`, :attr:`grid_config` (the LSS grid at the
+    feature resolution ``label_shape // 2``).
+    """
+
+    kind: ClassVar[str] = "voxdet_c"
+
+    occ_encoder_layers: tuple[int, ...] = (2, 2, 2)
+    input_size: tuple[int, int] = (384, 1280)
+    dbound: tuple[float, float, float] = (2.0, 58.0, 0.5)
+    img_stem_width: int = 32
+    img_widths: tuple[int, ...] = (64, 128, 256, 512)
+    img_layers: tuple[int, ...] = (3, 4, 6, 3)
+    img_drop_path_rate: float = 0.5
+    neck_channels: int = 128
+    depth_agg_channels: int = 32
+    voxformer_layers: int = 3
+    voxformer_heads: int = 8
+    voxformer_points: int = 8
+
+    def __post_init__(self):
+        set_ = object.__setattr__
+        set_(self, "input_size", int_tuple(self.input_size, 2, "input_size"))
+        set_(self, "img_widths", int_tuple(self.img_widths, 4, "img_widths"))
+        set_(self, "img_layers", int_tuple(self.img_layers, 4, "img_layers"))
+        db = tuple(float(v) for v in self.dbound)
+        if len(db) != 3 or not (db[2] > 0 and db[1] > db[0]):
+            raise ValueError(f"dbound must be (min, max, step) with max > min and step > 0, got {db}")
+        set_(self, "dbound", db)
+        h, w = self.input_size
+        fh, fw = h // IMG_DOWNSAMPLE, w // IMG_DOWNSAMPLE
+        if h <= 0 or w <= 0 or h % 32 or w % 32 or fh % 4 or fw % 4:
+            raise ValueError(
+                f"input_size must be (H, W) multiples of 32 with H/8 and W/8 multiples of 4, got {self.input_size}"
+            )
+        for name in ("img_stem_width", "neck_channels", "depth_agg_channels", "voxformer_layers", "voxformer_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if min(self.img_widths) < 1 or min(self.img_layers) < 1:
+            raise ValueError(f"img_widths / img_layers must be >= 1, got {self.img_widths} / {self.img_layers}")
+        if not 0.0 <= self.img_drop_path_rate < 1.0:
+            raise ValueError(f"img_drop_path_rate must be in [0, 1), got {self.img_drop_path_rate}")
+        if self.voxformer_heads < 1 or self.channels % self.voxformer_heads:
+            raise ValueError(
+                f"channels ({self.channels}) must be a multiple of voxformer_heads ({self.voxformer_heads})"
+            )
+        if self.depth_agg_channels % 2:
+            raise ValueError(
+                f"depth_agg_channels must be even (GroupNorm(2) in its U-Net), got {self.depth_agg_channels}"
+            )
+        super().__post_init__()
+
+    @property
+    def feature_map_shape(self) -> tuple[int, int]:
+        """The image feature map ``(H / 8, W / 8)`` (released 48x160)."""
+        return (self.input_size[0] // IMG_DOWNSAMPLE, self.input_size[1] // IMG_DOWNSAMPLE)
+
+    @property
+    def depth_bins(self) -> int:
+        """``len(arange(*dbound))`` (released 112), computed like torch/NumPy ``arange``."""
+        lo, hi, step = self.dbound
+        return max(int(math.ceil((hi - lo) / step)), 0)
+
+    @property
+    def img_neck_in_channels(self) -> tuple[int, ...]:
+        """The backbone stage outputs ``4 * img_widths`` (released 256, 512, 1024, 2048)."""
+        return tuple(4 * w for w in self.img_widths)
+
+    @property
+    def grid_config(self) -> dict[str, tuple[float, float, float]]:
+        """The official ``grid_config``: ``xbound/ybound/zbound`` = (min, max, 2 x label voxel) per axis, ``dbound``."""
+        r, vs = self.point_cloud_range, self.voxel_size
+        out = {f"{a}bound": (r[i], r[i + 3], 2 * vs[i]) for i, a in enumerate("xyz")}
+        out["dbound"] = self.dbound
+        return out
 
 
 # Ablation rows of the paper's table, as overrides of a base config (our reading; see the module docstring).
@@ -167,7 +307,10 @@ ABLATION_ROWS: dict[str, dict[str, Any]] = {
 
 
 # kind -> config class; a new model registers its config here (and its module in voxdet_jax.models.MODELS)
-MODEL_CONFIGS: dict[str, type] = {VoxDetLiDARConfig.kind: VoxDetLiDARConfig}
+MODEL_CONFIGS: dict[str, type] = {
+    VoxDetLiDARConfig.kind: VoxDetLiDARConfig,
+    VoxDetCameraConfig.kind: VoxDetCameraConfig,
+}
 
 
 def model_config_from_dict(d: dict, where: str = "model"):

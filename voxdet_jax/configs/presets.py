@@ -7,7 +7,14 @@ Named after the paper setting they reproduce or the CPU job they serve:
 * ``tiny_synthetic`` -- the README's main job on the built-in synthetic benchmark (CPU, minutes); its ablation
   rows ``tiny_ablation_a`` ... ``_f``;
 * ``synthetic_study`` -- the paper-analysis studies (``experiments/``) and notebook 02; its ablation rows
-  ``synthetic_study_a`` ... ``_f``.
+  ``synthetic_study_a`` ... ``_f``;
+* ``voxdet_c_semantickitti`` -- the released camera VoxDet (``configs/voxdet-semantickitti-cam.py``, spec §2, §7):
+  52,757,158 trainable parameters; ``voxdet_c_kitti360`` -- its KITTI-360 variant
+  (``configs/voxdet-kitt360-cam.py``, spec §2.8): 19 classes, 1408x376 images padded to 384 rows, 48x176 feature
+  maps, 52,757,030 parameters; ``tiny_camera_synthetic`` -- the camera model at the widths of the official e2e
+  fixture (96x320 images, 32x32x8 labels) for CPU work. Their data and training sections are the released
+  settings; the camera input pipeline and training loop are not part of voxdet-jax yet (model, conversion and
+  parity are).
 
 :func:`get_experiment` returns a preset, :func:`get_model_config` just its model (``voxdet-jax convert
 --preset``), and a name's default work directory is ``runs/<name>``.
@@ -18,7 +25,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from voxdet_jax.configs.experiment import DataConfig, ExperimentConfig, TrainConfig
-from voxdet_jax.configs.model import ABLATION_ROWS, VoxDetLiDARConfig
+from voxdet_jax.configs.model import ABLATION_ROWS, VoxDetCameraConfig, VoxDetLiDARConfig
 
 __all__ = ["PRESETS", "get_experiment", "get_model_config", "preset_names"]
 
@@ -46,6 +53,64 @@ _TINY_MODEL = VoxDetLiDARConfig(
 
 # The studies' network: the same, 16 channels on 64x64x8 labels (0.8 m voxels).
 _STUDY_MODEL = _TINY_MODEL.replace(label_shape=(64, 64, 8), channels=16, head_channels=8, num_groups=4)
+
+
+# The released camera model (spec §2, §4.8) and its KITTI-360 variant: one class fewer, 1408-wide images.
+_CAMERA_MODEL = VoxDetCameraConfig()
+_CAMERA_KITTI360_MODEL = VoxDetCameraConfig(num_classes=19, input_size=(384, 1408))
+
+# The camera model at the widths of the official e2e fixture (voxdet_camera_e2e.npz): 96x320 images, a
+# ResNet-50d with stem 8 and widths (4, 8, 16, 32), SECONDFPN 4 x 16, 16 channels with GN(4) and 32x32x8 labels;
+# the depth bins stay 112 (the depth aggregation's attention is hard-coded to 112). 7,597,590 parameters, most of
+# them in the 112-wide stereo U-Net.
+_TINY_CAMERA_MODEL = VoxDetCameraConfig(
+    channels=16,
+    label_shape=(32, 32, 8),
+    num_groups=4,
+    head_channels=8,
+    input_size=(96, 320),
+    img_stem_width=8,
+    img_widths=(4, 8, 16, 32),
+    neck_channels=16,
+)
+
+
+def _voxdet_c_semantickitti(model: VoxDetCameraConfig = _CAMERA_MODEL, name: str = "voxdet_c_semantickitti"):
+    # 2 GPUs x 2 samples, 25k steps, lr 3e-4 (spec §7); the released loss weights and car filter
+    return ExperimentConfig(
+        name=name,
+        model=model,
+        data=DataConfig(batch_size=4, worker_count=4),
+        train=TrainConfig(
+            steps=25_000, max_lr=3e-4, loss_weights="camera_semantickitti", eval_every=958, checkpoint_every=958,
+            seed=42,
+        ),
+    )  # fmt: skip
+
+
+def _voxdet_c_kitti360(model: VoxDetCameraConfig = _CAMERA_KITTI360_MODEL, name: str = "voxdet_c_kitti360"):
+    # 4 per GPU, 27k steps, lr 2e-4, loss weights CE 4 / sem 4 / geo 4 / reg 1 / aux 0.2, no car filter (spec §2.8)
+    return ExperimentConfig(
+        name=name,
+        model=model,
+        data=DataConfig(batch_size=4, worker_count=4),
+        train=TrainConfig(
+            steps=27_000, max_lr=2e-4, loss_weights="camera_kitti360", gt_refine=False, eval_every=530,
+            checkpoint_every=530, seed=42,
+        ),
+    )  # fmt: skip
+
+
+def _tiny_camera_synthetic(model: VoxDetCameraConfig = _TINY_CAMERA_MODEL, name: str = "tiny_camera_synthetic"):
+    return ExperimentConfig(
+        name=name,
+        model=model,
+        data=DataConfig(num_train_scenes=16, num_val_scenes=4, batch_size=2),
+        train=TrainConfig(
+            steps=200, max_lr=1e-3, pct_start=0.1, loss_weights="camera_semantickitti", eval_every=100,
+            checkpoint_every=100, log_every=10, seed=0,
+        ),
+    )  # fmt: skip
 
 
 def _voxdet_l_semantickitti(model: VoxDetLiDARConfig = _RELEASED_MODEL, name: str = "voxdet_l_semantickitti"):
@@ -95,6 +160,9 @@ PRESETS: dict[str, Callable[[], ExperimentConfig]] = {
     **_rows("tiny_ablation", _tiny_synthetic, _TINY_MODEL),
     "synthetic_study": _synthetic_study,
     **_rows("synthetic_study", _synthetic_study, _STUDY_MODEL),
+    "voxdet_c_semantickitti": _voxdet_c_semantickitti,
+    "voxdet_c_kitti360": _voxdet_c_kitti360,
+    "tiny_camera_synthetic": _tiny_camera_synthetic,
 }
 
 
@@ -110,6 +178,6 @@ def get_experiment(name: str) -> ExperimentConfig:
     return PRESETS[name]()
 
 
-def get_model_config(name: str) -> VoxDetLiDARConfig:
+def get_model_config(name: str) -> VoxDetLiDARConfig | VoxDetCameraConfig:
     """The model config of the named preset (``get_experiment(name).model``)."""
     return get_experiment(name).model
