@@ -111,14 +111,14 @@ def test_wrong_preset_reports_shapes(official_sd):
     assert "voxel_backbone.layers.0.1.conv1.conv.weight" in report.unexpected
 
 
-def test_camera_checkpoint_is_refused_by_name():
+def test_camera_checkpoint_for_a_lidar_preset_is_named():
     cam = _keys_or_skip("VoxDet camera")
     # zero-stride views: the 52.8M-parameter camera state dict without allocating it
     sd = {k: np.broadcast_to(np.zeros((), np.float32), s) for k, (s, _) in cam.items()}
     with pytest.raises(ValueError) as info:
         from_torch(sd, PRESET)
     msg = str(info.value)
-    assert "camera VoxDet checkpoint" in msg and "img_backbone" in msg and "only the LiDAR model" in msg
+    assert "camera VoxDet checkpoint" in msg and "img_backbone" in msg and "camera (voxdet_c_*) preset" in msg
     assert "missing keys" in msg and "lidar_tokenizer.point_mlp" in msg and "voxel_backbone.layers" in msg
     assert "unexpected keys" in msg and "depth_net" in msg
 
@@ -134,8 +134,8 @@ def test_config_from_official_meta(official):
     assert (cfg.channels, cfg.num_groups, cfg.label_shape, cfg.head_width) == (16, 4, (16, 16, 8), 8)
     assert (cfg.backbone_layers, cfg.occ_encoder_layers, cfg.sampler) == ((2, 2, 2), (3, 3, 3), "official")
     assert count_params(convert.abstract_model(cfg)) == meta["n_params"] == 421_076
-    with pytest.raises(ValueError, match="only the LiDAR model"):
-        config_from_official({"type": "VoxDet"})
+    with pytest.raises(ValueError, match="'VoxDetLiDAR' \\(LiDAR\\) and 'VoxDet' \\(camera\\)"):
+        config_from_official({"type": "CGFormer"})
     with pytest.raises(ValueError, match="grid_size"):
         broken = {
             **meta["model_cfg"],

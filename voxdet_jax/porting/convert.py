@@ -1,4 +1,7 @@
-"""Official VoxDet-L (torch) checkpoints <-> voxdet-jax models, both ways, with strict accounting.
+"""Official VoxDet (torch) checkpoints <-> voxdet-jax models, both ways, with strict accounting.
+
+Both released models: VoxDet-L (``VoxDetLiDAR``, :class:`~voxdet_jax.configs.VoxDetLiDARConfig`) and the camera
+VoxDet (``VoxDet``, :class:`~voxdet_jax.configs.VoxDetCameraConfig`); the preset or config says which.
 
 The one declarative table of renames and layout transforms is :func:`voxdet_jax.porting.torch_state.torch_key_table`
 of the model: the NNX attribute names follow the official torch module tree, and every parameter-owning layer
@@ -6,12 +9,16 @@ declares its torch leaf names and layout transforms (``TORCH_LAYOUT`` in :mod:`v
 
 * Conv3d ``(O, I, kx, ky, kz)`` -> ``(kx, ky, kz, I, O)``; Conv2d and torchvision DeformConv2d ``(O, I, kh, kw)``
   -> ``(kh, kw, I, O)``; Linear ``(O, I)`` -> ``(I, O)``;
+* ConvTranspose ``(I, O, k...)`` -> ``(k..., I, O)``;
 * GroupNorm / BatchNorm affine and BatchNorm ``running_mean``/``running_var`` unchanged; ``num_batches_tracked``
-  int64 in torch, int32 here (range-checked), int64 again on export.
+  int64 in torch, int32 here (range-checked), int64 again on export;
+* the camera model's frozen constants (the LSS ``frustum``/``dx``/``bx``/``nx`` nn.Parameters with
+  ``requires_grad=False`` and the ``image_grid``/``vox_coords``/``ref_3d`` buffers) are model variables that are
+  not parameters: loaded from and exported to the state dict like any leaf (a converted checkpoint carries its
+  own values), never trained or counted.
 
-Only the LiDAR model (``VoxDetLiDAR``) exists in voxdet-jax: a camera ``VoxDet`` checkpoint (``img_backbone``,
-``depth_net``, ``VoxFormer_head``, ...) is recognised and refused with that reason. ConvTranspose (the camera
-model's SECONDFPN) is therefore not needed and not implemented.
+A checkpoint of the other model (a camera state dict for a LiDAR preset or the reverse) is named as such in the
+error.
 
 Converted checkpoints are ordinary voxdet-jax work directories (see :func:`save_converted`), so ``voxdet-jax
 evaluate/predict/parity/convert --to-torch`` read them like training runs. They run with the ``official``
@@ -34,7 +41,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from voxdet_jax.configs import VoxDetLiDARConfig, get_model_config
+from voxdet_jax.configs import OccupancyConfig, VoxDetCameraConfig, get_model_config
 from voxdet_jax.porting.checkpoints import MODEL_PREFIX, normalize_state_dict, read_state_dict
 from voxdet_jax.porting.official_config import config_from_official, converted_experiment
 from voxdet_jax.porting.torch_state import (
@@ -79,12 +86,24 @@ PORTING_FILE = "porting.json"
 # configs
 
 
-def _as_config(preset: str | VoxDetLiDARConfig) -> VoxDetLiDARConfig:
-    if isinstance(preset, VoxDetLiDARConfig):
+def _as_config(preset: str | OccupancyConfig) -> OccupancyConfig:
+    if isinstance(preset, OccupancyConfig) and hasattr(type(preset), "kind"):
         return preset
     if isinstance(preset, str):
         return get_model_config(preset)
-    raise ValueError(f"preset must be a preset name or a VoxDetLiDARConfig, got {type(preset).__name__}")
+    raise ValueError(
+        f"preset must be a preset name or a model config (VoxDetLiDARConfig / VoxDetCameraConfig), got "
+        f"{type(preset).__name__}"
+    )
+
+
+def _model_kind(config: OccupancyConfig) -> str:
+    """``"camera"`` or ``"lidar"`` (the :func:`detect_official_model` names) of a config."""
+    return "camera" if isinstance(config, VoxDetCameraConfig) else "lidar"
+
+
+_MODEL_NAMES = {"lidar": "VoxDet-L model (VoxDetLiDAR)", "camera": "camera VoxDet model (VoxDet)"}
+_TOP_MODULES = {"lidar": LIDAR_MODULES, "camera": CAMERA_MODULES}
 
 
 def official_key_shapes(
@@ -117,7 +136,7 @@ def official_key_shapes(
 # torch -> JAX
 
 
-def abstract_model(config: VoxDetLiDARConfig):
+def abstract_model(config: OccupancyConfig):
     """The model's structure with ``jax.ShapeDtypeStruct`` leaves (``nnx.eval_shape``): no initialiser runs.
 
     A fresh module every call (its variables are new objects), from a per-config cache of the traced structure.
@@ -127,15 +146,16 @@ def abstract_model(config: VoxDetLiDARConfig):
 
 
 @functools.lru_cache(maxsize=8)
-def _abstract_parts(config: VoxDetLiDARConfig):
+def _abstract_parts(config: OccupancyConfig):
     from voxdet_jax.models import build_model
 
     return nnx.split(nnx.eval_shape(lambda: build_model(config)))
 
 
 @functools.lru_cache(maxsize=8)
-def _fresh_other_state(config: VoxDetLiDARConfig, seed: int = 0) -> nnx.State:
-    """The non-parameter, non-statistic state of ``build_model(config, seed=seed)`` (DropPath RNG keys/counts).
+def _fresh_other_state(config: OccupancyConfig, seed: int = 0) -> nnx.State:
+    """The non-parameter, non-statistic state of ``build_model(config, seed=seed)`` (DropPath RNG keys/counts, and
+    the camera model's frozen constants, which :func:`from_torch` takes from the checkpoint instead).
 
     Computed under ``jax.jit`` so XLA drops the (unused) parameter initialisers: cheap even at full size. Cached
     per config (immutable arrays; :func:`from_torch` copies the tree before ``nnx.update``).
@@ -164,55 +184,78 @@ def _load_sd(state_dict_or_path) -> tuple[dict[str, np.ndarray], str]:
     return normalize_state_dict(state_dict_or_path, source="state_dict"), "state_dict"
 
 
-def from_torch(state_dict_or_path, preset: str | VoxDetLiDARConfig):
-    """An official VoxDet-L state dict -> a :class:`~voxdet_jax.models.voxdet_lidar.VoxDetLiDAR` holding it.
+def from_torch(state_dict_or_path, preset: str | OccupancyConfig):
+    """An official VoxDet state dict -> the voxdet-jax model of ``preset`` holding it.
 
     ``state_dict_or_path``: a ``{key: tensor/array}`` mapping (with or without the ``model.`` prefix, or a
     Lightning checkpoint dict with ``"state_dict"``) or a ``.ckpt/.pt/.safetensors/.npz`` path
-    (:func:`voxdet_jax.porting.checkpoints.read_state_dict`). ``preset``: a preset name or a config.
+    (:func:`voxdet_jax.porting.checkpoints.read_state_dict`). ``preset``: a preset name or a config
+    (:class:`~voxdet_jax.configs.VoxDetLiDARConfig` -> ``VoxDetLiDAR``, :class:`~voxdet_jax.configs.VoxDetCameraConfig`
+    -> ``VoxDetCamera``).
 
-    Strict: every torch key consumed exactly once, every NNX parameter and BatchNorm statistic filled, and
-    anything missing, unexpected, mis-shaped or of the wrong dtype kind reported at once in one ``ValueError``
-    (a camera-model checkpoint is named as such). The model is built abstractly and filled from the state
-    dict, so no random initialisation runs. Returned in training mode like ``build_model``; call ``.eval()``
-    for inference. torch counterpart: ``model.load_state_dict(sd, strict=True)``.
+    Strict: every torch key consumed exactly once, every NNX parameter, BatchNorm statistic and frozen constant
+    filled, and anything missing, unexpected, mis-shaped or of the wrong dtype kind reported at once in one
+    ``ValueError`` (a checkpoint of the other model is named as such). The model is built abstractly and filled
+    from the state dict, so no random initialisation runs. Returned in training mode like ``build_model``; call
+    ``.eval()`` for inference. torch counterpart: ``model.load_state_dict(sd, strict=True)``.
     """
     cfg = _as_config(preset)
     sd, source = _load_sd(state_dict_or_path)
     model = abstract_model(cfg)
     report, updates = check_torch_state_dict(model, sd)
     if not report.ok:
-        kind = detect_official_model(sd)
-        head = f"{source}: does not fit the VoxDet-L model of this preset"
-        if kind == "camera":
+        want, kind = _model_kind(cfg), detect_official_model(sd)
+        head = f"{source}: does not fit the {_MODEL_NAMES[want]} of this preset"
+        if kind not in (want, "unknown"):
+            tops = sorted({k.split(".", 1)[0] for k in sd} & set(_TOP_MODULES[kind]))
             head = (
-                f"{source}: this is a camera VoxDet checkpoint (keys under "
-                f"{', '.join(sorted({k.split('.', 1)[0] for k in sd} & set(CAMERA_MODULES)))}); voxdet-jax "
-                "implements only the LiDAR model VoxDetLiDAR"
+                f"{source}: this is a {'camera VoxDet' if kind == 'camera' else 'VoxDet-L (LiDAR)'} checkpoint "
+                f"(keys under {', '.join(tops)}), but the preset builds the {_MODEL_NAMES[want]}: give a "
+                f"{'camera (voxdet_c_*)' if kind == 'camera' else 'LiDAR (voxdet_l_*)'} preset or config"
             )
         elif kind == "unknown":
-            head = f"{source}: not a VoxDet checkpoint (no key under {', '.join(LIDAR_MODULES)})"
+            head = (
+                f"{source}: not a VoxDet checkpoint (no key under {', '.join(LIDAR_MODULES)} or "
+                f"{', '.join(CAMERA_MODULES)})"
+            )
         raise ValueError(head + "\n" + report.message())
     table = torch_key_table(model)
     for key, value in updates.items():
         table[key].variable.set_value(value)
-    nnx.update(model, jax.tree.map(lambda x: x, _fresh_other_state(cfg)))
-    unfilled = [
-        ".".join(str(p) for p in path)
-        for path, v in nnx.to_flat_state(nnx.state(model))
-        if isinstance(v.get_value() if hasattr(v, "get_value") else v, jax.ShapeDtypeStruct)
-    ]
+    _fill_unfilled(model, _fresh_other_state(cfg))
+    unfilled = _unfilled_paths(model)
     if unfilled:  # a model variable without a torch key (a layer missing TORCH_LAYOUT): a bug, never silent
         raise ValueError(f"{source}: model variables without a torch key, left unfilled: {', '.join(unfilled)}")
     return model
 
 
-def from_torch_state(state_dict_or_path, preset: str | VoxDetLiDARConfig) -> nnx.State:
+def _is_abstract(v) -> bool:
+    return isinstance(v.get_value() if hasattr(v, "get_value") else v, jax.ShapeDtypeStruct)
+
+
+def _unfilled_paths(model) -> list[str]:
+    return [".".join(str(p) for p in path) for path, v in nnx.to_flat_state(nnx.state(model)) if _is_abstract(v)]
+
+
+def _fill_unfilled(model, fresh: nnx.State) -> None:
+    """Set the variables of ``model`` that are still abstract from ``fresh`` (the state without torch keys: DropPath
+    RNG keys/counts); what the checkpoint filled (e.g. the camera model's frozen constants) is kept."""
+    current = {tuple(path): v for path, v in nnx.to_flat_state(nnx.state(model))}
+    todo = [
+        (path, v)
+        for path, v in nnx.to_flat_state(fresh)
+        if tuple(path) in current and _is_abstract(current[tuple(path)])
+    ]
+    if todo:
+        nnx.update(model, nnx.from_flat_state([(p, jax.tree.map(lambda x: x, v)) for p, v in todo]))
+
+
+def from_torch_state(state_dict_or_path, preset: str | OccupancyConfig) -> nnx.State:
     """:func:`from_torch` as an ``nnx.State`` (params + batch stats): ``nnx.state(from_torch(...))``."""
     return nnx.state(from_torch(state_dict_or_path, preset))
 
 
-def check_state_dict(state_dict_or_path, preset: str | VoxDetLiDARConfig) -> StateDictReport:
+def check_state_dict(state_dict_or_path, preset: str | OccupancyConfig) -> StateDictReport:
     """The accounting :func:`from_torch` does, as a report (nothing is raised or built beyond shapes)."""
     sd, _ = _load_sd(state_dict_or_path)
     report, _ = check_torch_state_dict(abstract_model(_as_config(preset)), sd)
@@ -223,12 +266,13 @@ def check_state_dict(state_dict_or_path, preset: str | VoxDetLiDARConfig) -> Sta
 # JAX -> torch
 
 
-def to_torch(model_or_state, preset: str | VoxDetLiDARConfig | None = None, *, prefix: str = MODEL_PREFIX):
+def to_torch(model_or_state, preset: str | OccupancyConfig | None = None, *, prefix: str = MODEL_PREFIX):
     """A model (or its ``nnx.State`` + ``preset``) -> the official state dict ``{prefix + key: np.ndarray}``.
 
-    The key set is exactly the official ``VoxDetLiDAR`` one (with the default ``prefix="model."``, the keys of
-    the Lightning checkpoint's ``state_dict``); layouts are transposed back to torch's, float32 parameters and
-    statistics are exact copies and ``num_batches_tracked`` is an int64 0-d array. torch counterpart:
+    The key set is exactly the official ``VoxDetLiDAR`` / camera ``VoxDet`` one (with the default
+    ``prefix="model."``, the keys of the Lightning checkpoint's ``state_dict``); layouts are transposed back to
+    torch's, float32 parameters, statistics and frozen constants are exact copies and ``num_batches_tracked`` is
+    an int64 0-d array. torch counterpart:
     ``model.state_dict()``.
     """
     if isinstance(model_or_state, nnx.Module):
@@ -250,7 +294,10 @@ def to_torch(model_or_state, preset: str | VoxDetLiDARConfig | None = None, *, p
         if absent:
             raise ValueError(f"to_torch: the state has no value for {len(absent)} torch keys: {', '.join(absent[:20])}")
     else:
-        raise ValueError(f"to_torch: expected a VoxDetLiDAR or an nnx.State, got {type(model_or_state).__name__}")
+        raise ValueError(
+            f"to_torch: expected a VoxDet model (VoxDetLiDAR / VoxDetCamera) or an nnx.State, got "
+            f"{type(model_or_state).__name__}"
+        )
     return export_torch_state_dict(model, prefix)
 
 
@@ -295,7 +342,8 @@ def save_converted(
         "converted_from_torch": source,
         "preset": preset_name,
         "fidelity": {"sampler": cfg.sampler, "loss": exp.train.loss_fidelity},
-        "note": "weights of the official torch VoxDet-L; run with the official sampler and losses",
+        "note": f"weights of the official torch {_MODEL_NAMES[_model_kind(cfg)]}; run with the official sampler and "
+        "losses",
     }
     with atomic_directory(out, overwrite=overwrite) as tmp:
         ckpt_lib.write_config(tmp, exp.to_json())
