@@ -1,4 +1,4 @@
-"""``voxdet-jax convert``: official torch VoxDet-L checkpoints <-> voxdet-jax work directories.
+"""``voxdet-jax convert``: official torch VoxDet checkpoints (VoxDet-L and camera) <-> voxdet-jax work directories.
 
 * ``voxdet-jax convert --from-torch CKPT --preset P --out DIR``: read a Lightning ``.ckpt``/``.pt`` (torch needed),
   ``.safetensors`` or ``.npz`` state dict (or an official reference fixture ``.npz``: its ``sd/*`` entries), check every key and shape against the preset's model (all problems
@@ -22,7 +22,7 @@ import argparse
 from voxdet_jax.choices import CHECKPOINT_WHICH
 
 NAME = "convert"
-HELP = "convert official torch VoxDet-L checkpoints to voxdet-jax work directories and back"
+HELP = "convert official torch VoxDet checkpoints (LiDAR or camera) to voxdet-jax work directories and back"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--from-torch", metavar="CKPT", help="official state dict: .ckpt/.pt (torch), .safetensors, .npz")
     src.add_argument("--to-torch", metavar="DIR", help="a voxdet-jax work directory (converted or trained)")
     cfg = p.add_mutually_exclusive_group()
-    cfg.add_argument("--preset", help="model preset of the checkpoint (with --from-torch), e.g. voxdet_l_semantickitti")
+    cfg.add_argument("--preset", help="model preset of the checkpoint (with --from-torch), e.g. voxdet_l_semantickitti "
+                     "or voxdet_c_semantickitti")  # fmt: skip
     cfg.add_argument("--official-config", metavar="FILE",
                      help="official model config: a .json model dict / fixture meta, or a fixture .npz (meta_json)")  # fmt: skip
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -80,12 +81,15 @@ def _check_out_file(path: str) -> None:
 
 def _source_experiment(args: argparse.Namespace):
     """``(ExperimentConfig, preset name or None)`` for ``--from-torch``, JAX-free."""
+    import json
+
     from voxdet_jax.configs import ExperimentConfig, get_model_config
     from voxdet_jax.porting.checkpoints import read_export_config
-    from voxdet_jax.porting.official_config import config_from_official, converted_experiment
+    from voxdet_jax.porting.official_config import converted_experiment
 
     if args.official_config:
-        return converted_experiment(config_from_official(_official_model_cfg(args.official_config)), None), None
+        model_cfg = _official_model_cfg(args.official_config)
+        return converted_experiment(_official(model_cfg, args.from_torch), None), None
     if args.preset:
         try:
             return converted_experiment(get_model_config(args.preset), args.preset), args.preset
@@ -107,11 +111,28 @@ def _source_experiment(args: argparse.Namespace):
         except Exception:  # noqa: BLE001 - read_state_dict reports an unreadable file with its reason
             meta = None
         if meta is not None and "model_cfg" in meta:
-            return converted_experiment(config_from_official(meta), None), None
+            return converted_experiment(_official(json.loads(meta), args.from_torch), None), None
     raise ValueError(
         "--from-torch needs --preset NAME or --official-config FILE: the file carries no voxdet-jax config "
         "(only `convert --to-torch` exports and reference fixtures do)"
     )
+
+
+def _official(model_cfg: dict, ckpt: str):
+    """``config_from_official`` of a model dict; a camera one reads what its dict does not state (the backbone's
+    stem width) from the checkpoint ``ckpt``."""
+    from voxdet_jax.porting.official_config import config_from_official
+
+    cfg = model_cfg.get("model_cfg", model_cfg) if isinstance(model_cfg, dict) else model_cfg
+    state_dict = None
+    if isinstance(cfg, dict) and cfg.get("type") == "VoxDet":
+        from voxdet_jax.porting.checkpoints import read_state_dict
+
+        try:
+            state_dict = read_state_dict(ckpt)
+        except (ValueError, FileNotFoundError):
+            state_dict = None  # from_torch reports an unreadable checkpoint with its reason
+    return config_from_official(model_cfg, state_dict=state_dict)
 
 
 def _key_hint(path: str, model_cfg) -> str:

@@ -1,4 +1,8 @@
-"""``voxdet-jax parity``: a work directory's model against an official torch reference ``.npz``."""
+"""``voxdet-jax parity``: a work directory's model against an official torch reference ``.npz``.
+
+Either model: a LiDAR reference (``voxdet_lidar_e2e.npz``: ``in/points``) or a camera one
+(``voxdet_camera_e2e.npz``: ``in/img``, ``in/cam/*``, ``in/stereo_depth``) for a converted camera checkpoint.
+"""
 
 from __future__ import annotations
 
@@ -13,10 +17,13 @@ HELP = "run a checkpoint on a torch reference's inputs; per output/intermediate 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_workdir_arguments(p, "latest", "voxdet-jax work directory (e.g. from `voxdet-jax convert`)")
     p.add_argument("--reference", required=True, help="official reference .npz (in/*, out/eval/*, optional mid/*)")
-    p.add_argument("--atol", type=float, default=None, help="absolute tolerance (default 1e-5, README)")
+    p.add_argument("--atol", type=float, default=None,
+                   help="absolute tolerance (default 1e-5 LiDAR, 1e-4 camera: the fixtures' READMEs)")  # fmt: skip
     p.add_argument("--rtol", type=float, default=None, help="relative tolerance (default 1e-4, README)")
     p.add_argument("--train", action="store_true",
                    help="also the training forward: every out/train/loss_* term and out/train/pred (needs in/gt_occ)")  # fmt: skip
+    p.add_argument("--grads", action="store_true",
+                   help="with --train: also every gsd/* parameter gradient of the training loss")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the rows as JSON lines")
 
 
@@ -34,15 +41,15 @@ def run(args: argparse.Namespace) -> int:
     from voxdet_jax.porting import parity
     from voxdet_jax.porting.convert import load_workdir_model
 
-    atol = parity.DEFAULT_ATOL if args.atol is None else args.atol
+    if args.grads and not args.train:
+        raise ValueError("--grads compares the training loss's gradients: give --train too")
     rtol = parity.DEFAULT_RTOL if args.rtol is None else args.rtol
-    if atol < 0 or rtol < 0:
-        raise ValueError(f"--atol/--rtol must be >= 0, got {atol}/{rtol}")
     ref = parity.load_reference(args.reference)  # fail on a bad reference before restoring the model
+    parity.reference_kind(ref)
     model, _, _ = load_workdir_model(args.ckpt, which=args.which)
-    rows = parity.run_parity(model, ref, atol=atol, rtol=rtol)
+    rows = parity.run_parity(model, ref, atol=args.atol, rtol=rtol)
     if args.train:
-        rows += parity.run_train_parity(model, ref)  # README loss tolerances (rtol 1e-5)
+        rows += parity.run_train_parity(model, ref, grads=args.grads)  # README loss tolerances (rtol 1e-5)
     if args.json:
         for r in rows:
             d = r.as_dict()

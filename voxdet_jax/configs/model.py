@@ -27,7 +27,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from voxdet_jax.choices import CONV_IMPLS, DTYPES, SAMPLERS, SVE_MODES, check_choice
+from voxdet_jax.choices import CONV_IMPLS, DTYPES, FIDELITIES, SAMPLERS, SVE_MODES, check_choice
 from voxdet_jax.configs._fields import from_fields, int_tuple
 
 __all__ = [
@@ -218,6 +218,11 @@ class VoxDetCameraConfig(OccupancyConfig):
       depth_agg_channels: ``DepthAggregation`` embed width (32).
       voxformer_layers, voxformer_heads, voxformer_points: VoxFormer encoder layers (3), DFA3D heads (8) and
         sampling points (8) (one level, one camera).
+      aspp_dropout: the depth net's ASPP ``Dropout`` rate (0.5); voxformer_dropout: the VoxFormer layers'
+        attention-output and FFN dropout (0.1). Train mode only; 0 makes training deterministic (the official
+        fixtures' setting).
+      visibility_mask: the VoxFormer encoder's visibility mask, ``"official"`` (the released view bug: the depth
+        test on the normalised depth, spec §2.6) or ``"paper"`` (depth > 1e-5 m).
 
     Derived: :attr:`feature_map_shape` (48, 160), :attr:`depth_bins`, :attr:`grid_config` (the LSS grid at the
     feature resolution ``label_shape // 2``).
@@ -237,6 +242,9 @@ class VoxDetCameraConfig(OccupancyConfig):
     voxformer_layers: int = 3
     voxformer_heads: int = 8
     voxformer_points: int = 8
+    aspp_dropout: float = 0.5
+    voxformer_dropout: float = 0.1
+    visibility_mask: str = "official"
 
     def __post_init__(self):
         set_ = object.__setattr__
@@ -264,6 +272,10 @@ class VoxDetCameraConfig(OccupancyConfig):
             raise ValueError(
                 f"channels ({self.channels}) must be a multiple of voxformer_heads ({self.voxformer_heads})"
             )
+        for name in ("aspp_dropout", "voxformer_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        check_choice("visibility_mask", self.visibility_mask, FIDELITIES)
         if self.depth_agg_channels % 2:
             raise ValueError(
                 f"depth_agg_channels must be even (GroupNorm(2) in its U-Net), got {self.depth_agg_channels}"
