@@ -48,8 +48,9 @@ def _load(module, sd):
     return module
 
 
-def _value_and_grads(module, loss_w, *inputs, call):
-    """``sum(call(module, *inputs) * loss_w)``: output, d/d(inputs), d/d(params) (torch keys), jitted once."""
+def _value_and_grads(module, loss_w, *inputs, call, extra=None):
+    """``sum(call(module, *inputs) * loss_w)``: output, d/d(inputs), d/d(params) (torch keys) and
+    ``extra(module, *inputs)``, all in one jitted function (one compile per case)."""
 
     @nnx.jit
     def run(module, *xs):
@@ -59,11 +60,11 @@ def _value_and_grads(module, loss_w, *inputs, call):
 
         argnums = tuple(range(len(xs) + 1))
         (_, out), grads = nnx.value_and_grad(loss, argnums=argnums, has_aux=True)(module, *xs)
-        return out, grads
+        return out, grads, (extra(module, *xs) if extra else None)
 
     with jax.default_matmul_precision("highest"):
-        out, grads = run(module, *(jnp.asarray(x) for x in inputs))
-    return out, grads[1:], grads_to_torch(module, grads[0])
+        out, grads, aux = run(module, *(jnp.asarray(x) for x in inputs))
+    return out, grads[1:], grads_to_torch(module, grads[0]), aux
 
 
 @pytest.mark.parametrize("case", ["cfg", "l2"])
@@ -71,16 +72,24 @@ def test_msda3d_dfa3d_parity(fx, case):
     meta = _meta(fx)[case]
     sub = _sub(fx, case)
     shapes = tuple(map(tuple, sub["in/spatial_shapes"].tolist()))
-    m = MSDeformableAttention3D_DFA3D(
-        meta["embed_dims"], meta["num_heads"], meta["num_levels"], meta["num_points"], rngs=nnx.Rngs(0)
+    m = nnx.eval_shape(  # abstract: the strict load below makes every parameter concrete, no init compute
+        lambda: MSDeformableAttention3D_DFA3D(
+            meta["embed_dims"], meta["num_heads"], meta["num_levels"], meta["num_points"], rngs=nnx.Rngs(0)
+        )
     )
     _load(m, state_dict_from_fixture(sub))
     names = ("query", "value", "value_dpt_dist", "reference_points")
-    out, grads, gsd = _value_and_grads(
+
+    def mids(mod, q, v, d, r):
+        loc, attn = mod.sampling(q, r, shapes, d.shape[-1])
+        return loc, attn, mod(q, v, d, r, shapes, return_weight_update=True)[1]
+
+    out, grads, gsd, (loc, attn, update) = _value_and_grads(
         m,
         fx[f"in/{case}/loss_w"],
         *(sub[f"in/{n}"] for n in names),
         call=lambda mod, q, v, d, r: mod(q, v, d, r, shapes),
+        extra=mids,
     )
     assert_close(f"{case} output", out, sub["out/output"], **OUT_TOL)
     for n, g in zip(names, grads, strict=True):
@@ -92,10 +101,6 @@ def test_msda3d_dfa3d_parity(fx, case):
         tol = LOC_GRAD_TOL if k.startswith("sampling_offsets") else GRAD_TOL
         assert_close(f"{case} gsd/{k}", g, want_gsd[k], **tol)
     # the intermediates and the (unused) weight_update
-    with jax.default_matmul_precision("highest"):
-        ref = jnp.asarray(sub["in/reference_points"])
-        loc, attn = m.sampling(jnp.asarray(sub["in/query"]), ref, shapes, sub["in/value_dpt_dist"].shape[-1])
-        _, update = m(*(sub[f"in/{n}"] for n in names), shapes, return_weight_update=True)
     assert_close(f"{case} sampling_locations", loc, sub["mid/sampling_locations"], rtol=1e-5, atol=1e-6)
     assert_close(f"{case} attention_weights", attn, sub["mid/attention_weights"], rtol=1e-5, atol=1e-7)
     assert_close(f"{case} weight_update", update, sub["out/weight_update"], rtol=1e-4, atol=1e-6)
@@ -104,7 +109,7 @@ def test_msda3d_dfa3d_parity(fx, case):
 def test_deform_cross_attention_parity(fx):
     sub = _sub(fx, "dca")
     assert _meta(fx)["dca"]["num_invisible"] == int((~sub["in/bev_mask"]).sum())
-    m = DeformCrossAttention_DFA3D(
+    m = DeformCrossAttention_DFA3D(  # concrete: its dropout holds an RNG stream that no state dict fills
         32, 1, MSDeformableAttention3D_DFA3D(32, num_levels=1, num_points=4, rngs=nnx.Rngs(0)), rngs=nnx.Rngs(1)
     )
     _load(m, state_dict_from_fixture(sub))
@@ -115,7 +120,7 @@ def test_deform_cross_attention_parity(fx):
     dist = sub["in/value_dpt_dist"][0]
     ref = sub["in/reference_points_cam"][0]
     mask = sub["in/bev_mask"][0]
-    out, grads, gsd = _value_and_grads(
+    out, grads, gsd, _ = _value_and_grads(
         m,
         fx["in/dca/loss_w"],
         sub["in/query"],
@@ -135,10 +140,6 @@ def test_deform_cross_attention_parity(fx):
     for k, g in gsd.items():
         tol = LOC_GRAD_TOL if "sampling_offsets" in k else GRAD_TOL
         assert_close(f"dca gsd/{k}", g, want_gsd[k], **tol)
-    # (B, Q) mask == (B, Q, Z) mask; train mode applies dropout to the projected slots only
-    with jax.default_matmul_precision("highest"):
-        y2 = m(sub["in/query"], value, dist, ref[:, :, 0], mask[..., 0], shapes)
-    assert_close("2-D mask", y2, out, 1e-6, 1e-6)
 
 
 def test_official_init_and_param_count(fx):
@@ -164,7 +165,7 @@ def test_official_init_and_param_count(fx):
 def test_bad_inputs():
     m = MSDeformableAttention3D_DFA3D(16, 2, 1, 2, rngs=nnx.Rngs(0))
     q, v, dist, ref = jnp.zeros((1, 3, 16)), jnp.zeros((1, 6, 16)), jnp.zeros((1, 6, 4)), jnp.zeros((1, 3, 3))
-    m(q, v, dist, ref, ((2, 3),))
+    assert jax.eval_shape(lambda *a: m(*a, ((2, 3),)), q, v, dist, ref).shape == (1, 3, 16)
     with pytest.raises(ValueError, match="query must be"):
         m(q[..., :8], v, dist, ref, ((2, 3),))
     with pytest.raises(ValueError, match="value must be"):

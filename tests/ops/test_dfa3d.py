@@ -79,14 +79,23 @@ def test_forward_matches_loop(small_case):
     value, dist, shapes, loc, attn = small_case
     want, want_score = brute_force(value, dist, shapes, loc, attn)
     assert 0.1 < np.mean(np.all(want_score == 0, axis=-1)) < 0.9  # both skipped and sampled points exercised
-    for impl in ("vjp", "autodiff"):
-        got = dfa3d_attention(value, dist, shapes, loc, attn, impl=impl)
-        assert_close(f"out[{impl}]", got, want, rtol=1e-5, atol=1e-5)
-    assert_close("score", dfa3d_depth_score(dist, shapes, loc), want_score, rtol=1e-5, atol=1e-6)
-    # unbatched inputs
-    got1 = dfa3d_attention(value[1], dist[1], shapes, loc[1], attn[1])
-    assert_close("unbatched", got1, want[1], rtol=1e-5, atol=1e-5)
-    assert dfa3d_depth_score(dist[1], shapes, loc[1]).shape == want_score.shape[1:]
+
+    @jax.jit
+    def run(v, d, lo, a):
+        return {
+            "vjp": dfa3d_attention(v, d, shapes, lo, a, impl="vjp"),
+            "autodiff": dfa3d_attention(v, d, shapes, lo, a, impl="autodiff"),
+            "score": dfa3d_depth_score(d, shapes, lo),
+            # unbatched inputs, mapped over the batch (jit/vmap-safe)
+            "vmap": jax.vmap(lambda *x: dfa3d_attention(x[0], x[1], shapes, x[2], x[3]))(v, d, lo, a),
+            "score_vmap": jax.vmap(lambda x, y: dfa3d_depth_score(x, shapes, y))(d, lo),
+        }
+
+    got = run(value, dist, loc, attn)
+    for name in ("vjp", "autodiff", "vmap"):
+        assert_close(f"out[{name}]", got[name], want, rtol=1e-5, atol=1e-5)
+    assert_close("score", got["score"], want_score, rtol=1e-5, atol=1e-6)
+    assert_close("score (vmap)", got["score_vmap"], want_score, rtol=1e-5, atol=1e-6)
 
 
 def _finite_difference_grads(value, dist, shapes, loc, attn, gout, eps=1e-6):
@@ -119,8 +128,9 @@ def test_gradients_vjp_autodiff_and_finite_differences():
 
     with jax.enable_x64(True):
         args = tuple(jnp.asarray(a, jnp.float64) for a in (value, dist, loc, attn))
-        g_vjp = jax.grad(loss("vjp"), argnums=(0, 1, 2, 3))(*args)
-        g_ad = jax.grad(loss("autodiff"), argnums=(0, 1, 2, 3))(*args)
+        g_vjp, g_ad = jax.jit(
+            lambda *a: [jax.grad(loss(impl), argnums=(0, 1, 2, 3))(*a) for impl in ("vjp", "autodiff")]
+        )(*args)
     want = _finite_difference_grads(value, dist, shapes, loc, attn, gout)
     for name, gv, ga, gw in zip(("value", "dist", "loc", "attn"), g_vjp, g_ad, want, strict=True):
         assert_close(f"d{name} vjp vs autodiff", gv, ga, rtol=1e-10, atol=1e-12)
@@ -134,20 +144,12 @@ def test_official_fixture_mids(case):
     shapes = tuple(map(tuple, fx[f"{case}/in/spatial_shapes"].tolist()))
     loc = fx[f"{case}/mid/sampling_locations"]
     dist = fx[f"{case}/in/value_dpt_dist"]
+    run = jax.jit(lambda v, d, lo, a: (dfa3d_depth_score(d, shapes, lo), dfa3d_attention(v, d, shapes, lo, a)))
     with jax.default_matmul_precision("highest"):
-        score = dfa3d_depth_score(dist, shapes, loc)
-        out = dfa3d_attention(fx[f"{case}/mid/value_heads"], dist, shapes, loc, fx[f"{case}/mid/attention_weights"])
+        score, out = run(fx[f"{case}/mid/value_heads"], dist, loc, fx[f"{case}/mid/attention_weights"])
     assert_close(f"{case} depth_score", score, fx[f"{case}/mid/depth_score"], rtol=1e-5, atol=1e-6)
     assert_close(f"{case} output", out, fx[f"{case}/out/output"], rtol=1e-4, atol=1e-5)
     assert np.asarray(fx[f"{case}/mid/spatial_shapes_3D"])[:, 2].tolist() == [dist.shape[-1]] * len(shapes)
-
-
-def test_jit_vmap_grad_safe(small_case):
-    value, dist, shapes, loc, attn = small_case
-    f = jax.jit(lambda v, d, l, a: dfa3d_attention(v, d, shapes, l, a))
-    batched = f(value, dist, loc, attn)
-    mapped = jax.vmap(lambda v, d, l, a: dfa3d_attention(v, d, shapes, l, a))(value, dist, loc, attn)
-    assert_close("vmap", mapped, batched, rtol=1e-6, atol=1e-6)
 
 
 def test_bad_inputs(small_case):
