@@ -469,6 +469,16 @@ class ConvModule(nnx.Module):
         return x
 
 
+class Frozen(nnx.Variable):
+    """A constant that is part of the torch state_dict but is not trained.
+
+    torch counterpart: ``nn.Parameter(..., requires_grad=False)`` (the LSS ``frustum``, ``dx``, ``bx``, ``nx``) and
+    registered buffers (``image_grid``). Not an ``nnx.Param``, so :func:`count_params`, gradients and the optimiser
+    skip it; a layer lists it in ``TORCH_LAYOUT`` like any other leaf, so :mod:`voxdet_jax.porting.torch_state`
+    loads and exports it. In a train state it travels with the remaining (``...``) state.
+    """
+
+
 def count_params(module: nnx.Module) -> int:
     """Number of trainable parameters (``nnx.Param`` leaves), like ``sum(p.numel() for p in m.parameters())``."""
     state = nnx.state(module, nnx.Param)

@@ -14,6 +14,8 @@ import numpy as np
 
 __all__ = [
     "LAYOUTS",
+    "channels_last_from_torch",
+    "channels_last_to_torch",
     "conv_weight_from_torch",
     "conv_weight_to_torch",
     "conv_transpose_weight_from_torch",
@@ -60,11 +62,22 @@ def _identity(w: np.ndarray) -> np.ndarray:
     return w
 
 
+def channels_last_from_torch(a: np.ndarray) -> np.ndarray:
+    """A torch ``(N, C, *spatial)`` buffer (e.g. an image grid) -> ``(N, *spatial, C)``."""
+    return np.moveaxis(a, 1, -1)
+
+
+def channels_last_to_torch(a: np.ndarray) -> np.ndarray:
+    """``(N, *spatial, C)`` -> torch ``(N, C, *spatial)``."""
+    return np.moveaxis(a, -1, 1)
+
+
 LAYOUTS: dict[str, tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]] = {
     "identity": (_identity, _identity),
     "conv": (conv_weight_from_torch, conv_weight_to_torch),
     "linear": (linear_weight_from_torch, linear_weight_to_torch),
     "conv_transpose": (conv_transpose_weight_from_torch, conv_transpose_weight_to_torch),
+    "channels_last": (channels_last_from_torch, channels_last_to_torch),
 }
 """layout name -> ``(from_torch, to_torch)``."""
 
