@@ -59,7 +59,9 @@ def test_errors():
 def test_parity_official(official):
     fx = official(CAMERA + "img_neck")
     kw = fx["meta"]["kwargs"]
-    m = nnx.eval_shape(lambda: SECONDFPN(kw["in_channels"], kw["out_channels"], kw["upsample_strides"], rngs=nnx.Rngs(0)))
+    m = nnx.eval_shape(
+        lambda: SECONDFPN(kw["in_channels"], kw["out_channels"], kw["upsample_strides"], rngs=nnx.Rngs(0))
+    )
     sd = state_dict_from_fixture(fx)
     assert set(torch_key_table(m)) == set(sd)  # every key maps onto exactly one variable, none missing
     load_torch_state_dict(m, sd)

@@ -15,7 +15,7 @@ import sys
 import jax
 import numpy as np
 import pytest
-from conftest import REPO_ROOT, in_ci, torch_or_skip
+from conftest import REPO_ROOT, assert_close, in_ci, optional_import, to_channels_first, to_channels_last, torch_or_skip
 from flax import nnx
 
 from voxdet_jax.nn.image_backbone import CustomResNet
@@ -96,7 +96,9 @@ def test_key_map_round_trip_on_the_released_keys():
     timm_sd["fc.weight"] = np.broadcast_to(np.zeros((), np.float32), (1000, 2048))
     timm_sd["fc.bias"] = np.zeros((1000,), np.float32)
     result = convert_timm_state_dict(timm_sd, prefix="img_backbone.")
-    assert {k: v.shape for k, v in result.state_dict.items()} == {"img_backbone." + k: tuple(s) for k, s in spec.items()}
+    assert {k: v.shape for k, v in result.state_dict.items()} == {
+        "img_backbone." + k: tuple(s) for k, s in spec.items()
+    }
     assert result.dropped == ("fc.bias", "fc.weight") and result.filled == ()
 
 
@@ -148,7 +150,9 @@ def test_files_that_do_not_fit(tmp_path):
     with pytest.raises(ValueError, match=r"unexpected keys \(1\): head\.weight"):
         load_timm_resnet50d(write(extra), _model())
     wrong = dict(sd, **{"bn1.weight": np.zeros((17,), np.float32)})
-    with pytest.raises(ValueError, match=r"(?s)bad\.safetensors.*bn1\.weight: expected torch shape \(16,\), got \(17,\)"):
+    with pytest.raises(
+        ValueError, match=r"(?s)bad\.safetensors.*bn1\.weight: expected torch shape \(16,\), got \(17,\)"
+    ):
         load_timm_resnet50d(write(wrong), _model())
     # the fixture-width file against the released widths: every shape is reported, the widths are named
     with pytest.raises(ValueError, match=r"CustomResNet\(stem_width=32, channels=\(64, 128, 256, 512\)"):
@@ -172,3 +176,34 @@ def test_pth_without_torch_says_torch_is_needed(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "torch", None)  # import torch -> ImportError
     with pytest.raises(ValueError, match=r"resnet50d_a1_0-e20cff14\.pth.*needs torch"):
         load_timm_resnet50d(path, _model())
+
+
+def test_live_timm_model_round_trip(tmp_path):
+    """Where timm is installed: a real timm resnet50d (reduced widths) saved as timm saves it, imported, and run in
+    eval mode gives timm's stage outputs. (Not in CI, which has no timm; done once with timm 1.0.31 at the released
+    widths: 330 tensors, 23,527,264 parameters, stage outputs within 7e-6 of timm's.)"""
+    torch = torch_or_skip()
+    timm = optional_import("timm", "timm is not installed")
+    from safetensors.torch import save_file
+
+    torch.manual_seed(0)
+    tm = timm.create_model("resnet50d", pretrained=False, drop_path_rate=0.5, **FIXTURE_KW)
+    with torch.no_grad():
+        for p in tm.parameters():
+            p.add_(0.1 * torch.randn_like(p))  # timm zero-inits bn3.weight: make every parameter matter
+    save_file({k: v.contiguous() for k, v in tm.state_dict().items()}, str(tmp_path / "model.safetensors"))
+    m = _model()
+    load_timm_into(m, tmp_path / "model.safetensors")
+    x = torch.randn(1, 3, 64, 96)
+    tm.eval()
+    with torch.no_grad():
+        y, want = tm.maxpool(tm.act1(tm.bn1(tm.conv1(x)))), []
+        for layer in (tm.layer1, tm.layer2, tm.layer3, tm.layer4):
+            y = layer(y)
+            want.append(y.numpy())
+    m.eval()
+    graphdef, params, rest = nnx.split(m, nnx.Param, ...)
+    with jax.default_matmul_precision("highest"):
+        got = jax.jit(lambda p, v: nnx.merge(graphdef, p, rest)(v))(params, to_channels_last(x.numpy()))
+    for i, (g, w) in enumerate(zip(got, want, strict=True)):
+        assert_close(f"l{i}", to_channels_first(g), w, 1e-4, 1e-5 * max(float(np.abs(w).max()), 1.0))
