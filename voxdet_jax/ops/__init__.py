@@ -8,4 +8,5 @@
 * :mod:`voxdet_jax.ops.conv`         N-d convolution; folded and Winograd 3-D convs with hand-written VJPs
 * :mod:`voxdet_jax.ops.norm`         GroupNorm with a hand-written VJP
 * :mod:`voxdet_jax.ops.schedule`     ``after`` / ``materialized``: scheduling helpers for XLA:CPU
+* :mod:`voxdet_jax.ops.neighborhood_attention`  NATTEN 2-D neighbourhood attention with relative-position bias
 """
