@@ -7,6 +7,8 @@ for the block, every parameter):
 
 * ``na_op``: the op alone, ``neighborhood_attention_2d(q, k, v, rpb)`` on (1, 48, 160, 1, 112)
   (:mod:`voxdet_jax.ops.neighborhood_attention`: tiled batched matmuls + static band gathers) vs torch;
+  ``na_op`` ``fwdbwd`` also runs ``impl="autodiff"`` (``jax_autodiff_*``: JAX's scatter-add transposes of
+  the static gathers instead of their hand-written VJPs);
 * ``na_block``: the whole block ``y = gamma * proj(NA(q(x_q) * s, kv(x_kv))) + x_kv``
   (:class:`voxdet_jax.nn.neighborhood_attention.Attention`) vs the same block in torch.
 
@@ -183,7 +185,7 @@ def _na_inputs_5d(x: dict, C: int):
     return [x[a].reshape(B, H, W, 1, C) for a in ("x_q", "x_kv", "r")]
 
 
-def run_jax(case: str, mode: str, size: str, warmup: int, repeats: int) -> dict:
+def run_jax(case: str, mode: str, size: str, warmup: int, repeats: int, impl: str = "vjp") -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -197,7 +199,7 @@ def run_jax(case: str, mode: str, size: str, warmup: int, repeats: int) -> dict:
         args = (q, kv, q[..., ::-1], jnp.asarray(x["rpb"]))  # v: another array of the same size
 
         def fwd(q, k, v, rpb):
-            return neighborhood_attention_2d(q, k, v, rpb, KERNEL)
+            return neighborhood_attention_2d(q, k, v, rpb, KERNEL, impl=impl)
 
         argnums = (0, 1, 2, 3)
     else:
@@ -271,8 +273,10 @@ def run_torch(case: str, mode: str, size: str, warmup: int, repeats: int) -> dic
 
 
 def run_one(case: str, modes: str, impl: str, size: str, warmup: int, repeats: int) -> list[dict]:
-    run = run_jax if impl == "jax" else run_torch
-    return [{"mode": mode, **run(case, mode, size, warmup, repeats)} for mode in modes.split(",")]
+    if impl == "torch":
+        return [{"mode": m, **run_torch(case, m, size, warmup, repeats)} for m in modes.split(",")]
+    kind = "autodiff" if impl == "jax_autodiff" else "vjp"
+    return [{"mode": m, **run_jax(case, m, size, warmup, repeats, kind)} for m in modes.split(",")]
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -292,7 +296,7 @@ def _subprocess(case: str, modes: str, impl: str, size: str, warmup: int, repeat
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _record(case: str, mode: str, size: str, jx: dict, tr: dict) -> dict:
+def _record(case: str, mode: str, size: str, jx: dict, tr: dict, extra_jax: dict | None = None) -> dict:
     B, H, W, C = SIZES[size]
     rec = {
         "name": f"camera_{case}_{mode}",
@@ -300,7 +304,8 @@ def _record(case: str, mode: str, size: str, jx: dict, tr: dict) -> dict:
         "size": size,
         "loadavg_1": round(os.getloadavg()[0], 2),
     }
-    for tag, res in (("jax", jx), ("torch", tr)):
+    runs = [("jax", jx), ("torch", tr)] + ([("jax_autodiff", extra_jax)] if extra_jax else [])
+    for tag, res in runs:
         if "error" in res:
             rec[f"{tag}_error"] = res["error"]
             continue
@@ -314,6 +319,8 @@ def _record(case: str, mode: str, size: str, jx: dict, tr: dict) -> dict:
                 rec[f"{tag}_{extra}"] = res[extra]
     if "jax_ms" in rec and "torch_ms" in rec:
         rec["ratio"] = round(rec["jax_ms"] / rec["torch_ms"], 3)
+        if "jax_autodiff_ms" in rec:
+            rec["autodiff_ratio"] = round(rec["jax_autodiff_ms"] / rec["torch_ms"], 3)
         rec["cpu_ratio"] = round(rec["jax_cpu_ms"] / rec["torch_cpu_ms"], 3)
         if rec["torch_peak_rss_mb"] > 0:
             rec["mem_ratio"] = round(rec["jax_peak_rss_mb"] / rec["torch_peak_rss_mb"], 3)
@@ -337,7 +344,12 @@ def cases(quick: bool, only: tuple[str, ...] = ()) -> Iterator[dict]:
                 continue
             tr = _subprocess(case, mode, "torch", "full", 2, 5)[0]
             jx = _subprocess(case, mode, "jax", "full", 2, 5)[0]
-            yield _record(case, mode, "full", jx, tr)
+            auto = (
+                _subprocess(case, mode, "jax_autodiff", "full", 2, 5)[0]
+                if (case, mode) == ("na_op", "fwdbwd")
+                else None
+            )
+            yield _record(case, mode, "full", jx, tr, auto)
 
 
 def main(argv=None) -> int:

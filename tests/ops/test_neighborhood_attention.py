@@ -133,6 +133,12 @@ def test_gradients_vs_dense_masked_attention(case):
     np.testing.assert_allclose(got[0], want[0], rtol=1e-5)
     for name, g, w in zip(("q", "k", "v", "rpb"), got[1], want[1], strict=True):
         np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5, err_msg=f"d loss / d {name}")
+    if case is CASES[2]:  # the hand-written VJPs of the static gathers == JAX's transposes of them
+        fn = loss(lambda *a: neighborhood_attention_2d(*a, kernel, tile=tile, impl="autodiff"))
+        with jax.default_matmul_precision("highest"):
+            auto = jax.jit(jax.grad(fn, (0, 1, 2, 3)))(*args)
+        for name, g, w in zip(("q", "k", "v", "rpb"), got[1], auto, strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6, err_msg=f"vjp vs autodiff d loss / d {name}")
 
 
 @pytest.mark.parametrize("sub", ["cfg", "h2"])
@@ -174,5 +180,7 @@ def test_bad_input():
         na2d_av(jnp.zeros((1, 5, 7, 1, 9)), x, 5)
     with pytest.raises(ValueError, match=r"q must be \(B, H, W, heads, head_dim\)"):
         na2d_qk_rpb(x[0], x[0], rpb, 5)
+    with pytest.raises(ValueError, match="impl must be"):
+        na2d_qk_rpb(x, x, rpb, 5, impl="scatter")
     with pytest.raises(ValueError, match="tile must be"):
         na2d_av(jnp.zeros((1, 5, 7, 1, 25)), x, 5, tile=(0, 4))

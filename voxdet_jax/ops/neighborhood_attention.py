@@ -25,8 +25,10 @@ gives the dot products of the tile's queries with all keys of its key tile, and 
 each query (``band_select``); for ``av`` the attention weights are placed into the same tile layout (zeros
 elsewhere, ``band_scatter``) and one batched matmul per tile contracts them with the value tile. The two static
 index maps are inverse permutations of each other (plus zeros), so each is the other's VJP: the gradients are
-gathers and matmuls only. The key / value tiles are overlapping slices (``(th+k-1)(tw+k-1) / (th tw)`` times the
-map), their VJP pads and adds. The bias is two one-hot matmuls (separable in rows and columns), so its gradient
+gathers and matmuls only (``impl="vjp"``, the default; ``impl="autodiff"`` lets JAX transpose the gathers to
+scatter-adds instead, kept for comparison -- same numbers, slower and more memory on XLA:CPU). The key / value tiles are overlapping slices (``(th+k-1)(tw+k-1) / (th tw)`` times the
+map), gathered by one static row gather whose VJP is the inverse gather summed over the (at most 4 when
+``th, tw >= k - 1``) tiles holding a position. The bias is two one-hot matmuls (separable in rows and columns), so its gradient
 is a matmul too, not a scatter over ``(2k-1)^2`` bins. Work per query: ``(th+k-1)(tw+k-1)`` key dot products
 instead of k*k (the price of using matmuls); timings in ``experiments/_bench_camera_na.py``.
 All index arrays are NumPy, static given ``(H, W, heads, k, tile)``. jit / vmap / grad safe.
@@ -80,6 +82,11 @@ def _check_tile(tile) -> tuple[int, int]:
     if th < 1 or tw < 1:
         raise ValueError(f"tile must be a pair of positive ints, got {tile!r}")
     return th, tw
+
+
+def _check_impl(impl) -> None:
+    if impl not in ("vjp", "autodiff"):
+        raise ValueError(f"impl must be 'vjp' or 'autodiff', got {impl!r}")
 
 
 def _check_map(name: str, x, kernel_size: int) -> None:
@@ -150,8 +157,9 @@ def _geometry(H: int, W: int, heads: int, k: int, th: int, tw: int) -> _Geometry
 
 
 @functools.lru_cache(maxsize=64)
-def _band_ops(H: int, W: int, heads: int, k: int, th: int, tw: int):
-    """``select (B, heads*T*Q*M) -> (B, H*W*heads*k*k)`` and its inverse ``scatter``, each the other's VJP."""
+def _band_ops(H: int, W: int, heads: int, k: int, th: int, tw: int, impl: str):
+    """``select (B, heads*T*Q*M) -> (B, H*W*heads*k*k)`` and its inverse ``scatter``, each the other's VJP
+    (``impl="autodiff"``: plain gathers, JAX transposes them to scatter-adds)."""
     g = _geometry(H, W, heads, k, th, tw)
     sel, scat = g.sel, g.scat
 
@@ -160,6 +168,9 @@ def _band_ops(H: int, W: int, heads: int, k: int, th: int, tw: int):
 
     def _pad0(x):
         return jnp.concatenate([x, jnp.zeros((x.shape[0], 1), x.dtype)], axis=1)
+
+    if impl == "autodiff":
+        return (lambda x: _take(x, sel)), (lambda y: _take(_pad0(y), scat))
 
     @jax.custom_vjp
     def select(x):
@@ -191,7 +202,7 @@ def _untile_queries(x, g: _Geometry):
 
 
 @functools.lru_cache(maxsize=64)
-def _key_tile_op(H: int, W: int, heads: int, k: int, th: int, tw: int):
+def _key_tile_op(H: int, W: int, heads: int, k: int, th: int, tw: int, impl: str):
     """``tiles (B, H*W, C) -> (B, T*M, C)``: the overlapping key tiles as one static row gather (positions past
     the map read 0); its VJP is the inverse gather summed over the <= L tiles that hold a position (no scatter,
     no full-size padded copies)."""
@@ -200,6 +211,9 @@ def _key_tile_op(H: int, W: int, heads: int, k: int, th: int, tw: int):
 
     def _take(x, idx):
         return jnp.take(x, idx, axis=1, mode="fill", fill_value=0)  # out-of-range index = a zero row
+
+    if impl == "autodiff":
+        return lambda x: _take(x, fwd_idx)
 
     @jax.custom_vjp
     def tiles(x):
@@ -215,10 +229,10 @@ def _key_tile_op(H: int, W: int, heads: int, k: int, th: int, tw: int):
     return tiles
 
 
-def _key_tiles(x, g: _Geometry):
+def _key_tiles(x, g: _Geometry, impl: str):
     """(B, H, W, h, d) -> overlapping key tiles (B, h, T, M, d)."""
     B, H, W, h, d = x.shape
-    op = _key_tile_op(H, W, g.heads, g.k, g.th, g.tw)
+    op = _key_tile_op(H, W, g.heads, g.k, g.th, g.tw, impl)
     t = op(x.reshape(B, H * W, h * d)).reshape(B, g.T, g.M, h, d)
     return t.transpose(0, 3, 1, 2, 4)
 
@@ -235,7 +249,7 @@ def _rpb_bias(rpb, g: _Geometry, dtype):
 # public ops
 
 
-def na2d_qk_rpb(q, k, rpb, kernel_size: int, *, tile: tuple[int, int] = DEFAULT_TILE):
+def na2d_qk_rpb(q, k, rpb, kernel_size: int, *, tile: tuple[int, int] = DEFAULT_TILE, impl: str = "vjp"):
     """Neighbourhood attention logits with relative-position bias (natten 0.14.6 ``natten2dqkrpb``, dilation 1).
 
     Args:
@@ -244,12 +258,15 @@ def na2d_qk_rpb(q, k, rpb, kernel_size: int, *, tile: tuple[int, int] = DEFAULT_
       rpb: relative-position bias ``(heads, 2k-1, 2k-1)``, or ``None`` for no bias.
       kernel_size: odd window size k >= 3; ``H, W >= k``.
       tile: query tile ``(rows, columns)`` of the implementation (numbers do not depend on it beyond rounding).
+      impl: ``"vjp"`` (default: the static gathers' hand-written VJPs, no scatter) or ``"autodiff"`` (JAX
+        transposes the gathers to scatter-adds; same numbers, slower and more memory on CPU).
 
     Returns:
       logits ``(B, H, W, heads, k*k)`` in q's dtype, neighbours row-major (see the module docstring).
     """
     ks = _check_kernel(kernel_size)
     th, tw = _check_tile(tile)
+    _check_impl(impl)
     _check_map("q", q, ks)
     if k.shape != q.shape:
         raise ValueError(f"k must have q's shape {q.shape}, got {k.shape}")
@@ -257,8 +274,8 @@ def na2d_qk_rpb(q, k, rpb, kernel_size: int, *, tile: tuple[int, int] = DEFAULT_
     if rpb is not None and tuple(rpb.shape) != (heads, 2 * ks - 1, 2 * ks - 1):
         raise ValueError(f"rpb must be (heads, 2k-1, 2k-1) = {(heads, 2 * ks - 1, 2 * ks - 1)}, got {rpb.shape}")
     g = _geometry(H, W, heads, ks, th, tw)
-    select, _ = _band_ops(H, W, heads, ks, th, tw)
-    dots = jnp.einsum("bhtqd,bhtmd->bhtqm", _query_tiles(q, g), _key_tiles(k.astype(q.dtype), g))
+    select, _ = _band_ops(H, W, heads, ks, th, tw, impl)
+    dots = jnp.einsum("bhtqd,bhtmd->bhtqm", _query_tiles(q, g), _key_tiles(k.astype(q.dtype), g, impl))
     logits = select(dots.reshape(B, -1)).reshape(B, H, W, heads, ks * ks)
     if rpb is not None:
         logits = logits + _rpb_bias(rpb, g, logits.dtype)[None]
@@ -266,7 +283,7 @@ def na2d_qk_rpb(q, k, rpb, kernel_size: int, *, tile: tuple[int, int] = DEFAULT_
     return logits
 
 
-def na2d_av(attn, v, kernel_size: int, *, tile: tuple[int, int] = DEFAULT_TILE):
+def na2d_av(attn, v, kernel_size: int, *, tile: tuple[int, int] = DEFAULT_TILE, impl: str = "vjp"):
     """Neighbourhood attention output ``sum_n attn[..., n] * v[neighbour n]`` (natten 0.14.6 ``natten2dav``).
 
     Args:
@@ -274,27 +291,30 @@ def na2d_av(attn, v, kernel_size: int, *, tile: tuple[int, int] = DEFAULT_TILE):
         row-major.
       v: values ``(B, H, W, heads, head_dim)``.
       kernel_size: odd window size k >= 3; ``H, W >= k``.
-      tile: query tile of the implementation.
+      tile, impl: as for :func:`na2d_qk_rpb`.
 
     Returns:
       ``(B, H, W, heads, head_dim)`` in the dtype of ``attn * v``.
     """
     ks = _check_kernel(kernel_size)
     th, tw = _check_tile(tile)
+    _check_impl(impl)
     _check_map("v", v, ks)
     B, H, W, heads, d = v.shape
     if attn.shape != (B, H, W, heads, ks * ks):
         raise ValueError(f"attn must be (B, H, W, heads, k*k) = {(B, H, W, heads, ks * ks)}, got {attn.shape}")
     dtype = jnp.result_type(attn.dtype, v.dtype)
     g = _geometry(H, W, heads, ks, th, tw)
-    _, scatter = _band_ops(H, W, heads, ks, th, tw)
+    _, scatter = _band_ops(H, W, heads, ks, th, tw, impl)
     a = scatter(attn.astype(dtype).reshape(B, -1)).reshape(B, heads, g.T, g.Q, g.M)
-    out = _untile_queries(jnp.einsum("bhtqm,bhtmd->bhtqd", a, _key_tiles(v.astype(dtype), g)), g)
+    out = _untile_queries(jnp.einsum("bhtqm,bhtmd->bhtqd", a, _key_tiles(v.astype(dtype), g, impl)), g)
     chex.assert_shape(out, (B, H, W, heads, d))
     return out
 
 
-def neighborhood_attention_2d(q, k, v, rpb, kernel_size: int, *, tile: tuple[int, int] = DEFAULT_TILE):
+def neighborhood_attention_2d(
+    q, k, v, rpb, kernel_size: int, *, tile: tuple[int, int] = DEFAULT_TILE, impl: str = "vjp"
+):
     """``na2d_av(softmax(na2d_qk_rpb(q, k, rpb)), v)``: NATTEN's neighbourhood attention, shapes as above.
 
     ``q`` is used as given (the caller pre-scales it by ``head_dim ** -0.5`` as the official module does);
@@ -303,6 +323,6 @@ def neighborhood_attention_2d(q, k, v, rpb, kernel_size: int, *, tile: tuple[int
     """
     if v.shape != q.shape:
         raise ValueError(f"v must have q's shape {q.shape}, got {v.shape}")
-    logits = na2d_qk_rpb(q, k, rpb, kernel_size, tile=tile)
+    logits = na2d_qk_rpb(q, k, rpb, kernel_size, tile=tile, impl=impl)
     attn = jax.nn.softmax(logits.astype(jnp.promote_types(logits.dtype, jnp.float32)), axis=-1)
-    return na2d_av(attn.astype(v.dtype), v, kernel_size, tile=tile)
+    return na2d_av(attn.astype(v.dtype), v, kernel_size, tile=tile, impl=impl)
