@@ -85,6 +85,7 @@ def test_forward_matches_loop(small_case):
         return {
             "vjp": dfa3d_attention(v, d, shapes, lo, a, impl="vjp"),
             "autodiff": dfa3d_attention(v, d, shapes, lo, a, impl="autodiff"),
+            "blocked": dfa3d_attention(v, d, shapes, lo, a, block_queries=2),  # 3 blocks, the last one padded
             "score": dfa3d_depth_score(d, shapes, lo),
             # unbatched inputs, mapped over the batch (jit/vmap-safe)
             "vmap": jax.vmap(lambda *x: dfa3d_attention(x[0], x[1], shapes, x[2], x[3]))(v, d, lo, a),
@@ -92,7 +93,7 @@ def test_forward_matches_loop(small_case):
         }
 
     got = run(value, dist, loc, attn)
-    for name in ("vjp", "autodiff", "vmap"):
+    for name in ("vjp", "autodiff", "blocked", "vmap"):
         assert_close(f"out[{name}]", got[name], want, rtol=1e-5, atol=1e-5)
     assert_close("score", got["score"], want_score, rtol=1e-5, atol=1e-6)
     assert_close("score (vmap)", got["score_vmap"], want_score, rtol=1e-5, atol=1e-6)
@@ -123,17 +124,23 @@ def test_gradients_vjp_autodiff_and_finite_differences():
     value, dist, shapes, loc, attn = _random_case(1, b=1, q=2, m=2, c=2, shapes=((3, 4),), depth=4, p=2)
     gout = np.random.default_rng(5).normal(size=(1, 2, 4))
 
-    def loss(impl):
-        return lambda *a: jnp.sum(dfa3d_attention(a[0], a[1], shapes, a[2], a[3], impl=impl) * gout)
+    def loss(impl, block=None):
+        return lambda *a: jnp.sum(
+            dfa3d_attention(a[0], a[1], shapes, a[2], a[3], impl=impl, block_queries=block) * gout
+        )
 
     with jax.enable_x64(True):
         args = tuple(jnp.asarray(a, jnp.float64) for a in (value, dist, loc, attn))
-        g_vjp, g_ad = jax.jit(
-            lambda *a: [jax.grad(loss(impl), argnums=(0, 1, 2, 3))(*a) for impl in ("vjp", "autodiff")]
+        g_vjp, g_ad, g_blocked = jax.jit(
+            lambda *a: [
+                jax.grad(loss(impl, block), argnums=(0, 1, 2, 3))(*a)
+                for impl, block in (("vjp", None), ("autodiff", None), ("vjp", 1))
+            ]
         )(*args)
     want = _finite_difference_grads(value, dist, shapes, loc, attn, gout)
-    for name, gv, ga, gw in zip(("value", "dist", "loc", "attn"), g_vjp, g_ad, want, strict=True):
+    for name, gv, ga, gb, gw in zip(("value", "dist", "loc", "attn"), g_vjp, g_ad, g_blocked, want, strict=True):
         assert_close(f"d{name} vjp vs autodiff", gv, ga, rtol=1e-10, atol=1e-12)
+        assert_close(f"d{name} blocked vjp", gb, gv, rtol=1e-10, atol=1e-12)
         assert_close(f"d{name} vs finite differences", gv, gw, rtol=1e-5, atol=1e-7)
 
 
@@ -164,6 +171,8 @@ def test_bad_inputs(small_case):
         dfa3d_attention(value, dist, shapes, loc[..., :2], attn)
     with pytest.raises(ValueError, match="attention_weights"):
         dfa3d_attention(value, dist, shapes, loc, attn[..., :1])
+    with pytest.raises(ValueError, match="block_queries"):
+        dfa3d_attention(value, dist, shapes, loc, attn, block_queries=0)
     with pytest.raises(ValueError, match="impl"):
         dfa3d_attention(value, dist, shapes, loc, attn, impl="cuda")
     with pytest.raises(ValueError, match="spatial_shapes"):

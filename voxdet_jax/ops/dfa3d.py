@@ -28,9 +28,12 @@ Implementation: every ``(b, q, m)`` row gathers ``L * P * 4`` rows of ``d`` cont
 value table ``(B * S * heads, d)`` with one combined weight ``A * bilinear * score`` per tap
 (:func:`voxdet_jax.ops.sampling.gather_combine`, whose VJP scatter-adds the value cotangent one tap at a time);
 the depth scores are two scalar gathers per corner from the ``(B * S * D,)`` distribution table. Nothing of size
-``(rows, taps, d)`` is ever materialised. ``impl="vjp"`` wraps the whole op in a hand-written ``jax.custom_vjp``
-that saves only the inputs and recomputes the taps in the backward pass; ``impl="autodiff"`` lets JAX
-differentiate the tap arithmetic (it keeps the per-tap weights and scores as residuals).
+``(rows, taps, d)`` is ever materialised. ``impl="vjp"`` (the default) is a hand-written ``jax.custom_vjp`` that
+saves only the inputs and runs block by block of queries (forward ``lax.map``, backward ``lax.scan`` that
+recomputes the block's taps and accumulates the value / distribution cotangents), so beyond the inputs and
+cotangents only one block's tap arrays are alive; ``impl="autodiff"`` lets JAX differentiate the unblocked tap
+arithmetic (it keeps every tap's weights, scores and gathered depths as residuals). Which is faster and leaner:
+``experiments/_bench_camera_dfa3d.py``.
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ from voxdet_jax.ops.schedule import after
 __all__ = ["DFA3D_IMPLS", "dfa3d_attention", "dfa3d_depth_score"]
 
 DFA3D_IMPLS = ("vjp", "autodiff")
+_DEFAULT_BLOCK_CPU = 4096  # queries per block of impl="vjp" on CPU
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -260,6 +264,7 @@ def dfa3d_attention(
     attention_weights,
     *,
     impl: str = "vjp",
+    block_queries: int | None = None,
 ) -> jax.Array:
     """DFA3D: ``out = sum_points A * sum_corners bilinear_w * depth_score * value`` (see the module docstring).
 
@@ -272,7 +277,11 @@ def dfa3d_attention(
       sampling_locations: ``(B, Q, heads, L, P, 3)`` (or without ``B``) float, ``(x, y, z)`` with x along W, y
         along H, z along depth, normalised to ``[0, 1]`` (values outside are allowed: those points are skipped).
       attention_weights: ``(B, Q, heads, L, P)`` (or without ``B``) float.
-      impl: ``"vjp"`` (hand-written VJP that saves only the inputs) or ``"autodiff"``.
+      impl: ``"vjp"`` (hand-written VJP that saves only the inputs and works block by block of queries) or
+        ``"autodiff"`` (JAX differentiates the unblocked tap arithmetic).
+      block_queries: queries per block of ``impl="vjp"`` (forward ``lax.map``, backward ``lax.scan``; the last
+        block is padded with skipped points). Default: ``4096`` on CPU (cache-sized tap arrays), one block on
+        accelerators.
 
     Returns:
       ``(B, Q, heads * d)`` (or ``(Q, heads * d)``) in ``value.dtype``; channel ``m * d + c`` is head ``m``'s
@@ -286,8 +295,15 @@ def dfa3d_attention(
     dtype = jnp.result_type(value.dtype, dist.dtype, loc.dtype, attn.dtype)
     b, s, m, c = value.shape
     q = loc.shape[1]
-    fn = _dfa3d_vjp if impl == "vjp" else _dfa3d_core
-    out = fn(value.astype(dtype), dist.astype(dtype), loc.astype(dtype), attn.astype(dtype), shapes)
+    args = (value.astype(dtype), dist.astype(dtype), loc.astype(dtype), attn.astype(dtype), shapes)
+    if impl == "vjp":
+        if block_queries is None:
+            block_queries = _DEFAULT_BLOCK_CPU if jax.default_backend() == "cpu" else max(q, 1)
+        if int(block_queries) < 1:
+            raise ValueError(f"block_queries must be a positive int, got {block_queries!r}")
+        out = _dfa3d_vjp(*args, int(block_queries))
+    else:
+        out = _dfa3d_core(*args)
     out = out.reshape(b, q, m * c).astype(value.dtype)
     return out if batched else out[0]
 
@@ -309,24 +325,40 @@ def _dfa3d_core(value, dist, loc, attn, shapes):
     return gather_combine(value.reshape(-1, c), rows, w.reshape(rows.shape))
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(4,))
-def _dfa3d_vjp(value, dist, loc, attn, shapes):
-    return _dfa3d_core(value, dist, loc, attn, shapes)
+def _blocks(x, nb: int, blk: int, fill: float):
+    """``(B, Q, ...)`` -> ``(nb, B, blk, ...)``, the query axis padded with ``fill`` to ``nb * blk``."""
+    b, q = x.shape[:2]
+    pad = nb * blk - q
+    if pad:
+        x = jnp.concatenate([x, jnp.full((b, pad, *x.shape[2:]), fill, x.dtype)], axis=1)
+    return jnp.moveaxis(x.reshape(b, nb, blk, *x.shape[2:]), 1, 0)
 
 
-def _dfa3d_vjp_fwd(value, dist, loc, attn, shapes):
-    return _dfa3d_core(value, dist, loc, attn, shapes), (value, dist, loc, attn)
+def _unblocks(x, q: int):
+    """``(nb, B, blk, ...)`` -> ``(B, Q, ...)`` (padding dropped)."""
+    x = jnp.moveaxis(x, 0, 1)
+    return x.reshape(x.shape[0], -1, *x.shape[3:])[:, :q]
 
 
-def _dfa3d_vjp_bwd(shapes, res, g):
-    """The kernels' col2im derivatives, written out; every tap quantity is recomputed from the saved inputs.
+# padded queries sample far outside every map (skipped: weight 0) with attention weight 0
+_PAD_LOCATION = -8.0
 
-    ``wms_deform_attn_backward``: value (scatter-add of ``w * g``), attention weights and ``(x, y)`` through the
-    bilinear weights, and the depth-score cotangent ``A * bilinear * <g, value>``; ``ms_depth_score_sample_backward``:
-    the distribution's two depth taps (scatter-add) and ``z`` (``D * (P[d0 + 1] - P[d0])`` per corner).
-    """
-    # after(): the recomputation must wait for the cotangent, or XLA hoists it into the forward pass and keeps it.
-    value, dist, loc, attn = after(res, g)
+
+def _dfa3d_blocked_forward(value, dist, loc, attn, shapes, blk: int):
+    q = loc.shape[1]
+    nb = -(-q // blk)
+    if nb == 1:
+        return _dfa3d_core(value, dist, loc, attn, shapes)
+    out = jax.lax.map(
+        lambda la: _dfa3d_core(value, dist, la[0], la[1], shapes),
+        (_blocks(loc, nb, blk, _PAD_LOCATION), _blocks(attn, nb, blk, 0.0)),
+    )  # (nb, B*blk*M, d)
+    b, m, c = value.shape[0], value.shape[2], value.shape[3]
+    return _unblocks(out.reshape(nb, b, blk, m, c), q).reshape(-1, c)
+
+
+def _block_bwd(value, dist, loc, attn, g, shapes):
+    """The kernels' col2im derivatives for one block of queries: ``(g_table, g_dist_flat, g_loc, g_attn)``."""
     b, s, m, c = value.shape
     depth = dist.shape[-1]
     t = _taps(loc, shapes, depth)
@@ -341,31 +373,62 @@ def _dfa3d_vjp_bwd(shapes, res, g):
     g_w = g_w.reshape(t.bw.shape)  # (B, Q, M, L, P, 4): d loss / d (A * bilinear * score) of each corner
     g_attn = jnp.sum(g_w * t.bw * score, axis=-1)
     g_score = g_w * a * t.bw  # 0 where the corner or the point does not count
-    g_bw = g_w * a * score
-    # bilinear weights (hh*hw, hh*lw, lh*lw, lh*hw) of slots 0..3 -> d/d lh, d/d lw (only where ok: bw == 0
-    # elsewhere is a constant, so its derivative must not leak through)
-    g_bw = jnp.where(t.ok, g_bw, 0.0)
+    # bilinear weights (hh*hw, hh*lw, lh*lw, lh*hw) of slots 0..3 -> d/d lh, d/d lw, only where the corner counts
+    g_bw = jnp.where(t.ok, g_w * a * score, 0.0)
     lh, lw = t.lh, t.lw
     g_lh = -g_bw[..., 0] * (1 - lw) - g_bw[..., 1] * lw + g_bw[..., 2] * lw + g_bw[..., 3] * (1 - lw)
     g_lw = -g_bw[..., 0] * (1 - lh) + g_bw[..., 1] * (1 - lh) + g_bw[..., 2] * lh - g_bw[..., 3] * lh
-    g_ld = jnp.sum(g_score * (p1 - p0), axis=-1)
+    g_ld = jnp.sum(g_score * (p1 - p0), axis=-1)  # d score / dd = P[d0 + 1] - P[d0]
     hs = np.array([h for h, _ in shapes], np.float32).reshape(1, 1, 1, -1, 1)
     ws = np.array([w for _, w in shapes], np.float32).reshape(1, 1, 1, -1, 1)
     g_loc = jnp.stack([g_lw * ws, g_lh * hs, g_ld * depth], -1)
-    # the distribution's two depth taps; masked taps add 0 at a clipped (in-range) index
+    # the distribution's two depth taps (masked taps add 0 at a clipped, in-range index)
     i0, i1, ok0, ok1 = _depth_taps(dist, t)
     ld = t.ld[..., None]
     g0 = jnp.where(ok0, g_score * (1.0 - ld), 0.0)
     g1 = jnp.where(ok1, g_score * ld, 0.0)
-    g_dist = jnp.zeros((dist.size,), dist.dtype)
-    g_dist = g_dist.at[i0.reshape(-1)].add(g0.reshape(-1), mode="promise_in_bounds")
-    g_dist = g_dist.at[i1.reshape(-1)].add(g1.reshape(-1), mode="promise_in_bounds")
-    return (
-        g_table.reshape(value.shape),
-        g_dist.reshape(dist.shape),
-        g_loc.astype(loc.dtype),
-        g_attn.astype(attn.dtype),
-    )
+    idx = jnp.concatenate([i0.reshape(-1), i1.reshape(-1)])
+    upd = jnp.concatenate([g0.reshape(-1), g1.reshape(-1)])
+    g_dist = jnp.zeros((dist.size,), dist.dtype).at[idx].add(upd, mode="promise_in_bounds")
+    return g_table, g_dist, g_loc.astype(loc.dtype), g_attn.astype(attn.dtype)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(4, 5))
+def _dfa3d_vjp(value, dist, loc, attn, shapes, blk):
+    return _dfa3d_blocked_forward(value, dist, loc, attn, shapes, blk)
+
+
+def _dfa3d_vjp_fwd(value, dist, loc, attn, shapes, blk):
+    return _dfa3d_blocked_forward(value, dist, loc, attn, shapes, blk), (value, dist, loc, attn)
+
+
+def _dfa3d_vjp_bwd(shapes, blk, res, g):
+    """``wms_deform_attn_backward`` + ``ms_depth_score_sample_backward``, block by block of queries.
+
+    Every tap quantity is recomputed from the saved inputs (nothing tap-sized is kept from the forward pass), and
+    the value / distribution cotangents are accumulated over the blocks, so the memory beyond inputs and
+    cotangents is one block's taps.
+    """
+    # after(): the recomputation must wait for the cotangent, or XLA hoists it into the forward pass and keeps it.
+    value, dist, loc, attn = after(res, g)
+    b, q = loc.shape[:2]
+    m, c = value.shape[2], value.shape[3]
+    g = g.reshape(b, q, m, c)
+    nb = -(-q // blk)
+    if nb == 1:
+        g_table, g_dist, g_loc, g_attn = _block_bwd(value, dist, loc, attn, g, shapes)
+    else:
+
+        def step(carry, xs):
+            lo, at, gg = xs
+            gt, gd, gl, ga = _block_bwd(value, dist, lo, at, gg, shapes)
+            return (carry[0] + gt, carry[1] + gd), (gl, ga)
+
+        init = (jnp.zeros((value.size // c, c), value.dtype), jnp.zeros((dist.size,), dist.dtype))
+        xs = (_blocks(loc, nb, blk, _PAD_LOCATION), _blocks(attn, nb, blk, 0.0), _blocks(g, nb, blk, 0.0))
+        (g_table, g_dist), (g_loc, g_attn) = jax.lax.scan(step, init, xs)
+        g_loc, g_attn = _unblocks(g_loc, q), _unblocks(g_attn, q)
+    return g_table.reshape(value.shape), g_dist.reshape(dist.shape), g_loc, g_attn
 
 
 _dfa3d_vjp.defvjp(_dfa3d_vjp_fwd, _dfa3d_vjp_bwd)
