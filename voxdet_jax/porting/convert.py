@@ -28,6 +28,7 @@ fidelity (the axis-scrambled aggregation sampler and the released losses the wei
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -145,11 +146,41 @@ def abstract_model(config: OccupancyConfig):
     return nnx.merge(graphdef, jax.tree.map(lambda x: x, state))  # tree.map: new Variable objects, shared SDS
 
 
+@contextlib.contextmanager
+def _cheap_tracer_errors():
+    """Trace a model's construction without JAX composing tracer-origin messages nobody reads.
+
+    Every ``rngs.params()`` of an initialiser updates the stream's count with ``count[...] += 1``; under a trace
+    flax's ``Variable.set_value`` then reads ``.sharding`` of a tracer, whose ``AttributeError`` message JAX
+    builds by walking the whole jaxpr traced so far (``DynamicJaxprTracer._origin_msg``): quadratic in the
+    number of initialisers. For the camera model (750 variables) that is 3/4 of ``nnx.eval_shape`` (16 s -> 4 s
+    for ``tiny_camera_synthetic`` on the 2-core machine). The message text is dropped only while the model is
+    built (the attribute error itself is raised and caught as before); restored afterwards.
+    """
+    try:
+        from jax._src.interpreters import partial_eval as pe
+
+        cls = pe.DynamicJaxprTracer
+        original = cls.__dict__.get("_origin_msg")
+    except (ImportError, AttributeError):  # another JAX: nothing to shorten
+        yield
+        return
+    if original is None:
+        yield
+        return
+    cls._origin_msg = lambda self: ""
+    try:
+        yield
+    finally:
+        cls._origin_msg = original
+
+
 @functools.lru_cache(maxsize=8)
 def _abstract_parts(config: OccupancyConfig):
     from voxdet_jax.models import build_model
 
-    return nnx.split(nnx.eval_shape(lambda: build_model(config)))
+    with _cheap_tracer_errors():
+        return nnx.split(nnx.eval_shape(lambda: build_model(config)))
 
 
 @functools.lru_cache(maxsize=8)
@@ -165,7 +196,8 @@ def _fresh_other_state(config: OccupancyConfig, seed: int = 0) -> nnx.State:
     def other():
         return nnx.split(build_model(config, seed=seed), nnx.Param, nnx.BatchStat, ...)[3]
 
-    return jax.jit(other)()
+    with _cheap_tracer_errors():
+        return jax.jit(other)()
 
 
 def detect_official_model(state_dict: Mapping[str, Any]) -> str:

@@ -62,18 +62,14 @@ GRAD_RTOL = 1e-3
 _OUTPUTS = {"out/eval/output_voxels": "logits", "out/eval/output_bbox": "offsets"}
 
 
-def _sample(i):
-    return lambda x: x[i : i + 1]
-
-
 # camera reference mid name -> (JAX intermediate name, JAX channel-last array -> the torch layout)
 CAMERA_MIDS = {
     "mid/eval/context": ("depth_net:context", lambda x: np.moveaxis(x, -1, 2)),  # (B, N, C, fH, fW)
     "mid/eval/depth_b0": ("depth_net:depth", lambda x: np.moveaxis(x[:1], -1, 1)),  # sample 0: (1, D, fH, fW)
     "mid/eval/lss_volume": ("img_view_transformer:out", lambda x: np.moveaxis(x, -1, 1)),
     "mid/eval/proposal": ("proposal_layer:out", lambda x: np.moveaxis(x, -1, 1)),
-    # the torch hook of the per-sample VoxFormer loop keeps the last sample's output
-    "mid/eval/img_voxel_feats": ("VoxFormer_head:out", lambda x: np.moveaxis(x[-1:], -1, 1)),
+    # the torch hook of the per-sample VoxFormer loop kept sample 0's output
+    "mid/eval/img_voxel_feats": ("VoxFormer_head:out", lambda x: np.moveaxis(x[:1], -1, 1)),
 }
 
 
@@ -380,9 +376,12 @@ def _train_losses(model, inputs, target, offsets, class_weights, weights):
     return _train_loss(model, inputs, target, offsets, class_weights, weights)
 
 
-@nnx.jit(static_argnames="weights")
-def _train_losses_and_grads(model, inputs, target, offsets, class_weights, weights):
-    grad_fn = nnx.value_and_grad(_train_loss, argnums=nnx.DiffState(0, nnx.Param), has_aux=True)
+@nnx.jit(static_argnames=("weights", "modules"))
+def _train_losses_and_grads(model, inputs, target, offsets, class_weights, weights, modules):
+    """Losses and d(total)/d(param) of the parameters under the top-level ``modules`` only: the backward pass then
+    stops where those modules' inputs come from (the reference stores no other gradients)."""
+    wrt = nnx.All(nnx.Param, nnx.Any(*(nnx.PathContains(m) for m in modules)))
+    grad_fn = nnx.value_and_grad(_train_loss, argnums=nnx.DiffState(0, wrt), has_aux=True)
     (total, aux), grads = grad_fn(model, inputs, target, offsets, class_weights, weights)
     return total, aux, grads
 
@@ -399,7 +398,8 @@ def run_train_parity(
     grad_rtol: float = GRAD_RTOL,
 ) -> list[ParityRow]:
     """The reference's training forward: every loss term ``out/train/loss_*``, ``out/train/pred`` (and
-    ``out/train/gt_occ_refined`` where stored); with ``grads`` also every ``gsd/<key>`` (d loss_total / d param).
+    ``out/train/gt_occ_refined`` where stored); with ``grads`` also every ``gsd/<key>`` (d loss_total / d param;
+    only the top-level modules the reference has gradients of are differentiated).
 
     As the reference's ``model.train()`` ``forward_train``: BatchNorm with batch statistics, the aux head on, drop
     path and dropout off (the fixtures disabled them, so a copy of ``model`` with those rates at 0 runs; ``model``
@@ -432,7 +432,10 @@ def run_train_parity(
     args = (inputs, target, voxnt.official_offsets(rl), jnp.asarray(_class_weights(ref)))
     with jax.default_matmul_precision("highest"):
         if grads:
-            total, (terms, pred), g = _train_losses_and_grads(train_model, *args, weights=weights)
+            modules = tuple(sorted({k[len("gsd/") :].split(".", 1)[0] for k in ref if k.startswith("gsd/")}))
+            if not modules:
+                raise ValueError("reference: grads=True needs gsd/* parameter gradients, the reference has none")
+            total, (terms, pred), g = _train_losses_and_grads(train_model, *args, weights=weights, modules=modules)
         else:
             total, (terms, pred) = _train_losses(train_model, *args, weights=weights)
     got = {f"out/train/{k}": np.asarray(v) for k, v in terms.items()}
