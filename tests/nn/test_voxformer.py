@@ -127,6 +127,7 @@ def test_key_accounting(fx, head):
     out = export_torch_state_dict(head)
     for k, v in sd.items():
         np.testing.assert_array_equal(out[k], v, err_msg=k)
+        assert out[k].dtype == v.dtype, k  # vox_coords int64 as in torch
     # the parameters the fixture differentiates are exactly the module's parameters
     assert set(grads_from_fixture(fx)) == {k for k in table if k not in BUFFERS}
 

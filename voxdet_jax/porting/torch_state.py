@@ -200,11 +200,12 @@ def load_torch_state_dict(
 
 
 def export_torch_state_dict(module: nnx.Module, prefix: str = "") -> dict[str, np.ndarray]:
-    """The torch-layout state_dict of ``module`` as NumPy arrays (exact copies, layouts transposed back)."""
+    """The torch-layout state_dict of ``module`` as NumPy arrays (exact copies, layouts transposed back; integer
+    buffers, int32 here, as torch's int64)."""
     out = {}
     for key, leaf in torch_key_table(module, prefix).items():
         value = np.asarray(leaf.variable.get_value())
-        if leaf.attr == "num_batches_tracked":
+        if np.issubdtype(value.dtype, np.integer):  # torch's integer buffers (num_batches_tracked, vox_coords): int64
             value = value.astype(np.int64)
         out[key] = np.array(leaf.to_torch(value), order="C")  # not ascontiguousarray: it makes 0-d arrays 1-d
     return out
