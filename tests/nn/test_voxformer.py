@@ -7,14 +7,17 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import ml_dtypes
 import numpy as np
 import pytest
 from conftest import assert_close
 from flax import nnx
 from ops.test_voxformer import CAM_KEYS, load_camera_fixture
 
-from voxdet_jax.nn.layers import count_params
-from voxdet_jax.nn.voxformer import Buffer, VoxFormerHeadCrossAttention
+from voxdet_jax.nn.layers import Frozen, count_params
+from voxdet_jax.nn.voxformer import VoxFormerHeadCrossAttention
+from voxdet_jax.ops.lss import create_image_grid
+from voxdet_jax.ops.voxformer import voxel_indices
 from voxdet_jax.porting.torch_state import (
     check_torch_state_dict,
     export_torch_state_dict,
@@ -122,12 +125,20 @@ def test_key_accounting(fx, head):
     assert report.ok, report.message()
     table = torch_key_table(head)
     assert sorted(table) == sorted(sd) and len(sd) == 71
-    assert {k for k in table if isinstance(table[k].variable, Buffer)} == set(BUFFERS)
+    assert {k for k in table if isinstance(table[k].variable, Frozen)} == set(BUFFERS)
     assert count_params(head) == sum(v.size for k, v in sd.items() if k not in BUFFERS)
     out = export_torch_state_dict(head)
     for k, v in sd.items():
         np.testing.assert_array_equal(out[k], v, err_msg=k)
         assert out[k].dtype == v.dtype, k  # vox_coords int64 as in torch
+    # the buffers a fresh module holds are the official ones (the fixture's are rounded to the bf16 grid like every
+    # parameter; image_grid's pixel indices above 256 are not bf16-exact)
+    cfg = fx["meta"]["head_cfg"]
+    vox_coords, ref_3d = voxel_indices((cfg["volume_h"], cfg["volume_w"], cfg["volume_z"]))
+    np.testing.assert_array_equal(vox_coords, sd["vox_coords"])
+    np.testing.assert_array_equal(ref_3d, sd["ref_3d"])
+    grid = np.moveaxis(create_image_grid(tuple(cfg["data_config"]["input_size"]))[None], -1, 1)
+    np.testing.assert_array_equal(grid.astype(ml_dtypes.bfloat16).astype(np.float32), sd["image_grid"])
     # the parameters the fixture differentiates are exactly the module's parameters
     assert set(grads_from_fixture(fx)) == {k for k in table if k not in BUFFERS}
 

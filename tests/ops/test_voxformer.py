@@ -5,16 +5,13 @@ recomputation of the official maths (homogeneous 4x4 products, as torch writes t
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
-import ml_dtypes
 import numpy as np
 import pytest
 from conftest import fixtures_dir, in_ci
 
-from voxdet_jax.ops.voxformer import EPS, image_grid, point_sampling, voxel_indices
+from voxdet_jax.ops.voxformer import EPS, point_sampling, voxel_indices
 
 CAM_KEYS = ("rots", "trans", "intrins", "post_rots", "post_trans", "bda")
-_point_sampling = jax.jit(point_sampling, static_argnames=("pc_range", "input_size", "d_bound", "fidelity"))
 
 
 def load_camera_fixture(name: str) -> dict:
@@ -49,16 +46,10 @@ def np_point_sampling(ref, cams, pc_range, input_size, d_bound=(2.0, 58.0), dept
     pts = np.zeros((B, N, len(p), 3))
     mask = np.zeros((B, N, len(p)), bool)
     for b in range(B):
-        if bda.shape[-1] == 4:
-            pb = (np.linalg.inv(bda[b]) @ np.c_[p, np.ones(len(p))].T).T[:, :3]
-        else:
-            pb = (np.linalg.inv(bda[b]) @ p.T).T
+        pb = (np.linalg.inv(bda[b]) @ np.c_[p, np.ones(len(p))].T).T[:, :3]
         for n in range(N):
             pc = (np.linalg.inv(rots[b, n]) @ (pb - trans[b, n]).T).T
-            if intrins.shape[-1] == 4:
-                c = (intrins[b, n] @ np.c_[pc, np.ones(len(pc))].T).T
-            else:
-                c = (intrins[b, n] @ pc.T).T
+            c = (intrins[b, n] @ np.c_[pc, np.ones(len(pc))].T).T
             d = c[:, 2]
             uv = c[:, :2] / np.maximum(d, EPS)[:, None]
             uv = (post_rots[b, n, :2, :2] @ uv.T).T + post_trans[b, n, :2]
@@ -76,88 +67,78 @@ def test_buffers_match_official(fx):
     np.testing.assert_array_equal(vox_coords, fx["sd/vox_coords"])
     np.testing.assert_array_equal(ref_3d, fx["sd/ref_3d"])
     assert vox_coords.dtype == np.int32 and ref_3d.dtype == np.float32
-    # voxel order x*Y*Z + y*Z + z (a C-order flatten of the (X, Y, Z) grid)
+    # voxel order x*Y*Z + y*Z + z (a C-order flatten of the (X, Y, Z) grid), the centres in float32
     X, Y, Z = 3, 4, 2
     coords, ref = voxel_indices((X, Y, Z))
     for x, y, z in np.ndindex(X, Y, Z):
         i = x * Y * Z + y * Z + z
         assert tuple(coords[i]) == (x, y, z, i)
         np.testing.assert_array_equal(ref[i], np.float32([(x + 0.5) / X, (y + 0.5) / Y, (z + 0.5) / Z]))
-    # the fixture's buffers are rounded to the bf16 grid like every parameter (README conventions)
-    grid = image_grid(tuple(cfg["data_config"]["input_size"]))
-    np.testing.assert_array_equal(grid.astype(ml_dtypes.bfloat16).astype(np.float32), fx["sd/image_grid"])
-    assert grid.shape == (1, 2, 88, 320) and grid[0, 0, 5, 7] == 7 and grid[0, 1, 5, 7] == 5
 
 
-def test_projection_and_mask_vs_fixture(fx):
-    """mid/reference_points_cam (N, B, Q, 1, 3) and mid/bev_mask (N, B, Q, 1) of the proposal queries."""
+def _rot(a, b, c):
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    rz = np.array([[ca, -sa, 0], [sa, ca, 0], [0, 0, 1]])
+    ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+    rx = np.array([[1, 0, 0], [0, cc, -sc], [0, sc, cc]])
+    return rz @ ry @ rx
+
+
+def _batched_cams(fx, rng):
+    """B = 2 samples x N = 2 cameras: [0, 0] is the fixture's camera, the others the same camera moved (rotation,
+    translation, another crop), sample 1 with a bda rotation + y flip."""
+    cams = [np.tile(fx[f"in/cam/{k}"].astype(np.float64), (2, 2, 1, 1)[: fx[f"in/cam/{k}"].ndim]) for k in CAM_KEYS[:5]]
+    cams.append(np.tile(fx["in/cam/bda"].astype(np.float64), (2, 1, 1)))
+    rots, trans, _, _, post_trans, bda = cams
+    for b, n in ((0, 1), (1, 0), (1, 1)):
+        rots[b, n] = _rot(*(0.05 * rng.standard_normal(3))) @ rots[b, n]
+        trans[b, n] += 0.3 * rng.standard_normal(3)
+        post_trans[b, n, 1] -= 4.0 * (n + 1)
+    bda[1, :3, :3] = _rot(0.3, 0, 0) @ np.diag([1, -1, 1])
+    return [np.ascontiguousarray(c, np.float32) for c in cams]
+
+
+@jax.jit
+def _both_fidelities(ref, *cams):
+    kw = dict(pc_range=(0.0, -6.4, -1.6, 12.8, 6.4, 1.6), input_size=(88, 320))  # the fixture's head config
+    pts, official = point_sampling(ref, *cams, **kw)
+    return pts, official, point_sampling(ref, *cams, **kw, fidelity="paper")[1]
+
+
+def test_projection_and_mask(fx):
+    """One batched call (B = 2, N = 2) of the fixture's proposal queries: [0, 0] against the fixture's
+    mid/reference_points_cam (N, B, Q, 1, 3) and mid/bev_mask (N, B, Q, 1); everything against the NumPy
+    transcription, for both fidelities."""
     pc_range, input_size = _cfg(fx)
-    idx = fx["mid/unmasked_idx"]
-    cams = [fx[f"in/cam/{k}"] for k in CAM_KEYS]
-    ref = fx["sd/ref_3d"][idx]
-    run = _point_sampling
-    pts, mask = run(ref, *cams, pc_range=tuple(pc_range), input_size=input_size)
-    want = np.moveaxis(fx["mid/reference_points_cam"][:, :, :, 0], 0, 1)  # -> (B, N, Q, 3)
-    np.testing.assert_allclose(np.asarray(pts), want, rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(mask), np.moveaxis(fx["mid/bev_mask"][..., 0], 0, 1))
+    assert (tuple(pc_range), input_size) == ((0.0, -6.4, -1.6, 12.8, 6.4, 1.6), (88, 320))
+    ref = fx["sd/ref_3d"][fx["mid/unmasked_idx"]]
+    cams = _batched_cams(fx, np.random.default_rng(0))
+    pts, mask, paper = (np.asarray(a) for a in _both_fidelities(ref, *cams))
+    assert pts.shape == (2, 2, 528, 3) and pts.dtype == np.float32 and mask.shape == (2, 2, 528)
+    assert mask.dtype == paper.dtype == np.bool_
+    want = fx["mid/reference_points_cam"][0, 0, :, 0]
+    np.testing.assert_allclose(pts[0, 0], want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(mask[0, 0], fx["mid/bev_mask"][0, 0, :, 0])
     meta = fx["meta"]
-    assert int(mask.sum()) == meta["n_visible"] == 327
+    assert int(mask[0, 0].sum()) == meta["n_visible"] == 327
     # behaviour 1: the view bug drops the queries with 1e-5 < d <= 2.00056 m that the metric test would keep
-    _, paper = run(ref, *cams, pc_range=tuple(pc_range), input_size=input_size, fidelity="paper")
-    assert int(paper.sum()) == meta["n_visible_if_mask_used_raw_depth"] == 329
-    dropped = np.asarray(paper & ~mask)
-    d_metric = np.asarray(pts)[..., 2] * 56 + 2
-    assert dropped.sum() == 2 and np.all((d_metric[dropped] > EPS) & (d_metric[dropped] <= 2.00056 + 1e-5))
-    ref_np, mask_np = np_point_sampling(ref, cams, pc_range, input_size)
-    np.testing.assert_allclose(np.asarray(pts), ref_np, rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(mask), mask_np)
+    assert int(paper[0, 0].sum()) == meta["n_visible_if_mask_used_raw_depth"] == 329
+    dropped = paper & ~mask
+    d_metric = pts[..., 2].astype(np.float64) * 56 + 2
+    assert np.all((d_metric[dropped] > EPS) & (d_metric[dropped] <= 2.00056 + 1e-5))
+    assert not np.any(mask & ~paper)
+    for fidelity, got in (("official", mask), ("paper", paper)):
+        want, want_mask = np_point_sampling(ref, cams, pc_range, input_size, depth_on_normalised=fidelity == "official")
+        np.testing.assert_allclose(pts, want, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(got, want_mask, err_msg=fidelity)
+    # every sample / camera sees some voxels and misses others; the moved cameras see different ones
+    assert np.all((mask.sum(-1) > 0) & (mask.sum(-1) < 528))
+    assert len({m.tobytes() for m in mask.reshape(4, -1)}) == 4
 
 
-def _random_cams(rng, B, N, homogeneous=True):
-    def rot(a, b, c):
-        ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-        rz = np.array([[ca, -sa, 0], [sa, ca, 0], [0, 0, 1]])
-        ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
-        rx = np.array([[1, 0, 0], [0, cc, -sc], [0, sc, cc]])
-        return rz @ ry @ rx
-
-    cam2lidar = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], np.float64)  # camera z forward = lidar x
-    rots = np.stack([[rot(*(0.05 * rng.standard_normal(3))) @ cam2lidar for _ in range(N)] for _ in range(B)])
-    trans = 0.3 * rng.standard_normal((B, N, 3))
-    K = np.array([[60.0, 0, 40, 4.5], [0, 60.0, 12, -0.1], [0, 0, 1, 0.004], [0, 0, 0, 1]])
-    intrins = np.broadcast_to(K, (B, N, 4, 4)) if homogeneous else np.broadcast_to(K[:3, :3], (B, N, 3, 3))
-    post_rots = np.broadcast_to(np.diag([0.9, 0.9, 1.0]), (B, N, 3, 3)).copy()
-    post_trans = np.zeros((B, N, 3))
-    post_trans[..., 1] = -2.0
-    bda = np.stack([np.eye(4) for _ in range(B)])
-    bda[:, :3, :3] = np.stack([rot(0.3 * rng.standard_normal(), 0, 0) @ np.diag([1, -1, 1]) for _ in range(B)])
-    if not homogeneous:
-        bda = bda[:, :3, :3]
-    return [np.ascontiguousarray(c, np.float32) for c in (rots, trans, intrins, post_rots, post_trans, bda)]
-
-
-@pytest.mark.parametrize("homogeneous", [True, False])
-def test_numpy_reference_batched(homogeneous):
-    """B = 2, N = 2 with a bda flip/rotation and 3x3 or 4x4 matrices: batch-major outputs, both fidelities."""
-    rng = np.random.default_rng(0)
-    _, ref = voxel_indices((6, 5, 3))
-    cams = _random_cams(rng, 2, 2, homogeneous)
-    pc_range, size = (0.0, -4.0, -1.0, 8.0, 4.0, 1.5), (24, 80)
-    for fidelity in ("official", "paper"):
-        pts, mask = _point_sampling(ref, *cams, pc_range=pc_range, input_size=size, fidelity=fidelity)
-        want, want_mask = np_point_sampling(ref, cams, pc_range, size, depth_on_normalised=fidelity == "official")
-        assert pts.shape == (2, 2, 90, 3) and mask.shape == (2, 2, 90) and mask.dtype == jnp.bool_
-        np.testing.assert_allclose(np.asarray(pts), want, rtol=1e-5, atol=1e-5)
-        np.testing.assert_array_equal(np.asarray(mask), want_mask)
-    assert 0 < mask.sum() < mask.size  # some voxels in view, some not
-    # a per-sample (B, Q, 3) ref gives the same as the shared (Q, 3) one
-    pts2, _ = _point_sampling(jnp.broadcast_to(ref, (2, *ref.shape)), *cams, pc_range=pc_range, input_size=size)
-    np.testing.assert_array_equal(np.asarray(pts2), np.asarray(pts))
-
-
-def test_bad_inputs():
-    _, ref = voxel_indices((2, 2, 2))
-    cams = _random_cams(np.random.default_rng(1), 1, 1)
+def test_bad_inputs(fx):
+    ref = fx["sd/ref_3d"][:4]
+    cams = [fx[f"in/cam/{k}"] for k in CAM_KEYS]
     kw = dict(pc_range=(0, -1, -1, 2, 1, 1), input_size=(8, 16))
     for i, name, bad in [
         (2, "intrins", np.zeros((1, 1, 3, 4), np.float32)),

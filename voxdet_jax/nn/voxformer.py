@@ -29,12 +29,12 @@ from flax import nnx
 
 from voxdet_jax.choices import FIDELITIES, check_choice
 from voxdet_jax.nn.dfa3d_attention import DeformCrossAttention_DFA3D, MSDeformableAttention3D_DFA3D
-from voxdet_jax.nn.layers import LayerNorm, Linear, Sequential, relu
-from voxdet_jax.ops.voxformer import image_grid, point_sampling, voxel_indices
+from voxdet_jax.nn.layers import Frozen, LayerNorm, Linear, Sequential, relu
+from voxdet_jax.ops.lss import create_image_grid
+from voxdet_jax.ops.voxformer import point_sampling, voxel_indices
 
 __all__ = [
     "FFN",
-    "Buffer",
     "PerceptionTransformer_DFA3D",
     "VoxFormerEncoder_DFA3D",
     "VoxFormerHeadCrossAttention",
@@ -42,10 +42,6 @@ __all__ = [
 ]
 
 SEMANTICKITTI_PC_RANGE = (0.0, -25.6, -2.0, 51.2, 25.6, 4.4)
-
-
-class Buffer(nnx.Variable):
-    """A torch ``register_buffer`` entry: in the state dict (converted key for key), never trained or counted."""
 
 
 def leaky_relu(x: jax.Array) -> jax.Array:
@@ -230,15 +226,15 @@ class VoxFormerHeadCrossAttention(nnx.Module):
         :func:`~voxdet_jax.ops.voxformer.point_sampling`.
       dropout: attention-output and FFN dropout (0.1, train mode only).
 
-    Buffers (:class:`Buffer`, torch ``register_buffer``; in the state dict, not parameters): ``vox_coords
-    (X*Y*Z, 4)`` int32 (int64 in torch), ``ref_3d (X*Y*Z, 3)``, ``image_grid (1, 2, H_img, W_img)`` (torch
-    layout, unused by the forward as in torch). The forward reads ``ref_3d`` (as torch does, so a converted
-    checkpoint's values act); ``vox_coords[:, 3]`` is the identity permutation of the voxel order and is
-    not needed by the batched formulation.
+    Buffers (:class:`~voxdet_jax.nn.layers.Frozen`, torch ``register_buffer``; in the state dict, not parameters):
+    ``vox_coords (X*Y*Z, 4)`` int32 (int64 in torch), ``ref_3d (X*Y*Z, 3)``, ``image_grid (1, H_img, W_img, 2)``
+    (torch ``(1, 2, H_img, W_img)``, unused by the forward as in torch). The forward reads ``ref_3d`` (as torch does,
+    so a converted checkpoint's values act); ``vox_coords[:, 3]`` is the identity permutation of the voxel order
+    and is not needed by the batched formulation.
     """
 
     TORCH_LAYOUT = {
-        "image_grid": ("image_grid", "identity"),
+        "image_grid": ("image_grid", "channels_last"),
         "vox_coords": ("vox_coords", "identity"),
         "ref_3d": ("ref_3d", "identity"),
     }
@@ -271,9 +267,9 @@ class VoxFormerHeadCrossAttention(nnx.Module):
         self.num_cams = num_cams
         self.fidelity = fidelity
         vox_coords, ref_3d = voxel_indices(self.volume_shape)
-        self.image_grid = Buffer(jnp.asarray(image_grid(self.input_size)))
-        self.vox_coords = Buffer(jnp.asarray(vox_coords))
-        self.ref_3d = Buffer(jnp.asarray(ref_3d))
+        self.image_grid = Frozen(jnp.asarray(create_image_grid(self.input_size))[None])
+        self.vox_coords = Frozen(jnp.asarray(vox_coords))
+        self.ref_3d = Frozen(jnp.asarray(ref_3d))
         self.cross_transformer = PerceptionTransformer_DFA3D(
             embed_dims,
             num_cams=num_cams,

@@ -4,7 +4,6 @@ torch counterparts (official VoxDet, spec ``official_voxdet.md`` section 2.6; fi
 ``torch_official_camera/voxformer_head.npz``, README behaviours 1 and 3):
 
 * :func:`voxel_indices` -- ``VoxFormerHeadCrossAttention.get_voxel_indices`` (buffers ``vox_coords``, ``ref_3d``);
-* :func:`image_grid` -- ``VoxFormerHeadCrossAttention.create_grid`` (buffer ``image_grid``, unused by the forward);
 * :func:`point_sampling` -- ``VoxFormerEncoder_DFA3D.point_sampling``.
 
 Voxel order everywhere is the official flat order ``x * Y * Z + y * Z + z`` (a C-order reshape of a channel-last
@@ -26,8 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from voxdet_jax.choices import FIDELITIES, check_choice
+from voxdet_jax.ops.lss import check_camera_params
 
-__all__ = ["EPS", "image_grid", "point_sampling", "voxel_indices"]
+__all__ = ["EPS", "point_sampling", "voxel_indices"]
 
 EPS = 1e-5
 """``eps`` of ``point_sampling``: the depth clamp of the perspective divide and the margin of the mask tests."""
@@ -55,25 +55,6 @@ def voxel_indices(volume_shape: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
     return vox_coords, ref_3d
 
 
-def image_grid(input_size: Sequence[int]) -> np.ndarray:
-    """The official ``image_grid`` buffer ``(1, 2, H, W)`` float32 (torch layout): pixel x in channel 0, y in 1.
-
-    torch counterpart: ``VoxFormerHeadCrossAttention.create_grid`` (``input_size = (H, W)``). The head's forward
-    never reads it; it is carried so that checkpoints convert key for key.
-    """
-    if len(input_size) != 2 or min(input_size) < 1:
-        raise ValueError(f"input_size must be (H, W) with positive sizes, got {tuple(input_size)}")
-    h, w = (int(s) for s in input_size)
-    xs = np.broadcast_to(np.linspace(0, w - 1, w, dtype=np.float32)[None, :], (h, w))
-    ys = np.broadcast_to(np.linspace(0, h - 1, h, dtype=np.float32)[:, None], (h, w))
-    return np.stack([xs, ys], axis=0)[None].astype(np.float32)
-
-
-def _check_shape(name: str, a: jax.Array, shape: tuple, what: str) -> None:
-    if a.ndim != len(shape) or any(s is not None and a.shape[i] != s for i, s in enumerate(shape)):
-        raise ValueError(f"{name} must have shape {what}, got {tuple(a.shape)}")
-
-
 def point_sampling(
     ref_3d: jax.Array,
     rots: jax.Array,
@@ -93,10 +74,10 @@ def point_sampling(
     Args:
       ref_3d: ``(Q, 3)`` or ``(B, Q, 3)`` float, points in the unit cube of ``pc_range`` (x, y, z).
       rots, trans: ``(B, N, 3, 3)``, ``(B, N, 3)`` camera -> LiDAR rotation and translation (``cam2lidar``).
-      intrins: ``(B, N, 4, 4)`` (the KITTI ``P2`` as 4x4, translation column included) or ``(B, N, 3, 3)``.
+      intrins: ``(B, N, 4, 4)`` (the KITTI ``P2`` as 4x4, translation column included).
       post_rots, post_trans: ``(B, N, 3, 3)``, ``(B, N, 3)`` image augmentation (resize / crop); only the
         top-left 2x2 block and the first two entries act on (u, v).
-      bda: ``(B, 4, 4)`` (homogeneous) or ``(B, 3, 3)`` BEV augmentation.
+      bda: ``(B, 4, 4)`` (homogeneous) BEV augmentation.
       pc_range: static ``(x_min, y_min, z_min, x_max, y_max, z_max)`` in metres.
       input_size: static ``(H_img, W_img)`` of the network's input image (not the feature map).
       d_bound: static ``(d_min, d_max)`` of the depth normalisation; the encoder default ``(2, 58)``, NOT the
@@ -108,11 +89,13 @@ def point_sampling(
       ``reference_points_cam (B, N, Q, 3)`` float32 ``(u_px / W_img, v_px / H_img, (d - d_min) / (d_max -
       d_min))`` and ``mask (B, N, Q)`` bool: ``depth test & eps < u < 1 - eps & eps < v < 1 - eps``.
 
-    Maths (float32, highest matmul precision): metres ``p = r * (hi - lo) + lo``; ``p = inv(bda) p`` (homogeneous
-    for 4x4); ``p = inv(rots) (p - trans)``; ``c = intrins [p, 1]`` (or ``intrins p``); ``d = c_z``; ``(u, v) =
+    Maths (float32, highest matmul precision): metres ``p = r * (hi - lo) + lo``; ``p = inv(bda) [p, 1]``;
+    ``p = inv(rots) (p - trans)``; ``c = intrins [p, 1]``; ``d = c_z``; ``(u, v) =
     post_rots[:2, :2] (c_xy / max(d, eps)) + post_trans[:2]``. torch counterpart:
     ``VoxFormerEncoder_DFA3D.point_sampling`` (one pillar point per query, ``D = 1``), whose outputs are
-    ``reference_points_cam (N, B, Q, 1, 3)`` and ``bev_mask (N, B, Q, 1)``.
+    ``reference_points_cam (N, B, Q, 1, 3)`` and ``bev_mask (N, B, Q, 1)``; it also accepts 3x3 ``intrins`` /
+    ``bda``, which the camera pipeline never produces (the camera parameters are checked as everywhere in the
+    camera model, :func:`voxdet_jax.ops.lss.check_camera_params`).
     """
     check_choice("fidelity", fidelity, FIDELITIES)
     if len(pc_range) != 6:
@@ -121,19 +104,11 @@ def point_sampling(
         raise ValueError(f"input_size must be (H_img, W_img), got {input_size}")
     if len(d_bound) < 2:
         raise ValueError(f"d_bound must start with (d_min, d_max), got {d_bound}")
-    if trans.ndim != 3 or trans.shape[-1] != 3:
-        raise ValueError(f"trans must have shape (B, N, 3), got {tuple(trans.shape)}")
-    B, N = trans.shape[:2]
+    B, N = check_camera_params(rots, trans, intrins, post_rots, post_trans, bda)
     if ref_3d.ndim == 2:
         ref_3d = jnp.broadcast_to(ref_3d, (B, *ref_3d.shape))
-    _check_shape("ref_3d", ref_3d, (B, None, 3), f"(Q, 3) or ({B}, Q, 3)")
-    _check_shape("rots", rots, (B, N, 3, 3), f"({B}, {N}, 3, 3)")
-    _check_shape("post_rots", post_rots, (B, N, 3, 3), f"({B}, {N}, 3, 3)")
-    _check_shape("post_trans", post_trans, (B, N, 3), f"({B}, {N}, 3)")
-    if intrins.shape not in ((B, N, 4, 4), (B, N, 3, 3)):
-        raise ValueError(f"intrins must have shape ({B}, {N}, 4, 4) or ({B}, {N}, 3, 3), got {tuple(intrins.shape)}")
-    if bda.shape not in ((B, 4, 4), (B, 3, 3)):
-        raise ValueError(f"bda must have shape ({B}, 4, 4) or ({B}, 3, 3), got {tuple(bda.shape)}")
+    if ref_3d.ndim != 3 or ref_3d.shape[0] != B or ref_3d.shape[-1] != 3:
+        raise ValueError(f"ref_3d must have shape (Q, 3) or ({B}, Q, 3), got {tuple(ref_3d.shape)}")
     Q = ref_3d.shape[1]
     f32 = jnp.float32
     ref_3d, rots, trans, intrins, post_rots, post_trans, bda = (
@@ -143,17 +118,11 @@ def point_sampling(
     lo = jnp.asarray(pc_range[:3], f32)
     hi = jnp.asarray(pc_range[3:], f32)
     p = ref_3d * (hi - lo) + lo  # (B, Q, 3) metres
-    inv_bda = jnp.linalg.inv(bda)
-    if bda.shape[-1] == 4:
-        p = jnp.einsum("bij,bqj->bqi", inv_bda[:, :3, :3], p, precision=_HI) + inv_bda[:, None, :3, 3]
-    else:
-        p = jnp.einsum("bij,bqj->bqi", inv_bda, p, precision=_HI)
+    inv_bda = jnp.linalg.inv(bda)  # homogeneous 4x4: p = (inv(bda) [p, 1])[:3]
+    p = jnp.einsum("bij,bqj->bqi", inv_bda[:, :3, :3], p, precision=_HI) + inv_bda[:, None, :3, 3]
     p = p[:, None] - trans[:, :, None, :]  # (B, N, Q, 3)
     p = jnp.einsum("bnij,bnqj->bnqi", jnp.linalg.inv(rots), p, precision=_HI)
-    if intrins.shape[-1] == 4:
-        cam = jnp.einsum("bnij,bnqj->bnqi", intrins[..., :3, :3], p, precision=_HI) + intrins[:, :, None, :3, 3]
-    else:
-        cam = jnp.einsum("bnij,bnqj->bnqi", intrins, p, precision=_HI)
+    cam = jnp.einsum("bnij,bnqj->bnqi", intrins[..., :3, :3], p, precision=_HI) + intrins[:, :, None, :3, 3]
     d = cam[..., 2]
     uv = cam[..., :2] / jnp.maximum(d, EPS)[..., None]
     uv = jnp.einsum("bnij,bnqj->bnqi", post_rots[..., :2, :2], uv, precision=_HI) + post_trans[:, :, None, :2]
