@@ -10,14 +10,15 @@ import jax.numpy as jnp
 import ml_dtypes
 import numpy as np
 import pytest
-from conftest import assert_close
+from conftest import REPO_ROOT, assert_close, in_ci, load_fixture
 from flax import nnx
-from ops.test_voxformer import CAM_KEYS, load_camera_fixture
+from ops.test_voxformer import CAM_KEYS, CAMERA_FIXTURE
 
 from voxdet_jax.nn.layers import Frozen, count_params
 from voxdet_jax.nn.voxformer import VoxFormerHeadCrossAttention
 from voxdet_jax.ops.lss import create_image_grid
 from voxdet_jax.ops.voxformer import voxel_indices
+from voxdet_jax.porting.convert import official_key_shapes
 from voxdet_jax.porting.torch_state import (
     check_torch_state_dict,
     export_torch_state_dict,
@@ -61,7 +62,7 @@ def _inputs(fx, prefix=""):
 
 @pytest.fixture(scope="module")
 def fx():
-    return load_camera_fixture("voxformer_head")
+    return load_fixture(CAMERA_FIXTURE)
 
 
 def _concrete_rng(s: jax.ShapeDtypeStruct):
@@ -141,6 +142,24 @@ def test_key_accounting(fx, head):
     np.testing.assert_array_equal(grid.astype(ml_dtypes.bfloat16).astype(np.float32), sd["image_grid"])
     # the parameters the fixture differentiates are exactly the module's parameters
     assert set(grads_from_fixture(fx)) == {k for k in table if k not in BUFFERS}
+
+
+def test_released_size_keys_and_count():
+    """The released head (abstract: nothing allocated) has the official key set and shapes of
+    spec/official_state_dict_keys.txt and 448,064 trainable parameters (fixture README / spec section 4.8)."""
+    keys_file = REPO_ROOT.parent / "shared" / "spec" / "official_state_dict_keys.txt"
+    if not keys_file.exists():
+        (pytest.fail if in_ci() else pytest.skip)(f"{keys_file} not found")
+    model = nnx.eval_shape(lambda: VoxFormerHeadCrossAttention(rngs=nnx.Rngs(0)))
+    assert count_params(model) == 448_064
+    prefix = "model.VoxFormer_head."
+    official = {k: v for k, v in official_key_shapes(keys_file, "VoxDet camera").items() if k.startswith(prefix)}
+    table = torch_key_table(model, prefix)
+    assert sorted(table) == sorted(official) and len(official) == 71
+    for key, leaf in table.items():
+        shape = leaf.to_torch(np.zeros(leaf.variable.get_value().shape, np.float32)).shape
+        assert tuple(shape) == official[key][0], key
+        assert (official[key][1] == "buffer") == isinstance(leaf.variable, Frozen), key
 
 
 def test_outputs_and_intermediates(fx, result):

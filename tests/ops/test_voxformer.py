@@ -7,29 +7,17 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-from conftest import fixtures_dir, in_ci
+from conftest import load_fixture
 
 from voxdet_jax.ops.voxformer import EPS, point_sampling, voxel_indices
 
 CAM_KEYS = ("rots", "trans", "intrins", "post_rots", "post_trans", "bda")
-
-
-def load_camera_fixture(name: str) -> dict:
-    """``torch_official_camera/NAME.npz`` (next to ``torch_official/``) as a dict; skip, or fail under CI."""
-    import json
-
-    path = fixtures_dir().parent / "torch_official_camera" / f"{name}.npz"
-    if not path.exists():
-        (pytest.fail if in_ci() else pytest.skip)(f"official camera fixture {path} not found")
-    with np.load(path, allow_pickle=False) as z:
-        out = {k: z[k] for k in z.files}
-    out["meta"] = json.loads(str(out.pop("meta_json")))
-    return out
+CAMERA_FIXTURE = "../torch_official_camera/voxformer_head"  # next to the LiDAR fixtures; conftest's skip / CI rule
 
 
 @pytest.fixture(scope="module")
 def fx():
-    return load_camera_fixture("voxformer_head")
+    return load_fixture(CAMERA_FIXTURE)
 
 
 def _cfg(fx):
