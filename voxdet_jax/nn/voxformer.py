@@ -197,17 +197,16 @@ class PerceptionTransformer_DFA3D(nnx.Module):
         Returns ``(B, Q, E)`` (``(num_layers, B, Q, E)`` with ``return_intermediate``).
         """
         B, N, H, W, E = context.shape
-        value = context + self.cams_embeds[...][None, :N, None, None, :].astype(context.dtype)
-        value = value + self.level_embeds[...][0].astype(context.dtype)
-        value = value.reshape(B, N, H * W, E)
-        dpt = depth.reshape(B, N, H * W, depth.shape[-1])
-        if N == 1:  # the camera model's case; the attention's batched contract is single-camera
-            value, dpt, reference_points_cam, bev_mask = (
-                value[:, 0],
-                dpt[:, 0],
-                reference_points_cam[:, 0],
-                bev_mask[:, 0],
-            )
+        if N != 1:  # DeformCrossAttention_DFA3D (num_cams = 1) refuses more at construction
+            raise ValueError(f"context must hold one camera, (B, 1, H_f, W_f, E), got {context.shape}")
+        value = (
+            context[:, 0]
+            + self.cams_embeds[...][0].astype(context.dtype)
+            + self.level_embeds[...][0].astype(context.dtype)
+        )
+        value = value.reshape(B, H * W, E)
+        dpt = depth[:, 0].reshape(B, H * W, depth.shape[-1])
+        reference_points_cam, bev_mask = reference_points_cam[:, 0], bev_mask[:, 0]
         return self.encoder(query, value, dpt, reference_points_cam, bev_mask, ((H, W),), return_intermediate)
 
 
