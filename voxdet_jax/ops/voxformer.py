@@ -12,7 +12,8 @@ Voxel order everywhere is the official flat order ``x * Y * Z + y * Z + z`` (a C
 The released visibility mask has a view bug (behaviour 1): ``points_d`` is a view of the depth column, which is
 overwritten with the normalised depth ``(d - d_min) / (d_max - d_min)`` before the mask is built, so the depth
 test is ``(d - 2) / 56 > 1e-5`` (d > 2.00056 m), not ``d > 1e-5``. ``fidelity="official"`` reproduces it;
-``fidelity="paper"`` tests the metric depth ``d > 1e-5`` as the code intends (spec section 10).
+``fidelity="paper"`` tests the metric depth ``d > 1e-5`` as the code intends (spec section 2.6 names it a parity
+bug; section 10 does not list it, so "paper" here means "as intended", the other fidelity's convention).
 """
 
 from __future__ import annotations
