@@ -110,6 +110,16 @@ def _npy(name: str, arr: np.ndarray) -> Callable[[Path], Path]:
     return make
 
 
+def _safetensors(name: str, **arrays: np.ndarray) -> Callable[[Path], Path]:
+    def make(tmp: Path) -> Path:
+        from safetensors.numpy import save_file
+
+        save_file(arrays, str(tmp / name))
+        return tmp / name
+
+    return make
+
+
 def _npz(name: str, **arrays: np.ndarray) -> Callable[[Path], Path]:
     def make(tmp: Path) -> Path:
         np.savez(tmp / name, **arrays)
@@ -351,6 +361,8 @@ CASES: list[Case] = [
          call=_lib(lambda p: _checkpoints().read_state_dict(p))),
     Case("porting-state-dict-objects", _npz("sd.npz", a=OBJECTS), "refused for safety",
          call=_lib(lambda p: _checkpoints().read_state_dict(p))),
+    Case("porting-timm-not-resnet50d", _safetensors("model.safetensors", **{"head.weight": np.zeros((2, 2), np.float32)}),
+         "not timm resnet50d.a1_in1k weights", call=_lib(lambda p: _timm().load_timm_resnet50d(p))),
     # voxdet_jax.train.loop: checked before the expensive work
     Case("loop-predict-unwritable-out", _unwritable, "is not writable", error=PermissionError,
          call=lambda bad, tmp: _loop().predict(_workdir(tmp), bad)),
@@ -467,6 +479,12 @@ def _render():
     from voxdet_jax.data import render
 
     return render
+
+
+def _timm():
+    from voxdet_jax.porting import timm
+
+    return timm
 
 
 def _checkpoints():

@@ -186,7 +186,7 @@ def convert_timm_state_dict(
         mapped[k] = np.zeros((), np.int64)
     report, _ = check_torch_state_dict(module, mapped)
     if not report.ok:
-        message = _timm_names(report).message()
+        message = " ".join(line.strip() for line in _timm_names(report).message().splitlines())  # one line
         raise ValueError(f"{source}: not timm {TIMM_ARCH} weights for {_widths(module)}: {message}")
     out = {}
     for key in table:
