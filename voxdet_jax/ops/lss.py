@@ -277,20 +277,40 @@ def bev_pool(volume: jax.Array, idx: jax.Array, kept: jax.Array, grid: Sequence[
 
 
 def lift_splat(depth: jax.Array, context: jax.Array, geom: jax.Array, dx, bx, nx, grid: Sequence[int]) -> jax.Array:
-    """LSS lift + splat: ``bev_pool(lift(depth, context), *splat_indices(geom, dx, bx, nx), grid)``.
+    """LSS lift + splat, ``bev_pool(lift(depth, context), *splat_indices(geom, dx, bx, nx), grid)``, without
+    materialising the lifted volume.
 
     Args:
       depth: ``(B, N, D, H, W)``; context: ``(B, N, H, W, C)``; geom: ``(B, N, D, H, W, 3)``
         (:func:`frustum_geometry`); dx, bx, nx: ``(3,)``; grid: static ``(X, Y, Z)``.
 
-    Returns ``(B, X, Y, Z, C)`` (torch ``(B, C, X, Y, Z)``). torch counterpart: ``LSSViewTransformer.forward``
+    Returns ``(B, X, Y, Z, C)`` (torch ``(B, C, X, Y, Z)``), in the dtype of ``depth * context``.
+
+    A ``lax.scan`` over the D depth bins: step ``d`` scatter-adds ``depth[..., d, :, :, None] * context`` (one
+    ``(B * N * H * W, C)`` slab) into the accumulator, so the ``(B, N, D, H, W, C)`` outer product (440 MB at the
+    released size) never exists, in the forward pass or, through autodiff of the scan (a gather of the cotangent
+    per bin), in the backward pass. Same sums as :func:`bev_pool` of :func:`lift` up to float summation order
+    (timings and memory: ``experiments/_bench_camera_lss.py``). torch counterpart: ``LSSViewTransformer.forward``
     after ``get_geometry``.
     """
     _check_lift_inputs(depth, context)
     if geom.shape != depth.shape + (3,):
         raise ValueError(f"geom must be (B, N, D, H, W, 3) = {depth.shape + (3,)} to match depth, got {geom.shape}")
+    X, Y, Z = (int(g) for g in grid)
+    B, N, D, H, W = depth.shape
+    C = context.shape[-1]
+    dtype = jnp.result_type(depth.dtype, context.dtype)
     idx, kept = splat_indices(geom, dx, bx, nx)
-    return bev_pool(lift(depth, context), idx, kept, grid)
+    ids = jnp.moveaxis(_segment_ids(idx, kept, (X, Y, Z)), 2, 0).reshape(D, B * N * H * W)
+    weights = jnp.moveaxis(depth, 2, 0).reshape(D, B * N * H * W).astype(dtype)
+    rows = context.reshape(B * N * H * W, C).astype(dtype)
+
+    def body(acc, step):
+        w, i = step
+        return acc.at[i].add(w[:, None] * rows, mode=lax.GatherScatterMode.FILL_OR_DROP), None
+
+    out, _ = lax.scan(body, jnp.zeros((B * X * Y * Z, C), dtype), (weights, ids))
+    return out.reshape(B, X, Y, Z, C)
 
 
 # ---------------------------------------------------------------------------------------------------------------
