@@ -87,10 +87,11 @@ def test_lss_view_transformer_keys_and_parity(lssfx):
         return jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(f, d)
 
     (_, out), (g_feat, g_depth) = run(module, feat, depth, cams)
+    geom = nnx.jit(lambda mod, c: mod.get_geometry(c))(module, cams)
     assert_close("bev_feat", out, to_channels_last(lssfx["out/bev_feat"]), 1e-4, 1e-5)
     assert_close("grad/feat", g_feat, np.moveaxis(lssfx["grad/feat"], 2, -1), 1e-4, 1e-5)
     assert_close("grad/depth", g_depth, lssfx["grad/depth"], 1e-4, 1e-5)
-    assert_close("geom", module.get_geometry(cams), lssfx["mid/geom"], 0, 1e-4)
+    np.testing.assert_array_equal(np.asarray(geom), lssfx["mid/geom"])
 
     with pytest.raises(ValueError, match="^feat must be"):
         module(feat[:, :, :-1], depth, cams)

@@ -75,7 +75,8 @@ def test_frustum_and_image_grid_equal_torch_bit_for_bit(lssfx, vpfx):
 
 
 def test_geometry_matches_official_and_numpy(lssfx, geom):
-    assert_close("geom", geom, lssfx["mid/geom"], 0, 1e-4)
+    # bit for bit: torch's rounding (no fused multiply-add), so the truncating splat can never move a border point
+    np.testing.assert_array_equal(geom, lssfx["mid/geom"])
     ref = _numpy_geometry(lssfx["sd/frustum"], *_cams(lssfx))
     assert_close("geom vs float64", geom, ref, 0, 1e-4)
 
@@ -115,10 +116,23 @@ def test_lift_splat_output_and_grads(lssfx, geom):
         out = lss.lift_splat(d, f, jnp.asarray(geom), sd["dx"], sd["bx"], sd["nx"], grid)
         return jnp.sum(out * w), out
 
-    (_, out), (g_feat, g_depth) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(feat, depth)
+    @jax.jit
+    def run(f, d):
+        (_, out), grads = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(f, d)
+        # the same sums by pooling the materialised outer product, and per sample under vmap
+        idx, kept = lss.splat_indices(jnp.asarray(geom), sd["dx"], sd["bx"], sd["nx"])
+        pooled = lss.bev_pool(lss.lift(d, f), idx, kept, grid)
+        per_sample = jax.vmap(
+            lambda d1, f1, g1: lss.lift_splat(d1[None], f1[None], g1[None], sd["dx"], sd["bx"], sd["nx"], grid)[0]
+        )(d, f, jnp.asarray(geom))
+        return out, grads, pooled, per_sample
+
+    out, (g_feat, g_depth), pooled, per_sample = run(feat, depth)
     assert_close("bev_feat", out, to_channels_last(lssfx["out/bev_feat"]), 1e-4, 1e-5)
     assert_close("grad/feat", g_feat, np.moveaxis(lssfx["grad/feat"], 2, -1), 1e-4, 1e-5)
     assert_close("grad/depth", g_depth[:, 0], lssfx["grad/depth"], 1e-4, 1e-5)
+    assert_close("bev_pool(lift)", pooled, out, 1e-5, 1e-6)
+    assert_close("vmap", per_sample, out, 1e-5, 1e-6)
 
 
 def test_bev_pool_matches_numpy_scatter():
@@ -176,7 +190,7 @@ def proposal_fn(vpfx):
 def test_voxel_proposal_exact_occupancy(vpfx, proposal_fn):
     grid = lss.create_image_grid(vpfx["meta"]["input_size"])
     points, occ = proposal_fn(vpfx["in/stereo_depth"][:, 0], grid, *_cams(vpfx))
-    assert_close("points", np.asarray(points)[:, vpfx["mid/points_subset_index"]], vpfx["mid/points_subset"], 0, 1e-4)
+    np.testing.assert_array_equal(np.asarray(points)[:, vpfx["mid/points_subset_index"]], vpfx["mid/points_subset"])
     want = vpfx["out/proposal"][:, 0]
     np.testing.assert_array_equal(np.asarray(occ), want)
     assert list(np.asarray(occ).sum((1, 2, 3))) == vpfx["meta"]["occupied"]

@@ -139,27 +139,57 @@ def check_camera_params(rots, trans, intrins, post_rots, post_trans, bda) -> tup
     return B, N
 
 
+def _rounded(x: jax.Array) -> jax.Array:
+    """``x``, rounded to its dtype here: stops the compiler from contracting the multiply that made ``x`` with a
+    following add into a fused multiply-add (XLA:CPU does, and so do GPUs). An identity on every value (NaN stays
+    NaN) that XLA does not simplify away."""
+    return jnp.where(jnp.isnan(x), jnp.nan, x).astype(x.dtype)
+
+
+def _dot3(a: list[jax.Array], b: list[jax.Array]) -> jax.Array:
+    """``sum_j a[j] * b[j]`` as torch's CPU matmul computes it for these tiny matrices: each product rounded, the sum
+    left to right, no fused multiply-add (so the geometry equals the official one bit for bit and the truncating
+    splat puts every point in the same cell, where a dot kernel with FMA would move a few border points)."""
+    total = _rounded(a[0] * b[0])
+    for x, y in zip(a[1:], b[1:], strict=True):
+        total = total + _rounded(x * y)
+    return total
+
+
 def _matvec(m: jax.Array, p: jax.Array) -> jax.Array:
-    """``m (B, N, 3, 3) @ p (B, N, P, 3)`` per point (float32, ``Precision.HIGHEST`` so no accelerator rounds the
-    geometry to bfloat16: the splat truncates it)."""
-    return jnp.einsum("bnij,bnpj->bnpi", m, p, precision=_HIGHEST)
+    """``m (B, N, K, K) @ p (B, N, P, K)`` per point -> ``(B, N, P, K)``, see :func:`_dot3`."""
+    K = m.shape[-1]
+    cols = [p[..., j] for j in range(K)]
+    return jnp.stack([_dot3([m[:, :, i, j][:, :, None] for j in range(K)], cols) for i in range(K)], axis=-1)
+
+
+def _matmul3(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``a (..., 3, 3) @ b (..., 3, 3)``, see :func:`_dot3`."""
+    return jnp.stack(
+        [
+            jnp.stack([_dot3([a[..., i, j] for j in range(3)], [b[..., j, k] for j in range(3)]) for k in range(3)], -1)
+            for i in range(3)
+        ],
+        axis=-2,
+    )
 
 
 def _image_to_ego(uvd: jax.Array, rots, trans, intrins, post_rots, post_trans, bda) -> jax.Array:
     """``uvd (B, N, P, 3)`` image points (pixel u, v; depth d metres) -> ``(B, N, P, 3)`` ego / LiDAR ``(x, y, z)``.
 
     The official order of operations: ``p = inv(post_rot) @ (uvd - post_tran)``; ``p = (u*d, v*d, d) - P[:3, 3]``;
-    ``p = (rot @ inv(K3)) @ p + tran``; ``p = (bda @ [p, 1])[:3]``.
+    ``p = (rot @ inv(K3)) @ p + tran``; ``p = (bda @ [p, 1])[:3]``, in float32 with torch's rounding (:func:`_dot3`).
     """
     dt = uvd.dtype
     p = uvd - post_trans[:, :, None, :].astype(dt)
     p = _matvec(jnp.linalg.inv(post_rots.astype(dt)), p)
-    p = jnp.concatenate([p[..., :2] * p[..., 2:3], p[..., 2:3]], axis=-1)
+    p = jnp.concatenate([_rounded(p[..., :2] * p[..., 2:3]), p[..., 2:3]], axis=-1)
     p = p - intrins[:, :, None, :3, 3].astype(dt)
-    combine = jnp.matmul(rots.astype(dt), jnp.linalg.inv(intrins[..., :3, :3].astype(dt)), precision=_HIGHEST)
+    combine = _matmul3(rots.astype(dt), jnp.linalg.inv(intrins[..., :3, :3].astype(dt)))
     p = _matvec(combine, p) + trans[:, :, None, :].astype(dt)
     p = jnp.concatenate([p, jnp.ones_like(p[..., :1])], axis=-1)
-    p = jnp.einsum("bij,bnpj->bnpi", bda.astype(dt), p, precision=_HIGHEST)
+    B, N = p.shape[:2]
+    p = _matvec(jnp.broadcast_to(bda.astype(dt)[:, None], (B, N, 4, 4)), p)
     return p[..., :3]
 
 
