@@ -10,8 +10,9 @@ context channels, grid 128x128x16 (0.4 m), B = 1; KITTI seq 00 calibration with 
   :func:`~voxdet_jax.ops.lss.lift`, :func:`~voxdet_jax.ops.lss.splat_indices` and the segment-sum
   :func:`~voxdet_jax.ops.lss.bev_pool`, jitted; forward+backward = value and gradients of ``sum(out * r)`` (a fixed
   random cotangent ``r``) w.r.t. the context and the depth.
-* torch: the official ``get_geometry`` / lift / ``voxel_pooling`` maths, vectorised (``x[kept]`` then
-  ``index_add_`` over flat cell ids into a channel-last ``(B*X*Y*Z, C)`` buffer -- the CPU counterpart of mmdet3d's
+* torch: the official ``get_geometry`` / lift / ``voxel_pooling`` maths, vectorised: the outer product channel-last,
+  one ``index_add_`` over flat cell ids into a ``(B*X*Y*Z + 1, C)`` buffer whose spare last row takes the points
+  outside the grid (faster in torch than the official ``x[kept]`` boolean gather; the CPU counterpart of mmdet3d's
   CUDA ``bev_pool``), autograd backward; ``torch.set_num_threads`` left at its default (all cores).
 
 The two are checked against each other (max |diff| reported as ``max_abs_diff_vs_torch``) before timing.
@@ -163,17 +164,22 @@ def _torch_lss(torch, frustum, dx, bx, nx, grid):
     X, Y, Z = grid
 
     def forward(feat, depth, cams):
-        """feat (B, N, C, H, W), depth (B, N, D, H, W) -> (B, X, Y, Z, C) (channel-last, like the JAX output)."""
+        """feat (B, N, C, H, W), depth (B, N, D, H, W) -> (B, X, Y, Z, C) (channel-last, like the JAX output).
+
+        The official maths with the filtering done as in the JAX port (points outside the grid go to a spare row
+        that is cut off), which is faster in torch than the official ``x[kept]`` (nonzero + gather, and an
+        index_put in the backward pass).
+        """
         B, N, C, H, W = feat.shape
-        volume = (depth.unsqueeze(2) * feat.unsqueeze(3)).permute(0, 1, 3, 4, 5, 2).reshape(-1, C)
+        volume = (depth.unsqueeze(-1) * feat.permute(0, 1, 3, 4, 2).unsqueeze(2)).reshape(-1, C)
         geom = geometry(*cams)
         idx = ((geom - (bx - dx / 2.0)) / dx).long().view(-1, 3)
         b = torch.arange(B).view(B, 1).expand(B, idx.shape[0] // B).reshape(-1)
         kept = (idx >= 0).all(1) & (idx[:, 0] < nx[0]) & (idx[:, 1] < nx[1]) & (idx[:, 2] < nx[2])
-        idx, b, volume = idx[kept], b[kept], volume[kept]
         flat = ((b * X + idx[:, 0]) * Y + idx[:, 1]) * Z + idx[:, 2]
-        out = torch.zeros(B * X * Y * Z, C, dtype=volume.dtype).index_add_(0, flat, volume)
-        return out.view(B, X, Y, Z, C)
+        flat = torch.where(kept, flat, B * X * Y * Z)
+        out = torch.zeros(B * X * Y * Z + 1, C, dtype=volume.dtype).index_add_(0, flat, volume)
+        return out[:-1].view(B, X, Y, Z, C)
 
     return forward
 
