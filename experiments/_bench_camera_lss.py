@@ -114,7 +114,8 @@ def _setting(quick: bool) -> dict:
 
 
 def _inputs(setting: dict, seed: int = 0) -> dict:
-    """Camera parameters (B = N = 1) and random depth softmax / context / cotangent, NumPy float32."""
+    """Camera parameters (B = N = 1) and random depth softmax (torch layout ``(B, N, D, H, W)``) / context
+    (channel-last) / cotangent, NumPy float32."""
     H_img, W_img = setting["input_size"]
     r = W_img / IMAGE_WH[0]
     crop_h = int(IMAGE_WH[1] * r) - H_img
@@ -207,7 +208,8 @@ def run(setting: dict, repeats: int, quick: bool = False) -> Iterator[dict]:
     module = LSSViewTransformer(setting["grid_config"], setting["input_size"], 8)
     graphdef, state = nnx.split(module)
     cams_j = tuple(jnp.asarray(inp["cams"][k]) for k in ("rots", "trans", "intrins", "post_rots", "post_trans", "bda"))
-    feat_j, depth_j, cot_j = (jnp.asarray(inp[k]) for k in ("feat", "depth", "cot"))
+    feat_j, cot_j = jnp.asarray(inp["feat"]), jnp.asarray(inp["cot"])
+    depth_j = jnp.asarray(np.moveaxis(inp["depth"], 2, -1))  # torch (B, N, D, H, W) -> (B, N, H, W, D)
 
     def fwd(state, feat, depth, cams):
         return nnx.merge(graphdef, state)(feat, depth, cams)
@@ -257,7 +259,7 @@ def run(setting: dict, repeats: int, quick: bool = False) -> Iterator[dict]:
         _, tgf, tgd = torch_fwdbwd()
         return max(
             float(np.max(np.abs(np.asarray(gf) - np.moveaxis(tgf.numpy(), 2, -1)))),
-            float(np.max(np.abs(np.asarray(gd) - tgd.numpy()))),
+            float(np.max(np.abs(np.asarray(gd) - np.moveaxis(tgd.numpy(), 2, -1)))),
         )
 
     for name, jfn, args, torch_run, diff_fn in (

@@ -74,7 +74,7 @@ def test_lss_view_transformer_keys_and_parity(lssfx):
     assert module.grid == (16, 16, 4) and module.D == m["D"]
 
     feat = jnp.asarray(np.moveaxis(lssfx["in/feat"], 2, -1))  # (B, N, C, H, W) -> (B, N, H, W, C)
-    depth = jnp.asarray(lssfx["in/depth"])  # (B * N, D, H, W), as the official forward accepts it
+    depth = jnp.asarray(to_channels_last(lssfx["in/depth"]))  # torch (B * N, D, H, W) -> (B * N, H, W, D)
     w = to_channels_last(lssfx["in/loss_w"])
     cams = _cams(lssfx)
 
@@ -90,13 +90,15 @@ def test_lss_view_transformer_keys_and_parity(lssfx):
     geom = nnx.jit(lambda mod, c: mod.get_geometry(c))(module, cams)
     assert_close("bev_feat", out, to_channels_last(lssfx["out/bev_feat"]), 1e-4, 1e-5)
     assert_close("grad/feat", g_feat, np.moveaxis(lssfx["grad/feat"], 2, -1), 1e-4, 1e-5)
-    assert_close("grad/depth", g_depth, lssfx["grad/depth"], 1e-4, 1e-5)
+    assert_close("grad/depth", g_depth, to_channels_last(lssfx["grad/depth"]), 1e-4, 1e-5)
     np.testing.assert_array_equal(np.asarray(geom), lssfx["mid/geom"])
 
     with pytest.raises(ValueError, match="^feat must be"):
         module(feat[:, :, :-1], depth, cams)
     with pytest.raises(ValueError, match="^depth must be"):
-        module(feat, depth[:, :-1], cams)
+        module(feat, depth[..., :-1], cams)
+    with pytest.raises(ValueError, match="^feat must be"):
+        module(feat[:1], depth, cams)
     with pytest.raises(ValueError, match="^intrins must be"):
         module(feat, depth, cams[:2] + (cams[2][:, :, :3, :3],) + cams[3:])
     with pytest.raises(ValueError, match="^cam_params must be"):

@@ -107,7 +107,7 @@ def test_splat_indices_edge_cases():
 
 def test_lift_splat_output_and_grads(lssfx, geom):
     feat = np.moveaxis(lssfx["in/feat"], 2, -1)  # (B, N, C, H, W) -> (B, N, H, W, C)
-    depth = lssfx["in/depth"][:, None]  # (B*N, D, H, W) with N = 1
+    depth = to_channels_last(lssfx["in/depth"])[:, None]  # torch (B*N, D, H, W) -> (B, N, H, W, D), N = 1
     w = to_channels_last(lssfx["in/loss_w"])
     sd = {k: lssfx[f"sd/{k}"] for k in ("dx", "bx", "nx")}
     grid = tuple(int(n) for n in sd["nx"])
@@ -130,7 +130,7 @@ def test_lift_splat_output_and_grads(lssfx, geom):
     out, (g_feat, g_depth), pooled, per_sample = run(feat, depth)
     assert_close("bev_feat", out, to_channels_last(lssfx["out/bev_feat"]), 1e-4, 1e-5)
     assert_close("grad/feat", g_feat, np.moveaxis(lssfx["grad/feat"], 2, -1), 1e-4, 1e-5)
-    assert_close("grad/depth", g_depth[:, 0], lssfx["grad/depth"], 1e-4, 1e-5)
+    assert_close("grad/depth", g_depth[:, 0], to_channels_last(lssfx["grad/depth"]), 1e-4, 1e-5)
     assert_close("bev_pool(lift)", pooled, out, 1e-5, 1e-6)
     assert_close("vmap", per_sample, out, 1e-5, 1e-6)
 
@@ -159,7 +159,7 @@ def test_bad_camera_parameters_name_the_argument(lssfx):
         with pytest.raises(ValueError, match=rf"^{name} must be"):
             lss.frustum_geometry(fr, **{**cams, name: bad})
     with pytest.raises(ValueError, match="context must be"):
-        lss.lift(jnp.zeros((1, 1, 2, 3, 4)), jnp.zeros((1, 1, 3, 5, 8)))
+        lss.lift(jnp.zeros((1, 1, 3, 4, 2)), jnp.zeros((1, 1, 3, 5, 8)))
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -62,10 +62,11 @@ class LSSViewTransformer(nnx.Module):
 
     Frozen state (torch state_dict keys, not parameters): ``frustum (D, fH, fW, 3)``, ``dx``, ``bx``, ``nx (3,)``.
 
-    ``__call__(feat, depth, cam_params)``: ``feat (B, N, fH, fW, C)`` context (torch ``(B, N, C, fH, fW)``),
-    ``depth (B, N, D, fH, fW)`` or ``(B * N, D, fH, fW)`` depth distribution, ``cam_params`` the six camera arrays
-    of :mod:`voxdet_jax.ops.lss` -> ``(B, X, Y, Z, C)`` (torch ``(B, C, X, Y, Z)``). torch counterpart:
-    ``LSSViewTransformer.forward``; fixture ``lss_view_transformer.npz``.
+    ``__call__(feat, depth, cam_params)``, channel-last: ``feat (B, N, fH, fW, C)`` or ``(B * N, fH, fW, C)`` context
+    (torch ``(B, N, C, fH, fW)``), ``depth (B, N, fH, fW, D)`` or ``(B * N, fH, fW, D)`` depth distribution (torch
+    ``(B * N, D, fH, fW)``), ``cam_params`` the six camera arrays of :mod:`voxdet_jax.ops.lss` (they give B and N)
+    -> ``(B, X, Y, Z, C)`` (torch ``(B, C, X, Y, Z)``). torch counterpart: ``LSSViewTransformer.forward``; fixture
+    ``lss_view_transformer.npz``.
     """
 
     TORCH_LAYOUT = {
@@ -96,25 +97,34 @@ class LSSViewTransformer(nnx.Module):
 
     def __call__(self, feat: jax.Array, depth: jax.Array, cam_params: CamParams) -> jax.Array:
         cams = _split_cams(cam_params)
-        if feat.ndim != 5:
-            raise ValueError(f"feat must be (B, N, fH, fW, C), got shape {feat.shape}")
-        B, N, H, W, _ = feat.shape
-        if (H, W) != (self.fH, self.fW):
+        B, N = lss.check_camera_params(*cams)
+        shape = (self.fH, self.fW)
+        feat = self._per_camera("feat", feat, B, N, "C")
+        depth = self._per_camera("depth", depth, B, N, "D")
+        if feat.shape[2:4] != shape:
             raise ValueError(
                 f"feat must be (B, N, {self.fH}, {self.fW}, C) (input_size {self.input_size} / {self.downsample}),"
                 f" got shape {feat.shape}"
             )
-        if depth.ndim == 4 and depth.shape[0] == B * N:
-            depth = depth.reshape(B, N, *depth.shape[1:])
-        if depth.shape != (B, N, self.D, H, W):
+        if depth.shape[2:] != shape + (self.D,):
             raise ValueError(
-                f"depth must be (B, N, D, fH, fW) = {(B, N, self.D, H, W)} or (B * N, D, fH, fW), got shape"
+                f"depth must be (B, N, {self.fH}, {self.fW}, {self.D}) (D = {self.D} bins of dbound), got shape"
                 f" {depth.shape}"
             )
-        if cams[1].shape[:2] != (B, N):
-            raise ValueError(f"cam_params are for (B, N) = {cams[1].shape[:2]} cameras, feat for {(B, N)}")
         geom = lss.frustum_geometry(self.frustum[...], *cams)
         return lss.lift_splat(depth, feat, geom, self.dx[...], self.bx[...], self.nx[...], self.grid)
+
+    @staticmethod
+    def _per_camera(name: str, x: jax.Array, B: int, N: int, last: str) -> jax.Array:
+        """``(B, N, H, W, last)`` from itself or ``(B * N, H, W, last)``; ``ValueError`` naming ``name`` otherwise."""
+        if x.ndim == 4 and x.shape[0] == B * N:
+            return x.reshape(B, N, *x.shape[1:])
+        if x.ndim == 5 and x.shape[:2] == (B, N):
+            return x
+        raise ValueError(
+            f"{name} must be (B, N, fH, fW, {last}) or (B * N, fH, fW, {last}) with (B, N) = {(B, N)} of cam_params,"
+            f" got shape {x.shape}"
+        )
 
 
 class VoxelProposalLayer(nnx.Module):

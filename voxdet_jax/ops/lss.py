@@ -181,11 +181,14 @@ def _image_to_ego(uvd: jax.Array, rots, trans, intrins, post_rots, post_trans, b
     ``p = (rot @ inv(K3)) @ p + tran``; ``p = (bda @ [p, 1])[:3]``, in float32 with torch's rounding (:func:`_dot3`).
     """
     dt = uvd.dtype
+    with jax.default_matmul_precision("float32"):  # no bfloat16 passes in the LU solves on an accelerator
+        inv_post_rots = jnp.linalg.inv(post_rots.astype(dt))
+        inv_k = jnp.linalg.inv(intrins[..., :3, :3].astype(dt))
     p = uvd - post_trans[:, :, None, :].astype(dt)
-    p = _matvec(jnp.linalg.inv(post_rots.astype(dt)), p)
+    p = _matvec(inv_post_rots, p)
     p = jnp.concatenate([_rounded(p[..., :2] * p[..., 2:3]), p[..., 2:3]], axis=-1)
     p = p - intrins[:, :, None, :3, 3].astype(dt)
-    combine = _matmul3(rots.astype(dt), jnp.linalg.inv(intrins[..., :3, :3].astype(dt)))
+    combine = _matmul3(rots.astype(dt), inv_k)
     p = _matvec(combine, p) + trans[:, :, None, :].astype(dt)
     p = jnp.concatenate([p, jnp.ones_like(p[..., :1])], axis=-1)
     B, N = p.shape[:2]
@@ -219,27 +222,27 @@ def frustum_geometry(frustum: jax.Array, rots, trans, intrins, post_rots, post_t
 
 
 def lift(depth: jax.Array, context: jax.Array) -> jax.Array:
-    """The LSS outer product ``volume[b, n, d, h, w, c] = depth[b, n, d, h, w] * context[b, n, h, w, c]``.
+    """The LSS outer product ``volume[b, n, d, h, w, c] = depth[b, n, h, w, d] * context[b, n, h, w, c]``.
 
     Args:
-      depth: ``(B, N, D, H, W)`` depth distribution (softmax over D).
-      context: ``(B, N, H, W, C)`` image features, channel-last.
+      depth: ``(B, N, H, W, D)`` depth distribution (softmax over D), channel-last (torch ``(B * N, D, H, W)``).
+      context: ``(B, N, H, W, C)`` image features, channel-last (torch ``(B, N, C, H, W)``).
 
+    Returns ``(B, N, D, H, W, C)``: the points in the frustum's order (:func:`frustum_geometry`).
     torch counterpart: ``depth_prob.unsqueeze(2) * feat.unsqueeze(3)`` then the permute to ``(B, N, D, H, W, C)``.
     """
     _check_lift_inputs(depth, context)
-    return depth[..., None] * context[:, :, None]
+    return jnp.moveaxis(depth, -1, 2)[..., None] * context[:, :, None]
 
 
 def _check_lift_inputs(depth, context):
     if depth.ndim != 5:
-        raise ValueError(f"depth must be (B, N, D, H, W), got shape {depth.shape}")
+        raise ValueError(f"depth must be (B, N, H, W, D), got shape {depth.shape}")
     if context.ndim != 5:
         raise ValueError(f"context must be (B, N, H, W, C), got shape {context.shape}")
-    B, N, _, H, W = depth.shape
-    if context.shape[:4] != (B, N, H, W):
+    if context.shape[:4] != depth.shape[:4]:
         raise ValueError(
-            f"context must be (B, N, H, W, C) = ({B}, {N}, {H}, {W}, C) to match depth, got {context.shape}"
+            f"context must be (B, N, H, W, C) with (B, N, H, W) = {depth.shape[:4]} of depth, got {context.shape}"
         )
     for name, a in (("depth", depth), ("context", context)):
         if not jnp.issubdtype(a.dtype, jnp.floating):
@@ -311,12 +314,13 @@ def lift_splat(depth: jax.Array, context: jax.Array, geom: jax.Array, dx, bx, nx
     materialising the lifted volume.
 
     Args:
-      depth: ``(B, N, D, H, W)``; context: ``(B, N, H, W, C)``; geom: ``(B, N, D, H, W, 3)``
+      depth: ``(B, N, H, W, D)``; context: ``(B, N, H, W, C)``; geom: ``(B, N, D, H, W, 3)``
         (:func:`frustum_geometry`); dx, bx, nx: ``(3,)``; grid: static ``(X, Y, Z)``.
 
-    Returns ``(B, X, Y, Z, C)`` (torch ``(B, C, X, Y, Z)``), in the dtype of ``depth * context``.
+    Returns ``(B, X, Y, Z, C)`` (torch ``(B, C, X, Y, Z)``) in the dtype of ``depth * context``, accumulated in
+    float32 (at least).
 
-    A ``lax.scan`` over the D depth bins: step ``d`` scatter-adds ``depth[..., d, :, :, None] * context`` (one
+    A ``lax.scan`` over the D depth bins: step ``d`` scatter-adds ``depth[..., d, None] * context`` (one
     ``(B * N * H * W, C)`` slab) into the accumulator, so the ``(B, N, D, H, W, C)`` outer product (440 MB at the
     released size) never exists, in the forward pass or, through autodiff of the scan (a gather of the cotangent
     per bin), in the backward pass. Same sums as :func:`bev_pool` of :func:`lift` up to float summation order
@@ -324,23 +328,25 @@ def lift_splat(depth: jax.Array, context: jax.Array, geom: jax.Array, dx, bx, nx
     after ``get_geometry``.
     """
     _check_lift_inputs(depth, context)
-    if geom.shape != depth.shape + (3,):
-        raise ValueError(f"geom must be (B, N, D, H, W, 3) = {depth.shape + (3,)} to match depth, got {geom.shape}")
+    B, N, H, W, D = depth.shape
+    if geom.shape != (B, N, D, H, W, 3):
+        raise ValueError(f"geom must be (B, N, D, H, W, 3) = {(B, N, D, H, W, 3)} to match depth, got {geom.shape}")
     X, Y, Z = (int(g) for g in grid)
-    B, N, D, H, W = depth.shape
     C = context.shape[-1]
     dtype = jnp.result_type(depth.dtype, context.dtype)
+    acc_dtype = jnp.promote_types(dtype, jnp.float32)
     idx, kept = splat_indices(geom, dx, bx, nx)
     ids = jnp.moveaxis(_segment_ids(idx, kept, (X, Y, Z)), 2, 0).reshape(D, B * N * H * W)
-    weights = jnp.moveaxis(depth, 2, 0).reshape(D, B * N * H * W).astype(dtype)
+    weights = jnp.moveaxis(depth.reshape(B * N * H * W, D), -1, 0).astype(dtype)
     rows = context.reshape(B * N * H * W, C).astype(dtype)
 
     def body(acc, step):
         w, i = step
-        return acc.at[i].add(w[:, None] * rows, mode=lax.GatherScatterMode.FILL_OR_DROP), None
+        slab = (w[:, None] * rows).astype(acc_dtype)
+        return acc.at[i].add(slab, mode=lax.GatherScatterMode.FILL_OR_DROP), None
 
-    out, _ = lax.scan(body, jnp.zeros((B * X * Y * Z, C), dtype), (weights, ids))
-    return out.reshape(B, X, Y, Z, C)
+    out, _ = lax.scan(body, jnp.zeros((B * X * Y * Z, C), acc_dtype), (weights, ids))
+    return out.reshape(B, X, Y, Z, C).astype(dtype)
 
 
 # ---------------------------------------------------------------------------------------------------------------
