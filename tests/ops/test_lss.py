@@ -105,6 +105,27 @@ def test_splat_indices_edge_cases():
     np.testing.assert_array_equal(np.asarray(idx)[[0, 2, 4]], [[0, 0, 0], [3, 0, 0], [0, 0, 1]])
 
 
+def test_splat_and_quantisation_divide_like_torch_at_cell_borders():
+    """Points an ulp or two around every cell border: the cell is trunc of the correctly rounded float32 quotient
+    (NumPy's, torch's), not of XLA:CPU's division, which is off by an ulp often enough to move such points."""
+    dx, bx, nx = np.float32([0.4, 0.4, 0.4]), np.float32([0.2, -25.4, -1.8]), np.float32([128, 128, 16])
+    lo = bx - dx / np.float32(2)
+    k = np.arange(-3, 131, dtype=np.float32)[:, None]
+    border = (lo + (k.astype(np.float64) * dx).astype(np.float32)).astype(np.float32)
+    pts = np.concatenate([border] + [np.nextafter(border, np.float32(d * np.inf)) for d in (1, -1)])
+    pts = np.concatenate([pts, np.nextafter(pts[-len(border) :], np.float32(-np.inf))])
+    t = (pts - lo) / dx
+    want_kept = np.all((np.trunc(t) >= 0) & (np.trunc(t) < nx), axis=-1)
+    idx, kept = jax.jit(lss.splat_indices)(pts, dx, bx, nx)
+    np.testing.assert_array_equal(np.asarray(kept), want_kept)
+    np.testing.assert_array_equal(np.asarray(idx)[want_kept], np.trunc(t)[want_kept].astype(np.int32))
+    # the proposal's quantisation: S * (p - lo) / (hi - lo), multiply first
+    span = (np.float64(PC_RANGE[3:]) - np.float64(PC_RANGE[:3])).astype(np.float32)
+    q = jax.jit(lss._quantize, static_argnums=(1, 2))(pts[None], PC_RANGE, (128, 128, 16))
+    want = np.trunc((np.float32([128, 128, 16]) * (pts - np.float32(PC_RANGE[:3]))) / span).astype(np.int32)
+    np.testing.assert_array_equal(np.asarray(q)[0], want)
+
+
 def test_lift_splat_output_and_grads(lssfx, geom):
     feat = np.moveaxis(lssfx["in/feat"], 2, -1)  # (B, N, C, H, W) -> (B, N, H, W, C)
     depth = to_channels_last(lssfx["in/depth"])[:, None]  # torch (B*N, D, H, W) -> (B, N, H, W, D), N = 1

@@ -46,7 +46,6 @@ __all__ = [
     "voxel_proposal",
 ]
 
-_HIGHEST = lax.Precision.HIGHEST
 # VoxelProposalLayer / Voxelization constants of the released code
 PROPOSAL_MARGIN = 1e-4  # filter_pc keeps lo + 1e-4 < p < hi - 1e-4
 PROPOSAL_MIN_POINTS = 10  # fewer surviving points -> 10 random points in [0, 1)^3
@@ -141,7 +140,7 @@ def check_camera_params(rots, trans, intrins, post_rots, post_trans, bda) -> tup
 
 def _rounded(x: jax.Array) -> jax.Array:
     """``x``, rounded to its dtype here: stops the compiler from contracting the multiply that made ``x`` with a
-    following add into a fused multiply-add (XLA:CPU does, and so do GPUs). An identity on every value (NaN stays
+    following add into a fused multiply-add (XLA:CPU does; GPU code generators do too). An identity on every value (NaN stays
     NaN) that XLA does not simplify away."""
     return jnp.where(jnp.isnan(x), jnp.nan, x).astype(x.dtype)
 
@@ -249,12 +248,37 @@ def _check_lift_inputs(depth, context):
             raise ValueError(f"{name} must be floating point, got dtype {a.dtype}")
 
 
+def _div_trunc(x: jax.Array, s: jax.Array) -> jax.Array:
+    """``trunc(x / s)`` (float, toward zero) with ``x / s`` correctly rounded, as torch and NumPy divide; ``s > 0``.
+
+    XLA:CPU's float32 division is not correctly rounded (within an ulp: ``4300.7998 / 51.2`` gives 84.0, not
+    83.99999), which moves points that sit within an ulp below a cell border into the next cell (7 of 2 million
+    random points at the proposal's grid). Only a quotient within a few ulps of an integer ``k`` can truncate
+    differently, and for those the correctly rounded quotient is ``>= k`` iff ``|x| >= (k - h) * s`` with ``h`` half
+    the spacing of floats just below ``k``. That sign is computed exactly: ``s = s_hi + s_lo`` with 12-bit halves
+    (a bit mask), so ``k * s_hi`` and ``k * s_lo`` are exact for ``k <= 4096``, ``|x| - k * s_hi`` is exact
+    (Sterbenz), ``- k * s_lo`` stays exact (the result is a small multiple of ulp(s)), and the last ``+ h * s`` is
+    rounded but keeps its sign. NaN stays NaN, infinities stay infinite.
+    """
+    q = x / s
+    a, qa = jnp.abs(x), jnp.abs(q)
+    k = jnp.round(qa)
+    near = (jnp.abs(qa - k) <= k * 2.0**-20) & (k >= 1.0) & (k <= 4096.0)
+    bits = lax.bitcast_convert_type(jnp.broadcast_to(s, q.shape).astype(jnp.float32), jnp.uint32)
+    s_hi = lax.bitcast_convert_type(bits & jnp.uint32(0xFFFFF000), jnp.float32).astype(q.dtype)
+    s_lo = s - s_hi
+    h = (k - jnp.nextafter(k, jnp.zeros_like(k))) * 0.5
+    above = ((a - k * s_hi) - k * s_lo) + h * s >= 0
+    n = jnp.where(near, jnp.where(above, k, k - 1.0), jnp.trunc(qa))
+    return jnp.copysign(n, x)
+
+
 def splat_indices(geom: jax.Array, dx, bx, nx) -> tuple[jax.Array, jax.Array]:
     """Voxel indices of ego points with the released TRUNCATION toward zero, and which are inside the grid.
 
-    ``t = (geom - (bx - dx / 2)) / dx`` (float32, that order), ``idx = int(t)`` truncating toward 0 (torch
-    ``.long()``: ``-1 < t < 0`` gives 0, so a point up to one voxel below the grid's lower face lands in cell 0),
-    kept iff ``0 <= idx < nx`` on all three axes (== ``-1 < t < nx``; NaN is never kept).
+    ``t = (geom - (bx - dx / 2)) / dx`` (float32, that order, correctly rounded: :func:`_div_trunc`),
+    ``idx = int(t)`` truncating toward 0 (torch ``.long()``: ``-1 < t < 0`` gives 0, so a point up to one voxel
+    below the grid's lower face lands in cell 0), kept iff ``0 <= idx < nx`` on all three axes (NaN never is).
 
     Args:
       geom: ``(..., 3)`` ego ``(x, y, z)``.
@@ -269,9 +293,9 @@ def splat_indices(geom: jax.Array, dx, bx, nx) -> tuple[jax.Array, jax.Array]:
     dx = jnp.asarray(dx, geom.dtype)
     bx = jnp.asarray(bx, geom.dtype)
     nx = jnp.asarray(nx, geom.dtype)
-    t = (geom - (bx - dx / 2.0)) / dx
-    kept = jnp.all((t > -1.0) & (t < nx), axis=-1)
-    idx = jnp.where(kept[..., None], t, 0.0).astype(jnp.int32)  # float -> int truncates toward zero, like .long()
+    t = _div_trunc(geom - (bx - dx / 2.0), dx)
+    kept = jnp.all((t >= 0.0) & (t < nx), axis=-1)  # t = -0.0 (from -1 < x / dx < 0) is kept, in cell 0
+    idx = jnp.where(kept[..., None], t, 0.0).astype(jnp.int32)
     return idx, kept
 
 
@@ -390,8 +414,8 @@ def _quantize(points: jax.Array, pc_range, spatial_shape) -> jax.Array:
     """``int(S * (p - lo) / (hi - lo))`` per axis, float32 in that order (official ``sparse_quantize``)."""
     lo, hi = _range_arrays(pc_range)
     S = np.asarray(spatial_shape, np.float32)
-    t = (S * (points - lo.astype(np.float32))) / (hi - lo).astype(np.float32)
-    return t.astype(jnp.int32)
+    t = _div_trunc(S * (points - lo.astype(np.float32)), (hi - lo).astype(np.float32))
+    return jnp.where(jnp.isfinite(t), t, -1.0).astype(jnp.int32)  # non-finite points are never kept
 
 
 def proposal_occupancy(
