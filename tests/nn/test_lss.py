@@ -14,6 +14,7 @@ from flax import nnx
 from voxdet_jax.nn.layers import Frozen, count_params
 from voxdet_jax.nn.lss import LSSViewTransformer, VoxelProposalLayer
 from voxdet_jax.porting.torch_state import (
+    check_torch_state_dict,
     export_torch_state_dict,
     load_torch_state_dict,
     state_dict_from_fixture,
@@ -112,6 +113,18 @@ def test_lss_view_transformer_released_frozen_state_is_not_counted():
     frozen = jax.tree.leaves(nnx.state(abstract, Frozen))
     assert sum(int(np.prod(x.shape)) for x in frozen) == 2_580_489
     assert abstract.frustum.shape == (112, 48, 160, 3) and abstract.grid == (128, 128, 16)
+    # the released keys and torch shapes (spec official_state_dict_keys.txt, camera section)
+    released = {
+        "img_view_transformer.": (abstract, {"dx": (3,), "bx": (3,), "nx": (3,), "frustum": (112, 48, 160, 3)}),
+        "proposal_layer.": (
+            nnx.eval_shape(lambda: VoxelProposalLayer(input_dimensions=(128, 128, 16), input_size=(384, 1280))),
+            {"image_grid": (1, 2, 384, 1280)},
+        ),
+    }
+    for prefix, (module, shapes) in released.items():
+        sd = {prefix + k: np.zeros(v, np.float32) for k, v in shapes.items()}
+        report, _ = check_torch_state_dict(module, sd, prefix)
+        assert report.ok, report.message()
 
 
 def test_voxel_proposal_layer_keys_and_parity(vpfx):
