@@ -108,8 +108,8 @@ class LSSViewTransformer(nnx.Module):
             )
         if depth.shape[2:] != shape + (self.D,):
             raise ValueError(
-                f"depth must be (B, N, {self.fH}, {self.fW}, {self.D}) (D = {self.D} bins of dbound), got shape"
-                f" {depth.shape}"
+                f"depth must be (B, N, {self.fH}, {self.fW}, {self.D}), channel-last with the D = {self.D} bins of dbound"
+                f" last (torch's (B * N, D, fH, fW) moved to (B * N, fH, fW, D)), got shape {depth.shape}"
             )
         geom = lss.frustum_geometry(self.frustum[...], *cams)
         return lss.lift_splat(depth, feat, geom, self.dx[...], self.bx[...], self.nx[...], self.grid)
