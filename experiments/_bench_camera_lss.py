@@ -15,7 +15,8 @@ context channels, grid 128x128x16 (0.4 m), B = 1; KITTI seq 00 calibration with 
   outside the grid (faster in torch than the official ``x[kept]`` boolean gather; the CPU counterpart of mmdet3d's
   CUDA ``bev_pool``), autograd backward; ``torch.set_num_threads`` left at its default (all cores).
 
-The two are checked against each other (max |diff| reported as ``max_abs_diff_vs_torch``) before timing.
+The two are checked against each other on their warm-up runs' results (max |diff| of the output, or of both input
+gradients, reported as ``max_abs_diff_vs_torch``).
 Times: median (and min) of >= 3 runs after a warm-up (JAX: after compilation; ``compile_s`` separately).
 Memory: ``peak_rss_mb`` = peak resident set size sampled every 1 ms during the timed runs minus the RSS just before
 them (inputs allocated, warm-up done, freed heap handed back with ``malloc_trim``), for both sides, measured the same
@@ -84,8 +85,9 @@ def _malloc_trim() -> None:
         pass
 
 
-def _measure(fn, repeats: int) -> dict:
-    fn()  # warm-up
+def _measure(fn, repeats: int) -> tuple[dict, object]:
+    """Timing and RSS statistics of ``repeats`` runs of ``fn`` after one warm-up, and the warm-up's result."""
+    first = fn()  # warm-up
     _malloc_trim()
     times = []
     with RssSampler() as rss:
@@ -98,7 +100,7 @@ def _measure(fn, repeats: int) -> dict:
         "min_ms": round(1e3 * float(np.min(times)), 2),
         "runs": repeats,
         "peak_rss_mb": round((rss.peak - rss.base) / 2**20, 1),
-    }
+    }, first
 
 
 def _setting(quick: bool) -> dict:
@@ -251,12 +253,11 @@ def run(setting: dict, repeats: int, quick: bool = False) -> Iterator[dict]:
         with torch.no_grad():
             return torch_fwd(feat_t, depth_t, cams_t)
 
-    def fwd_diff(out):
-        return float(np.max(np.abs(np.asarray(out) - torch_fwd_run().numpy())))
+    def fwd_diff(out, ref):
+        return float(np.max(np.abs(np.asarray(out) - ref.numpy())))
 
-    def fwdbwd_diff(out):
-        _, (gf, gd) = out
-        _, tgf, tgd = torch_fwdbwd()
+    def fwdbwd_diff(out, ref):
+        (_, (gf, gd)), (_, tgf, tgd) = out, ref
         return max(
             float(np.max(np.abs(np.asarray(gf) - np.moveaxis(tgf.numpy(), 2, -1)))),
             float(np.max(np.abs(np.asarray(gd) - np.moveaxis(tgd.numpy(), 2, -1)))),
@@ -270,9 +271,9 @@ def run(setting: dict, repeats: int, quick: bool = False) -> Iterator[dict]:
         compiled = jax.jit(jfn).lower(*args).compile()
         compile_s = time.perf_counter() - t0
         mem = compiled.memory_analysis()
-        diff = diff_fn(compiled(*args))
-        j = _measure(functools.partial(_block, jax, compiled, args), repeats)
-        t = _measure(torch_run, repeats)
+        j, out = _measure(functools.partial(_block, jax, compiled, args), repeats)
+        t, ref = _measure(torch_run, repeats)
+        diff = diff_fn(out, ref)
         yield {
             "name": name,
             "shape": shape,
