@@ -53,7 +53,7 @@ from voxdet_jax.ops.schedule import after
 __all__ = ["DFA3D_IMPLS", "dfa3d_attention", "dfa3d_depth_score"]
 
 DFA3D_IMPLS = ("vjp", "autodiff")
-_DEFAULT_BLOCK_CPU = 4096  # queries per block of impl="vjp" on CPU
+_DEFAULT_BLOCK_CPU = 2048  # queries per block of impl="vjp" on CPU (1024-4096 measured within noise)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -280,7 +280,7 @@ def dfa3d_attention(
       impl: ``"vjp"`` (hand-written VJP that saves only the inputs and works block by block of queries) or
         ``"autodiff"`` (JAX differentiates the unblocked tap arithmetic).
       block_queries: queries per block of ``impl="vjp"`` (forward ``lax.map``, backward ``lax.scan``; the last
-        block is padded with skipped points). Default: ``4096`` on CPU (cache-sized tap arrays), one block on
+        block is padded with skipped points). Default: ``2048`` on CPU (cache-sized tap arrays), one block on
         accelerators.
 
     Returns:
@@ -368,8 +368,13 @@ def _block_bwd(value, dist, loc, attn, g, shapes):
     rows = _rows(t, b, s, m)
     w = (a * t.bw * score).reshape(rows.shape)
     table = value.reshape(-1, c)
-    _, pull = jax.vjp(lambda tab, ww: gather_combine(tab, rows, ww), table, w)
-    g_table, g_w = pull(g.reshape(rows.shape[0], c).astype(table.dtype))
+    g = g.reshape(rows.shape[0], c).astype(table.dtype)
+    # One block's taps at once (measured ~25% faster on CPU than gather_combine's per-tap scatters): the tapped
+    # rows (n, K, d) give the weight cotangent as a batched dot, and the value cotangent is ONE scatter-add.
+    tapped = table.at[rows].get(mode="promise_in_bounds")
+    g_w = jnp.einsum("nkc,nc->nk", tapped, g, precision=jax.lax.Precision.HIGHEST)
+    upd = (w[..., None] * g[:, None, :]).reshape(-1, c)
+    g_table = jnp.zeros_like(table).at[rows.reshape(-1)].add(upd, mode="promise_in_bounds")
     g_w = g_w.reshape(t.bw.shape)  # (B, Q, M, L, P, 4): d loss / d (A * bilinear * score) of each corner
     g_attn = jnp.sum(g_w * t.bw * score, axis=-1)
     g_score = g_w * a * t.bw  # 0 where the corner or the point does not count
