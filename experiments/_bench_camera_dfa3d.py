@@ -20,7 +20,8 @@ Measurement: medians of ``repeats`` (>= 3) wall-clock runs after one warm-up (co
 process CPU time. Memory: ``peak_rss_mb`` = peak RSS (sampled every 1 ms) during the timed runs minus the RSS just
 before them; for JAX also ``xla_temp_mb`` = ``compiled.memory_analysis().temp_size_in_bytes`` (XLA's peak of
 intermediate buffers, inputs and outputs excluded). In full mode every (case, impl) runs in its own subprocess
-so that peaks are clean; ``quick`` runs torch and ``jax_vjp`` in-process (a smoke test; its RSS deltas are
+so that peaks are clean; ``cpu_ratio`` = JAX / torch CPU-time median (on a shared machine far steadier than
+the wall-clock ``ratio``). ``quick`` runs torch and ``jax_vjp`` in-process (a smoke test; its RSS deltas are
 allocator noise at that size). ``ratio`` = JAX / torch wall median,
 ``mem_ratio`` = JAX / torch peak RSS delta.
 """
@@ -265,6 +266,8 @@ def _record(case, impl, queries, res, ref):
         rec["jax_ms"] = res["ms"]
         rec["torch_ms"] = ref["ms"]
         rec["ratio"] = round(res["ms"] / ref["ms"], 3)
+        if ref.get("cpu_s"):
+            rec["cpu_ratio"] = round(res["cpu_s"] / ref["cpu_s"], 3)
         if ref.get("peak_rss_mb"):
             rec["torch_peak_rss_mb"] = ref["peak_rss_mb"]
             rec["mem_ratio"] = round(res["peak_rss_mb"] / ref["peak_rss_mb"], 3)
