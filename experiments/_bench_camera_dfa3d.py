@@ -31,15 +31,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+from bench_ops import measure as _measure  # experiments/ is on sys.path: run as a script or by bench_camera.py
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -50,50 +49,13 @@ IMPLS = ("torch", "jax_vjp", "jax_autodiff")
 CASES = ("fwd", "fwdbwd")
 
 
-class RssSampler:
-    """Samples this process's RSS every ``interval`` seconds in a thread; ``peak`` in bytes."""
-
-    def __init__(self, interval: float = 0.001):
-        import psutil
-
-        self._proc = psutil.Process()
-        self.interval = interval
-        self.base = self._proc.memory_info().rss
-        self.peak = self.base
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self._stop.is_set():
-            self.peak = max(self.peak, self._proc.memory_info().rss)
-            time.sleep(self.interval)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, self._proc.memory_info().rss)
-
-
 def measure(fn, repeats: int) -> dict:
-    fn()  # warm-up / compile
-    times, cpu = [], []
-    with RssSampler() as rss:
-        for _ in range(repeats):
-            t0, c0 = time.perf_counter(), time.process_time()
-            fn()
-            times.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
+    """``bench_ops.measure`` (one warm-up / compile run, then ``repeats``), times in ms."""
+    res = _measure(fn, warmup=1, repeats=repeats)
     return {
-        "ms": round(1e3 * float(np.median(times)), 1),
-        "min_ms": round(1e3 * float(np.min(times)), 1),
-        "cpu_s": round(float(np.median(cpu)), 3),
-        "runs": repeats,
-        "peak_rss_mb": round((rss.peak - rss.base) / 2**20, 1),
-        "maxrss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "ms": round(1e3 * res.pop("median_s"), 1),
+        "min_ms": round(1e3 * res.pop("min_s"), 1),
+        **{k: round(v, 3) if isinstance(v, float) else v for k, v in res.items()},
     }
 
 
