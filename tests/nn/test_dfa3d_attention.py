@@ -31,9 +31,7 @@ def fx():
 
 
 def _meta(fx):
-    import json
-
-    return json.loads(str(fx["meta_json"]))
+    return fx["meta"]
 
 
 def _sub(fx, case):

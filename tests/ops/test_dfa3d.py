@@ -7,22 +7,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tests.conftest import assert_close, fixtures_dir, in_ci
+from tests.conftest import assert_close, load_fixture
 from voxdet_jax.ops.dfa3d import dfa3d_attention, dfa3d_depth_score
 
 CORNERS = ((0, 0), (0, 1), (1, 1), (1, 0))  # the kernel's slot order (dh, dw)
 
 
 def load_camera_fixture(name: str) -> dict[str, np.ndarray]:
-    """``torch_official_camera/NAME.npz`` (next to the LiDAR fixtures); skip, or fail under CI, when missing."""
-    path = fixtures_dir().parent / "torch_official_camera" / f"{name}.npz"
-    if not path.exists():
-        msg = f"official camera fixture {path} not found"
-        if in_ci():
-            pytest.fail(msg)
-        pytest.skip(msg)
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    """conftest's ``load_fixture`` (skip / CI-fail rule) for ``torch_official_camera/`` next to the LiDAR fixtures."""
+    return load_fixture(f"../torch_official_camera/{name}")
 
 
 def brute_force(value, dist, shapes, loc, attn):
