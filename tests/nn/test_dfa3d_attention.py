@@ -185,3 +185,26 @@ def test_bad_inputs():
         d(q, v, dist, ref, jnp.ones((1, 3)), ((2, 3),))
     with pytest.raises(ValueError, match="bev_mask must be"):
         d(q, v, dist, ref, jnp.ones((1, 4), bool), ((2, 3),))
+
+
+def test_dropout_only_in_train_mode():
+    """Train mode drops the projected slots (p = 0.1, scaled by 1 / 0.9); the residual query is never dropped."""
+    m = DeformCrossAttention_DFA3D(
+        16, 1, MSDeformableAttention3D_DFA3D(16, 2, 1, 2, rngs=nnx.Rngs(0)), rngs=nnx.Rngs(dropout=3, params=0)
+    )
+    rng = np.random.default_rng(0)
+    q, v = jnp.asarray(rng.normal(size=(2, 64, 16)), jnp.float32), jnp.asarray(rng.normal(size=(2, 6, 16)), jnp.float32)
+    dist, ref = jnp.full((2, 6, 4), 0.25), jnp.asarray(rng.uniform(size=(2, 64, 3)), jnp.float32)
+    mask = jnp.asarray(rng.uniform(size=(2, 64)) > 0.3)
+    run = nnx.jit(lambda mod, *a: mod(*a, ((2, 3),)))
+    m.eval()
+    y_eval = np.asarray(run(m, q, v, dist, ref, mask))
+    m.train()
+    y_train = np.asarray(run(m, q, v, dist, ref, mask))
+    upd_eval, upd_train = y_eval - np.asarray(q), y_train - np.asarray(q)
+    vis = np.asarray(mask)
+    assert not np.any(upd_eval[~vis])  # invisible: output_proj(0) = its bias, 0 at the official init
+    upd_eval, upd_train = upd_eval[vis], upd_train[vis]
+    dropped = np.isclose(upd_train, 0.0, atol=1e-7)
+    assert 0.03 < dropped.mean() < 0.2
+    np.testing.assert_allclose(upd_train[~dropped], upd_eval[~dropped] / 0.9, rtol=1e-4, atol=1e-5)
