@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,13 +45,13 @@ def _loop_reference(depth: np.ndarray, downsample: int, dbound) -> np.ndarray:
 def test_official_fixture_exact():
     fx = _stereo_fixture()
     depth = jnp.asarray(fx["stereo/in/stereo_depth"][:, 0])
-    t = downsampled_depth_values(depth)
+    t = jax.jit(downsampled_depth_values)(depth)
     np.testing.assert_array_equal(np.asarray(t), fx["stereo/out/gt_depths_vals_D112"])
     one_hot = jax.jit(downsampled_depth_one_hot)(depth)
     assert one_hot.shape == (2, 8, 12, 112) and one_hot.dtype == jnp.float32
     np.testing.assert_array_equal(np.asarray(one_hot).reshape(-1, 112), fx["stereo/out/one_hot_D112"])
     # the encoder sub-case's input: the same rule with dbound (2, 58, 7), D = 8
-    d8 = downsampled_depth_one_hot(depth, dbound=(2.0, 58.0, 7.0))
+    d8 = jax.jit(functools.partial(downsampled_depth_one_hot, dbound=(2.0, 58.0, 7.0)))(depth)
     np.testing.assert_array_equal(np.moveaxis(np.asarray(d8), -1, 1), fx["stereo/in/volume_D8"])
     np.testing.assert_array_equal(np.asarray(one_hot), _loop_reference(np.asarray(depth), 8, (2.0, 58.0, 0.5)))
 
@@ -60,7 +62,7 @@ def test_bin_edges():
     depth = np.zeros((1, 2, 2 * len(vals)), np.float32)
     depth[0, 1, 1::2] = vals  # one non-zero pixel per patch (the zeros must be ignored by the minimum)
     depth[0, 0, 0] = 3.0  # and a larger depth in the first patch: the minimum wins
-    one_hot = np.asarray(downsampled_depth_one_hot(jnp.asarray(depth), downsample=2))
+    one_hot = np.asarray(jax.jit(functools.partial(downsampled_depth_one_hot, downsample=2))(depth))
     bins = [int(np.argmax(r)) if r.any() else None for r in one_hot[0, 0]]
     assert bins == [0, None, 1, 111, 111, None, None, None]
     np.testing.assert_array_equal(one_hot, _loop_reference(depth, 2, (2.0, 58.0, 0.5)))
@@ -72,7 +74,7 @@ def test_batch_and_random():
     depth = rng.uniform(0.0, 70.0, (3, 16, 24)).astype(np.float32)
     depth[rng.random(depth.shape) < 0.3] = 0.0
     depth[1, :8, :8] = 0.0
-    got = np.asarray(jax.vmap(lambda d: downsampled_depth_one_hot(d[None])[0])(jnp.asarray(depth)))
+    got = np.asarray(jax.jit(jax.vmap(lambda d: downsampled_depth_one_hot(d[None])[0]))(depth))
     np.testing.assert_array_equal(got, _loop_reference(depth, 8, (2.0, 58.0, 0.5)))
     assert not got[1, 0, 0].any()
 
