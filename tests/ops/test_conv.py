@@ -4,6 +4,8 @@ Their outputs and gradients against torch, through the :class:`~voxdet_jax.nn.la
 ``impl``, are in ``tests/nn/test_layers.py``.
 """
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -77,3 +79,46 @@ def test_folded_conv_weight_grad_with_row_halves():
         (want,) = vjp(dy)
         got = conv_ops._conv3d_folded_weight_grad(x, dy, w.shape, (1, 1, 1), (1, 1, 1), z_chunk=4)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "shape,k,stride,padding,output_padding,impls",
+    [
+        ((2, 3, 4, 2, 3), 3, 2, 1, 1, ("xla", "fold")),  # the U-Nets' 3x3x3 s2 p1 output_padding 1
+        (
+            (1, 2, 3, 2, 2),
+            (4, 3, 1),
+            (4, 2, 1),
+            0,
+            (1, 0, 0),
+            ("xla",),
+        ),  # k = s along x, mixed strides, output_padding past the taps
+        ((1, 3, 3, 2, 2), 1, 2, 0, 1, ("xla",)),  # kernel smaller than the stride: phases without a tap
+    ],
+)
+def test_conv_transpose_phases_equal_dilated(shape, k, stride, padding, output_padding, impls):
+    # the strided 3-D transposed conv runs as one stride-1 conv per output phase: the same values and gradients
+    # as the input-dilated conv (which tests/nn/test_layers.py checks against torch)
+    rng = np.random.default_rng(6)
+    x = jnp.asarray(rng.standard_normal(shape).astype(np.float32))
+    w = jnp.asarray(rng.standard_normal((*conv_ops.ntuple(k, 3, "k"), shape[-1], 3)).astype(np.float32))
+    st, pd, op = (conv_ops.ntuple(v, 3, "v") for v in (stride, padding, output_padding))
+    fns = {"dilated": lambda a, b: conv_ops._conv_transpose_dilated(a, b, st, pd, op)}
+    for impl in impls:
+        fns[impl] = partial(conv_ops.conv_transpose, stride=st, padding=pd, output_padding=op, impl=impl)
+    out_shape = jax.eval_shape(fns["dilated"], x, w).shape
+    gy = jnp.asarray(rng.standard_normal(out_shape).astype(np.float32))
+
+    @jax.jit
+    def values_and_grads(x, w, gy):
+        res = {}
+        for name, fn in fns.items():
+            y, vjp = jax.vjp(fn, x, w)
+            res[name] = (y, *vjp(gy))
+        return res
+
+    with jax.default_matmul_precision("highest"):
+        res = values_and_grads(x, w, gy)
+    for impl in impls:
+        for what, g, v in zip(("y", "dx", "dw"), res[impl], res["dilated"], strict=True):
+            np.testing.assert_allclose(g, v, rtol=1e-5, atol=1e-5, err_msg=f"{impl} {what}")

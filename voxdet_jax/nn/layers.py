@@ -148,6 +148,8 @@ class ConvTranspose(nnx.Module):
     Args:
       in_channels, out_channels, kernel_size, stride, padding, output_padding: as torch.
       use_bias: torch ``bias=``.
+      impl: the :func:`~voxdet_jax.ops.conv.conv` ``impl`` of the stride-1 phase convs a strided 3-D transposed
+        conv runs as (see :func:`voxdet_jax.ops.conv.conv_transpose`).
 
     Weight ``(k..., I, O)`` here, ``(I, O, k...)`` in torch (layout ``"conv_transpose"``); torch's default init
     (U(+-1/sqrt(fan_in)) with torch's fan_in of the transposed weight, ``O * prod(k)``).
@@ -170,8 +172,11 @@ class ConvTranspose(nnx.Module):
         padding: int | Sequence[int] = 0,
         output_padding: int | Sequence[int] = 0,
         use_bias: bool = True,
+        impl: str = "xla",
         rngs: nnx.Rngs,
     ):
+        check_choice("impl", impl, CONV_IMPLS)
+        self.impl = impl
         self.ndim = ndim
         self.in_channels = in_channels
         self.out_channels = out_channels
@@ -191,7 +196,9 @@ class ConvTranspose(nnx.Module):
                 f"got {x.shape}"
             )
         w = self.weight[...].astype(x.dtype)
-        y = conv_transpose(x, w, stride=self.stride, padding=self.padding, output_padding=self.output_padding)
+        y = conv_transpose(
+            x, w, stride=self.stride, padding=self.padding, output_padding=self.output_padding, impl=self.impl
+        )
         if self.bias is not None:
             y = y + self.bias[...].astype(y.dtype)
         return y

@@ -69,7 +69,7 @@ class SimpleUnet(nnx.Module):
     Args:
       in_channels: ``c``; the bottleneck has ``4c`` channels at 1/4 resolution.
       ndim: 2 or 3.
-      options: only ``conv_impl`` is used (for the 3-D convs).
+      options: only ``conv_impl`` is used (for the 3-D convs and the phase convs of the 3-D transposed convs).
 
     ``x (B, *spatial, c)`` -> ``(B, *spatial, c)``; every spatial size must be a multiple of 4 (``ValueError``
     otherwise). BatchNorm (after the transposed convs) uses batch statistics in ``train()``, running ones in
@@ -88,7 +88,16 @@ class SimpleUnet(nnx.Module):
 
         def up(cin, cout):
             deconv = ConvTranspose(
-                cin, cout, 3, ndim=ndim, stride=2, padding=1, output_padding=1, use_bias=False, rngs=rngs
+                cin,
+                cout,
+                3,
+                ndim=ndim,
+                stride=2,
+                padding=1,
+                output_padding=1,
+                use_bias=False,
+                impl=options.conv_impl if ndim == 3 else "xla",
+                rngs=rngs,
             )
             return Sequential(deconv, BatchNorm(cout))
 

@@ -10,6 +10,7 @@ carry hand-written VJPs written for XLA:CPU (see ``docs/performance.md``). Weigh
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from functools import partial
 
@@ -104,6 +105,7 @@ def conv_transpose(
     stride: int | Sequence[int] = 1,
     padding: int | Sequence[int] = 0,
     output_padding: int | Sequence[int] = 0,
+    impl: str = "xla",
 ) -> jax.Array:
     """N-d transposed convolution without bias, channel-last; torch ``F.conv_transpose1d/2d/3d(x, w, None,
     stride, padding, output_padding)`` with groups 1 and dilation 1 (weight ``(I, O, k...)`` there).
@@ -112,10 +114,14 @@ def conv_transpose(
       x: ``(B, *spatial, I)`` with 1 to 3 spatial axes, float.
       w: ``(*kernel, I, O)`` (the torch weight ``(I, O, k...)`` moved channel-last, not flipped).
       stride, padding, output_padding: ints or per-axis tuples; ``output_padding < stride`` as in torch.
+      impl: a 3-D transposed conv with a stride > 1 runs as one stride-1 conv per output phase
+        (:func:`_conv_transpose_phases`), each with this :func:`conv` ``impl``; otherwise unused.
 
     Returns ``(B, *spatial_out, O)`` with ``out = (in - 1) * stride - 2 * padding + k + output_padding``: the
-    gradient of the strided conv, i.e. an input-dilated conv with the spatially flipped kernel.
+    gradient of the strided conv, i.e. an input-dilated conv with the spatially flipped kernel (1-D / 2-D, and
+    3-D with stride 1, run as exactly that).
     """
+    check_choice("impl", impl, CONV_IMPLS)
     nd = x.ndim - 2
     if nd not in _DIMENSION_NUMBERS or w.ndim != x.ndim:
         raise ValueError(f"x must be (B, 1 to 3 spatial axes, C) and w of the same rank, got {x.shape} and {w.shape}")
@@ -130,6 +136,15 @@ def conv_transpose(
     for k, p in zip(kernel, padding, strict=True):
         if not 0 <= p <= k - 1:
             raise ValueError(f"padding must be in [0, kernel_size - 1], got {padding} with kernel {kernel}")
+    if nd == 3 and any(s_ > 1 for s_ in stride):
+        return _conv_transpose_phases(x, w, stride, padding, output_padding, impl)
+    return _conv_transpose_dilated(x, w, stride, padding, output_padding)
+
+
+def _conv_transpose_dilated(x: jax.Array, w: jax.Array, stride, padding, output_padding) -> jax.Array:
+    """:func:`conv_transpose` as one input-dilated (``lhs_dilation``) conv with the flipped kernel."""
+    nd = x.ndim - 2
+    kernel = tuple(w.shape[:nd])
     flipped = jnp.flip(w, axis=tuple(range(nd)))
     return jax.lax.conv_general_dilated(
         x,
@@ -139,6 +154,41 @@ def conv_transpose(
         lhs_dilation=stride,
         dimension_numbers=_DIMENSION_NUMBERS[nd],
     )
+
+
+def _conv_transpose_phases(x: jax.Array, w: jax.Array, stride, padding, output_padding, impl: str) -> jax.Array:
+    """:func:`conv_transpose` as ``prod(stride)`` stride-1 convs, one per output phase (sub-pixel decomposition).
+
+    Along an axis with stride ``s`` the un-cropped output ``full[m * s + r] = sum_t x[m - t] * w[r + t * s]`` is,
+    for each phase ``r < s``, an ordinary stride-1 conv of ``x`` with the sub-kernel ``w[r::s]`` (flipped, zero
+    padding); the phases interleave into ``full``, which is cropped by ``padding`` (and zero-extended by
+    ``output_padding`` where it reaches past the last input's taps). Every weight tap is used once per input
+    position, so the work is that of a dense conv over the input, with no zero-dilated input: XLA:CPU runs the
+    input-dilated form of a 3-D transposed conv (like the input gradient of a strided 3-D ``"xla"`` conv) far
+    slower than a plain conv of the same size; the phase convs' gradients are plain convs again. Same numbers as
+    :func:`_conv_transpose_dilated` up to float32 reassociation.
+    """
+    nd = x.ndim - 2
+    b, spatial, co = x.shape[0], x.shape[1:-1], w.shape[-1]
+    kernel = w.shape[:nd]
+    out = [(n - 1) * s - 2 * p + k + op for n, s, p, k, op in zip(spatial, stride, padding, kernel, output_padding)]
+    phase_len = [-(-((n - 1) * s + k) // s) for n, s, k in zip(spatial, stride, kernel)]  # ceil(full / s)
+    phases = []
+    for r in itertools.product(*(range(s) for s in stride)):
+        sub = w[tuple(slice(ri, None, si) for ri, si in zip(r, stride))]
+        taps = sub.shape[:nd]
+        if 0 in taps:  # kernel smaller than the stride: this phase gets no tap
+            phases.append(jnp.zeros((b, *phase_len, co), x.dtype))
+            continue
+        pads = [(0, 0)] + [(t - 1, m - n) for t, m, n in zip(taps, phase_len, spatial)] + [(0, 0)]
+        phases.append(conv(jnp.pad(x, pads), jnp.flip(sub, axis=tuple(range(nd))), impl=impl))
+    y = jnp.stack(phases, axis=1).reshape(b, *stride, *phase_len, co)
+    perm = [0] + [a for i in range(nd) for a in (1 + nd + i, 1 + i)] + [1 + 2 * nd]  # (B, m0, r0, m1, r1, ..., O)
+    y = jnp.transpose(y, perm).reshape(b, *(m * s for m, s in zip(phase_len, stride)), co)
+    extend = [max(0, p + o - m * s) for p, o, m, s in zip(padding, out, phase_len, stride)]
+    if any(extend):
+        y = jnp.pad(y, [(0, 0)] + [(0, e) for e in extend] + [(0, 0)])
+    return y[(slice(None),) + tuple(slice(p, p + o) for p, o in zip(padding, out))]
 
 
 def _z_stacked(x: jax.Array, kz: int, sz: int, pz: int) -> jax.Array:
