@@ -14,6 +14,7 @@ from flax import nnx
 from voxdet_jax.nn.layers import Frozen, count_params
 from voxdet_jax.nn.lss import LSSViewTransformer, VoxelProposalLayer
 from voxdet_jax.porting.torch_state import (
+    check_torch_state_dict,
     export_torch_state_dict,
     load_torch_state_dict,
     state_dict_from_fixture,
@@ -74,7 +75,7 @@ def test_lss_view_transformer_keys_and_parity(lssfx):
     assert module.grid == (16, 16, 4) and module.D == m["D"]
 
     feat = jnp.asarray(np.moveaxis(lssfx["in/feat"], 2, -1))  # (B, N, C, H, W) -> (B, N, H, W, C)
-    depth = jnp.asarray(lssfx["in/depth"])  # (B * N, D, H, W), as the official forward accepts it
+    depth = jnp.asarray(to_channels_last(lssfx["in/depth"]))  # torch (B * N, D, H, W) -> (B * N, H, W, D)
     w = to_channels_last(lssfx["in/loss_w"])
     cams = _cams(lssfx)
 
@@ -87,15 +88,18 @@ def test_lss_view_transformer_keys_and_parity(lssfx):
         return jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(f, d)
 
     (_, out), (g_feat, g_depth) = run(module, feat, depth, cams)
+    geom = nnx.jit(lambda mod, c: mod.get_geometry(c))(module, cams)
     assert_close("bev_feat", out, to_channels_last(lssfx["out/bev_feat"]), 1e-4, 1e-5)
     assert_close("grad/feat", g_feat, np.moveaxis(lssfx["grad/feat"], 2, -1), 1e-4, 1e-5)
-    assert_close("grad/depth", g_depth, lssfx["grad/depth"], 1e-4, 1e-5)
-    assert_close("geom", module.get_geometry(cams), lssfx["mid/geom"], 0, 1e-4)
+    assert_close("grad/depth", g_depth, to_channels_last(lssfx["grad/depth"]), 1e-4, 1e-5)
+    np.testing.assert_array_equal(np.asarray(geom), lssfx["mid/geom"])
 
     with pytest.raises(ValueError, match="^feat must be"):
         module(feat[:, :, :-1], depth, cams)
     with pytest.raises(ValueError, match="^depth must be"):
-        module(feat, depth[:, :-1], cams)
+        module(feat, depth[..., :-1], cams)
+    with pytest.raises(ValueError, match="^feat must be"):
+        module(feat[:1], depth, cams)
     with pytest.raises(ValueError, match="^intrins must be"):
         module(feat, depth, cams[:2] + (cams[2][:, :, :3, :3],) + cams[3:])
     with pytest.raises(ValueError, match="^cam_params must be"):
@@ -109,6 +113,18 @@ def test_lss_view_transformer_released_frozen_state_is_not_counted():
     frozen = jax.tree.leaves(nnx.state(abstract, Frozen))
     assert sum(int(np.prod(x.shape)) for x in frozen) == 2_580_489
     assert abstract.frustum.shape == (112, 48, 160, 3) and abstract.grid == (128, 128, 16)
+    # the released keys and torch shapes (spec official_state_dict_keys.txt, camera section)
+    released = {
+        "img_view_transformer.": (abstract, {"dx": (3,), "bx": (3,), "nx": (3,), "frustum": (112, 48, 160, 3)}),
+        "proposal_layer.": (
+            nnx.eval_shape(lambda: VoxelProposalLayer(input_dimensions=(128, 128, 16), input_size=(384, 1280))),
+            {"image_grid": (1, 2, 384, 1280)},
+        ),
+    }
+    for prefix, (module, shapes) in released.items():
+        sd = {prefix + k: np.zeros(v, np.float32) for k, v in shapes.items()}
+        report, _ = check_torch_state_dict(module, sd, prefix)
+        assert report.ok, report.message()
 
 
 def test_voxel_proposal_layer_keys_and_parity(vpfx):

@@ -75,7 +75,8 @@ def test_frustum_and_image_grid_equal_torch_bit_for_bit(lssfx, vpfx):
 
 
 def test_geometry_matches_official_and_numpy(lssfx, geom):
-    assert_close("geom", geom, lssfx["mid/geom"], 0, 1e-4)
+    # bit for bit: torch's rounding (no fused multiply-add), so the truncating splat can never move a border point
+    np.testing.assert_array_equal(geom, lssfx["mid/geom"])
     ref = _numpy_geometry(lssfx["sd/frustum"], *_cams(lssfx))
     assert_close("geom vs float64", geom, ref, 0, 1e-4)
 
@@ -104,9 +105,30 @@ def test_splat_indices_edge_cases():
     np.testing.assert_array_equal(np.asarray(idx)[[0, 2, 4]], [[0, 0, 0], [3, 0, 0], [0, 0, 1]])
 
 
+def test_splat_and_quantisation_divide_like_torch_at_cell_borders():
+    """Points an ulp or two around every cell border: the cell is trunc of the correctly rounded float32 quotient
+    (NumPy's, torch's), not of XLA:CPU's division, which is off by an ulp often enough to move such points."""
+    dx, bx, nx = np.float32([0.4, 0.4, 0.4]), np.float32([0.2, -25.4, -1.8]), np.float32([128, 128, 16])
+    lo = bx - dx / np.float32(2)
+    k = np.arange(-3, 131, dtype=np.float32)[:, None]
+    border = (lo + (k.astype(np.float64) * dx).astype(np.float32)).astype(np.float32)
+    pts = np.concatenate([border] + [np.nextafter(border, np.float32(d * np.inf)) for d in (1, -1)])
+    pts = np.concatenate([pts, np.nextafter(pts[-len(border) :], np.float32(-np.inf))])
+    t = (pts - lo) / dx
+    want_kept = np.all((np.trunc(t) >= 0) & (np.trunc(t) < nx), axis=-1)
+    idx, kept = jax.jit(lss.splat_indices)(pts, dx, bx, nx)
+    np.testing.assert_array_equal(np.asarray(kept), want_kept)
+    np.testing.assert_array_equal(np.asarray(idx)[want_kept], np.trunc(t)[want_kept].astype(np.int32))
+    # the proposal's quantisation: S * (p - lo) / (hi - lo), multiply first
+    span = (np.float64(PC_RANGE[3:]) - np.float64(PC_RANGE[:3])).astype(np.float32)
+    q = jax.jit(lss._quantize, static_argnums=(1, 2))(pts[None], PC_RANGE, (128, 128, 16))
+    want = np.trunc((np.float32([128, 128, 16]) * (pts - np.float32(PC_RANGE[:3]))) / span).astype(np.int32)
+    np.testing.assert_array_equal(np.asarray(q)[0], want)
+
+
 def test_lift_splat_output_and_grads(lssfx, geom):
     feat = np.moveaxis(lssfx["in/feat"], 2, -1)  # (B, N, C, H, W) -> (B, N, H, W, C)
-    depth = lssfx["in/depth"][:, None]  # (B*N, D, H, W) with N = 1
+    depth = to_channels_last(lssfx["in/depth"])[:, None]  # torch (B*N, D, H, W) -> (B, N, H, W, D), N = 1
     w = to_channels_last(lssfx["in/loss_w"])
     sd = {k: lssfx[f"sd/{k}"] for k in ("dx", "bx", "nx")}
     grid = tuple(int(n) for n in sd["nx"])
@@ -115,10 +137,23 @@ def test_lift_splat_output_and_grads(lssfx, geom):
         out = lss.lift_splat(d, f, jnp.asarray(geom), sd["dx"], sd["bx"], sd["nx"], grid)
         return jnp.sum(out * w), out
 
-    (_, out), (g_feat, g_depth) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(feat, depth)
+    @jax.jit
+    def run(f, d):
+        (_, out), grads = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(f, d)
+        # the same sums by pooling the materialised outer product, and per sample under vmap
+        idx, kept = lss.splat_indices(jnp.asarray(geom), sd["dx"], sd["bx"], sd["nx"])
+        pooled = lss.bev_pool(lss.lift(d, f), idx, kept, grid)
+        per_sample = jax.vmap(
+            lambda d1, f1, g1: lss.lift_splat(d1[None], f1[None], g1[None], sd["dx"], sd["bx"], sd["nx"], grid)[0]
+        )(d, f, jnp.asarray(geom))
+        return out, grads, pooled, per_sample
+
+    out, (g_feat, g_depth), pooled, per_sample = run(feat, depth)
     assert_close("bev_feat", out, to_channels_last(lssfx["out/bev_feat"]), 1e-4, 1e-5)
     assert_close("grad/feat", g_feat, np.moveaxis(lssfx["grad/feat"], 2, -1), 1e-4, 1e-5)
-    assert_close("grad/depth", g_depth[:, 0], lssfx["grad/depth"], 1e-4, 1e-5)
+    assert_close("grad/depth", g_depth[:, 0], to_channels_last(lssfx["grad/depth"]), 1e-4, 1e-5)
+    assert_close("bev_pool(lift)", pooled, out, 1e-5, 1e-6)
+    assert_close("vmap", per_sample, out, 1e-5, 1e-6)
 
 
 def test_bev_pool_matches_numpy_scatter():
@@ -145,7 +180,7 @@ def test_bad_camera_parameters_name_the_argument(lssfx):
         with pytest.raises(ValueError, match=rf"^{name} must be"):
             lss.frustum_geometry(fr, **{**cams, name: bad})
     with pytest.raises(ValueError, match="context must be"):
-        lss.lift(jnp.zeros((1, 1, 2, 3, 4)), jnp.zeros((1, 1, 3, 5, 8)))
+        lss.lift(jnp.zeros((1, 1, 3, 4, 2)), jnp.zeros((1, 1, 3, 5, 8)))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -176,7 +211,7 @@ def proposal_fn(vpfx):
 def test_voxel_proposal_exact_occupancy(vpfx, proposal_fn):
     grid = lss.create_image_grid(vpfx["meta"]["input_size"])
     points, occ = proposal_fn(vpfx["in/stereo_depth"][:, 0], grid, *_cams(vpfx))
-    assert_close("points", np.asarray(points)[:, vpfx["mid/points_subset_index"]], vpfx["mid/points_subset"], 0, 1e-4)
+    np.testing.assert_array_equal(np.asarray(points)[:, vpfx["mid/points_subset_index"]], vpfx["mid/points_subset"])
     want = vpfx["out/proposal"][:, 0]
     np.testing.assert_array_equal(np.asarray(occ), want)
     assert list(np.asarray(occ).sum((1, 2, 3))) == vpfx["meta"]["occupied"]

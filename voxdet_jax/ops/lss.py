@@ -46,7 +46,6 @@ __all__ = [
     "voxel_proposal",
 ]
 
-_HIGHEST = lax.Precision.HIGHEST
 # VoxelProposalLayer / Voxelization constants of the released code
 PROPOSAL_MARGIN = 1e-4  # filter_pc keeps lo + 1e-4 < p < hi - 1e-4
 PROPOSAL_MIN_POINTS = 10  # fewer surviving points -> 10 random points in [0, 1)^3
@@ -139,27 +138,60 @@ def check_camera_params(rots, trans, intrins, post_rots, post_trans, bda) -> tup
     return B, N
 
 
+def _rounded(x: jax.Array) -> jax.Array:
+    """``x``, rounded to its dtype here: stops the compiler from contracting the multiply that made ``x`` with a
+    following add into a fused multiply-add (XLA:CPU does; GPU code generators do too). An identity on every value (NaN stays
+    NaN) that XLA does not simplify away."""
+    return jnp.where(jnp.isnan(x), jnp.nan, x).astype(x.dtype)
+
+
+def _dot3(a: list[jax.Array], b: list[jax.Array]) -> jax.Array:
+    """``sum_j a[j] * b[j]`` as torch's CPU matmul computes it for these tiny matrices: each product rounded, the sum
+    left to right, no fused multiply-add (so the geometry equals the official one bit for bit and the truncating
+    splat puts every point in the same cell, where a dot kernel with FMA would move a few border points)."""
+    total = _rounded(a[0] * b[0])
+    for x, y in zip(a[1:], b[1:], strict=True):
+        total = total + _rounded(x * y)
+    return total
+
+
 def _matvec(m: jax.Array, p: jax.Array) -> jax.Array:
-    """``m (B, N, 3, 3) @ p (B, N, P, 3)`` per point (float32, ``Precision.HIGHEST`` so no accelerator rounds the
-    geometry to bfloat16: the splat truncates it)."""
-    return jnp.einsum("bnij,bnpj->bnpi", m, p, precision=_HIGHEST)
+    """``m (B, N, K, K) @ p (B, N, P, K)`` per point -> ``(B, N, P, K)``, see :func:`_dot3`."""
+    K = m.shape[-1]
+    cols = [p[..., j] for j in range(K)]
+    return jnp.stack([_dot3([m[:, :, i, j][:, :, None] for j in range(K)], cols) for i in range(K)], axis=-1)
+
+
+def _matmul3(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``a (..., 3, 3) @ b (..., 3, 3)``, see :func:`_dot3`."""
+    return jnp.stack(
+        [
+            jnp.stack([_dot3([a[..., i, j] for j in range(3)], [b[..., j, k] for j in range(3)]) for k in range(3)], -1)
+            for i in range(3)
+        ],
+        axis=-2,
+    )
 
 
 def _image_to_ego(uvd: jax.Array, rots, trans, intrins, post_rots, post_trans, bda) -> jax.Array:
     """``uvd (B, N, P, 3)`` image points (pixel u, v; depth d metres) -> ``(B, N, P, 3)`` ego / LiDAR ``(x, y, z)``.
 
     The official order of operations: ``p = inv(post_rot) @ (uvd - post_tran)``; ``p = (u*d, v*d, d) - P[:3, 3]``;
-    ``p = (rot @ inv(K3)) @ p + tran``; ``p = (bda @ [p, 1])[:3]``.
+    ``p = (rot @ inv(K3)) @ p + tran``; ``p = (bda @ [p, 1])[:3]``, in float32 with torch's rounding (:func:`_dot3`).
     """
     dt = uvd.dtype
+    with jax.default_matmul_precision("float32"):  # no bfloat16 passes in the LU solves on an accelerator
+        inv_post_rots = jnp.linalg.inv(post_rots.astype(dt))
+        inv_k = jnp.linalg.inv(intrins[..., :3, :3].astype(dt))
     p = uvd - post_trans[:, :, None, :].astype(dt)
-    p = _matvec(jnp.linalg.inv(post_rots.astype(dt)), p)
-    p = jnp.concatenate([p[..., :2] * p[..., 2:3], p[..., 2:3]], axis=-1)
+    p = _matvec(inv_post_rots, p)
+    p = jnp.concatenate([_rounded(p[..., :2] * p[..., 2:3]), p[..., 2:3]], axis=-1)
     p = p - intrins[:, :, None, :3, 3].astype(dt)
-    combine = jnp.matmul(rots.astype(dt), jnp.linalg.inv(intrins[..., :3, :3].astype(dt)), precision=_HIGHEST)
+    combine = _matmul3(rots.astype(dt), inv_k)
     p = _matvec(combine, p) + trans[:, :, None, :].astype(dt)
     p = jnp.concatenate([p, jnp.ones_like(p[..., :1])], axis=-1)
-    p = jnp.einsum("bij,bnpj->bnpi", bda.astype(dt), p, precision=_HIGHEST)
+    B, N = p.shape[:2]
+    p = _matvec(jnp.broadcast_to(bda.astype(dt)[:, None], (B, N, 4, 4)), p)
     return p[..., :3]
 
 
@@ -189,39 +221,64 @@ def frustum_geometry(frustum: jax.Array, rots, trans, intrins, post_rots, post_t
 
 
 def lift(depth: jax.Array, context: jax.Array) -> jax.Array:
-    """The LSS outer product ``volume[b, n, d, h, w, c] = depth[b, n, d, h, w] * context[b, n, h, w, c]``.
+    """The LSS outer product ``volume[b, n, d, h, w, c] = depth[b, n, h, w, d] * context[b, n, h, w, c]``.
 
     Args:
-      depth: ``(B, N, D, H, W)`` depth distribution (softmax over D).
-      context: ``(B, N, H, W, C)`` image features, channel-last.
+      depth: ``(B, N, H, W, D)`` depth distribution (softmax over D), channel-last (torch ``(B * N, D, H, W)``).
+      context: ``(B, N, H, W, C)`` image features, channel-last (torch ``(B, N, C, H, W)``).
 
+    Returns ``(B, N, D, H, W, C)``: the points in the frustum's order (:func:`frustum_geometry`).
     torch counterpart: ``depth_prob.unsqueeze(2) * feat.unsqueeze(3)`` then the permute to ``(B, N, D, H, W, C)``.
     """
     _check_lift_inputs(depth, context)
-    return depth[..., None] * context[:, :, None]
+    return jnp.moveaxis(depth, -1, 2)[..., None] * context[:, :, None]
 
 
 def _check_lift_inputs(depth, context):
     if depth.ndim != 5:
-        raise ValueError(f"depth must be (B, N, D, H, W), got shape {depth.shape}")
+        raise ValueError(f"depth must be (B, N, H, W, D), got shape {depth.shape}")
     if context.ndim != 5:
         raise ValueError(f"context must be (B, N, H, W, C), got shape {context.shape}")
-    B, N, _, H, W = depth.shape
-    if context.shape[:4] != (B, N, H, W):
+    if context.shape[:4] != depth.shape[:4]:
         raise ValueError(
-            f"context must be (B, N, H, W, C) = ({B}, {N}, {H}, {W}, C) to match depth, got {context.shape}"
+            f"context must be (B, N, H, W, C) with (B, N, H, W) = {depth.shape[:4]} of depth, got {context.shape}"
         )
     for name, a in (("depth", depth), ("context", context)):
         if not jnp.issubdtype(a.dtype, jnp.floating):
             raise ValueError(f"{name} must be floating point, got dtype {a.dtype}")
 
 
+def _div_trunc(x: jax.Array, s: jax.Array) -> jax.Array:
+    """``trunc(x / s)`` (float, toward zero) with ``x / s`` correctly rounded, as torch and NumPy divide; ``s > 0``.
+
+    XLA:CPU's float32 division is not correctly rounded (within an ulp: ``4300.7998 / 51.2`` gives 84.0, not
+    83.99999), which moves points that sit within an ulp below a cell border into the next cell (7 of 2 million
+    random points at the proposal's grid). Only a quotient within a few ulps of an integer ``k`` can truncate
+    differently, and for those the correctly rounded quotient is ``>= k`` iff ``|x| >= (k - h) * s`` with ``h`` half
+    the spacing of floats just below ``k``. That sign is computed exactly: ``s = s_hi + s_lo`` with 12-bit halves
+    (a bit mask), so ``k * s_hi`` and ``k * s_lo`` are exact for ``k <= 4096``, ``|x| - k * s_hi`` is exact
+    (Sterbenz), ``- k * s_lo`` stays exact (the result is a small multiple of ulp(s)), and the last ``+ h * s`` is
+    rounded but keeps its sign. NaN stays NaN, infinities stay infinite.
+    """
+    q = x / s
+    a, qa = jnp.abs(x), jnp.abs(q)
+    k = jnp.round(qa)
+    near = (jnp.abs(qa - k) <= k * 2.0**-20) & (k >= 1.0) & (k <= 4096.0)
+    bits = lax.bitcast_convert_type(jnp.broadcast_to(s, q.shape).astype(jnp.float32), jnp.uint32)
+    s_hi = lax.bitcast_convert_type(bits & jnp.uint32(0xFFFFF000), jnp.float32).astype(q.dtype)
+    s_lo = s - s_hi
+    h = (k - jnp.nextafter(k, jnp.zeros_like(k))) * 0.5
+    above = ((a - k * s_hi) - k * s_lo) + h * s >= 0
+    n = jnp.where(near, jnp.where(above, k, k - 1.0), jnp.trunc(qa))
+    return jnp.copysign(n, x)
+
+
 def splat_indices(geom: jax.Array, dx, bx, nx) -> tuple[jax.Array, jax.Array]:
     """Voxel indices of ego points with the released TRUNCATION toward zero, and which are inside the grid.
 
-    ``t = (geom - (bx - dx / 2)) / dx`` (float32, that order), ``idx = int(t)`` truncating toward 0 (torch
-    ``.long()``: ``-1 < t < 0`` gives 0, so a point up to one voxel below the grid's lower face lands in cell 0),
-    kept iff ``0 <= idx < nx`` on all three axes (== ``-1 < t < nx``; NaN is never kept).
+    ``t = (geom - (bx - dx / 2)) / dx`` (float32, that order, correctly rounded: :func:`_div_trunc`),
+    ``idx = int(t)`` truncating toward 0 (torch ``.long()``: ``-1 < t < 0`` gives 0, so a point up to one voxel
+    below the grid's lower face lands in cell 0), kept iff ``0 <= idx < nx`` on all three axes (NaN never is).
 
     Args:
       geom: ``(..., 3)`` ego ``(x, y, z)``.
@@ -236,9 +293,9 @@ def splat_indices(geom: jax.Array, dx, bx, nx) -> tuple[jax.Array, jax.Array]:
     dx = jnp.asarray(dx, geom.dtype)
     bx = jnp.asarray(bx, geom.dtype)
     nx = jnp.asarray(nx, geom.dtype)
-    t = (geom - (bx - dx / 2.0)) / dx
-    kept = jnp.all((t > -1.0) & (t < nx), axis=-1)
-    idx = jnp.where(kept[..., None], t, 0.0).astype(jnp.int32)  # float -> int truncates toward zero, like .long()
+    t = _div_trunc(geom - (bx - dx / 2.0), dx)
+    kept = jnp.all((t >= 0.0) & (t < nx), axis=-1)  # t = -0.0 (from -1 < x / dx < 0) is kept, in cell 0
+    idx = jnp.where(kept[..., None], t, 0.0).astype(jnp.int32)
     return idx, kept
 
 
@@ -277,20 +334,43 @@ def bev_pool(volume: jax.Array, idx: jax.Array, kept: jax.Array, grid: Sequence[
 
 
 def lift_splat(depth: jax.Array, context: jax.Array, geom: jax.Array, dx, bx, nx, grid: Sequence[int]) -> jax.Array:
-    """LSS lift + splat: ``bev_pool(lift(depth, context), *splat_indices(geom, dx, bx, nx), grid)``.
+    """LSS lift + splat, ``bev_pool(lift(depth, context), *splat_indices(geom, dx, bx, nx), grid)``, without
+    materialising the lifted volume.
 
     Args:
-      depth: ``(B, N, D, H, W)``; context: ``(B, N, H, W, C)``; geom: ``(B, N, D, H, W, 3)``
+      depth: ``(B, N, H, W, D)``; context: ``(B, N, H, W, C)``; geom: ``(B, N, D, H, W, 3)``
         (:func:`frustum_geometry`); dx, bx, nx: ``(3,)``; grid: static ``(X, Y, Z)``.
 
-    Returns ``(B, X, Y, Z, C)`` (torch ``(B, C, X, Y, Z)``). torch counterpart: ``LSSViewTransformer.forward``
+    Returns ``(B, X, Y, Z, C)`` (torch ``(B, C, X, Y, Z)``) in the dtype of ``depth * context``, accumulated in
+    float32 (at least).
+
+    A ``lax.scan`` over the D depth bins: step ``d`` scatter-adds ``depth[..., d, None] * context`` (one
+    ``(B * N * H * W, C)`` slab) into the accumulator, so the ``(B, N, D, H, W, C)`` outer product (440 MB at the
+    released size) never exists, in the forward pass or, through autodiff of the scan (a gather of the cotangent
+    per bin), in the backward pass. Same sums as :func:`bev_pool` of :func:`lift` up to float summation order
+    (timings and memory: ``experiments/_bench_camera_lss.py``). torch counterpart: ``LSSViewTransformer.forward``
     after ``get_geometry``.
     """
     _check_lift_inputs(depth, context)
-    if geom.shape != depth.shape + (3,):
-        raise ValueError(f"geom must be (B, N, D, H, W, 3) = {depth.shape + (3,)} to match depth, got {geom.shape}")
+    B, N, H, W, D = depth.shape
+    if geom.shape != (B, N, D, H, W, 3):
+        raise ValueError(f"geom must be (B, N, D, H, W, 3) = {(B, N, D, H, W, 3)} to match depth, got {geom.shape}")
+    X, Y, Z = (int(g) for g in grid)
+    C = context.shape[-1]
+    dtype = jnp.result_type(depth.dtype, context.dtype)
+    acc_dtype = jnp.promote_types(dtype, jnp.float32)
     idx, kept = splat_indices(geom, dx, bx, nx)
-    return bev_pool(lift(depth, context), idx, kept, grid)
+    ids = jnp.moveaxis(_segment_ids(idx, kept, (X, Y, Z)), 2, 0).reshape(D, B * N * H * W)
+    weights = jnp.moveaxis(depth.reshape(B * N * H * W, D), -1, 0).astype(dtype)
+    rows = context.reshape(B * N * H * W, C).astype(dtype)
+
+    def body(acc, step):
+        w, i = step
+        slab = (w[:, None] * rows).astype(acc_dtype)
+        return acc.at[i].add(slab, mode=lax.GatherScatterMode.FILL_OR_DROP), None
+
+    out, _ = lax.scan(body, jnp.zeros((B * X * Y * Z, C), acc_dtype), (weights, ids))
+    return out.reshape(B, X, Y, Z, C).astype(dtype)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -334,8 +414,8 @@ def _quantize(points: jax.Array, pc_range, spatial_shape) -> jax.Array:
     """``int(S * (p - lo) / (hi - lo))`` per axis, float32 in that order (official ``sparse_quantize``)."""
     lo, hi = _range_arrays(pc_range)
     S = np.asarray(spatial_shape, np.float32)
-    t = (S * (points - lo.astype(np.float32))) / (hi - lo).astype(np.float32)
-    return t.astype(jnp.int32)
+    t = _div_trunc(S * (points - lo.astype(np.float32)), (hi - lo).astype(np.float32))
+    return jnp.where(jnp.isfinite(t), t, -1.0).astype(jnp.int32)  # non-finite points are never kept
 
 
 def proposal_occupancy(
