@@ -149,3 +149,79 @@ def test_paper_fidelity_warns(capsys):
         assert convert.warn_if_not_official("paper", "official")
     assert "WARNING" in capsys.readouterr().out
     assert not convert.warn_if_not_official("official", "official")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the camera model (official VoxDet): the full-size key set, both ways
+
+CAMERA_PRESET = "voxdet_c_semantickitti"
+
+
+@pytest.fixture(scope="module")
+def camera_sd():
+    """The official camera key set (``spec/official_state_dict_keys.txt``, camera section) with random values of
+    the official shapes: floats, ``num_batches_tracked`` int64, the ``vox_coords`` buffer int64 (torch's dtype)."""
+    rng = np.random.default_rng(1)
+    sd = {}
+    for key, (shape, _kind) in _keys_or_skip("VoxDet camera").items():
+        k = key[len("model.") :]
+        if k.endswith("num_batches_tracked"):
+            sd[k] = np.array(rng.integers(0, 10**6), np.int64)
+        elif k.endswith("vox_coords"):
+            sd[k] = rng.integers(0, 2**18, shape, dtype=np.int64)
+        else:
+            sd[k] = rng.standard_normal(shape, dtype=np.float32)
+    return sd
+
+
+def test_camera_round_trip_is_bit_identical(camera_sd):
+    """torch -> NNX -> torch on the whole released camera model: the same key set, dtypes and bytes (the frozen
+    LSS constants and the buffers too: a converted checkpoint carries its own values)."""
+    model = from_torch(camera_sd, CAMERA_PRESET)
+    assert type(model).__name__ == "VoxDetCamera" and count_params(model) == 52_757_158
+    frustum = np.asarray(model.img_view_transformer.frustum.get_value())
+    np.testing.assert_array_equal(frustum, camera_sd["img_view_transformer.frustum"])  # not recomputed
+    back = to_torch(model, prefix="")
+    assert set(back) == set(camera_sd)
+    for key, w in camera_sd.items():
+        b = back[key]
+        assert b.dtype == w.dtype and b.shape == w.shape, (key, b.dtype, w.dtype, b.shape, w.shape)
+        assert b.tobytes() == w.tobytes(), key
+
+
+def test_lidar_checkpoint_for_a_camera_preset_is_named(official_sd):
+    with pytest.raises(ValueError) as info:
+        from_torch(official_sd, CAMERA_PRESET)
+    msg = str(info.value)
+    assert "VoxDet-L (LiDAR) checkpoint" in msg and "lidar_tokenizer" in msg and "LiDAR (voxdet_l_*) preset" in msg
+    assert "missing keys" in msg and "img_backbone" in msg
+
+
+def test_camera_config_from_official_meta():
+    from conftest import fixtures_dir
+
+    path = fixtures_dir().parent / "torch_official_camera" / "voxdet_camera_e2e.npz"
+    if not path.is_file():
+        if in_ci():
+            pytest.fail(f"{path} not found")
+        pytest.skip(f"{path} not found")
+    with np.load(path) as z:
+        meta, stem = str(z["meta_json"]), z["sd/img_backbone.conv1.0.weight"]
+    cfg = config_from_official(meta, state_dict={"img_backbone.conv1.0.weight": stem})
+    assert type(cfg).__name__ == "VoxDetCameraConfig"
+    assert (cfg.channels, cfg.num_groups, cfg.label_shape, cfg.input_size) == (16, 4, (32, 32, 8), (96, 320))
+    assert (cfg.img_stem_width, cfg.img_widths, cfg.neck_channels) == (8, (4, 8, 16, 32), 16)
+    assert (cfg.occ_encoder_layers, cfg.depth_bins, cfg.voxformer_layers, cfg.voxformer_points) == (
+        (2, 2, 2),
+        112,
+        3,
+        8,
+    )
+    assert count_params(convert.abstract_model(cfg)) == 7_597_590  # the fixture's n_params
+    assert config_from_official(meta).img_stem_width == 32  # without the state dict: the released stem
+    import json
+
+    broken = json.loads(meta)
+    broken["model_cfg"]["VoxFormer_head"]["embed_dims"] = 32
+    with pytest.raises(ValueError, match="VoxFormer_head.embed_dims 32 must equal"):
+        config_from_official(broken)

@@ -146,3 +146,75 @@ def test_cli_paper_fidelity_is_warned(tmp_path, capsys, e2e):
     with pytest.warns(UserWarning, match="trained with the official sampler"):
         model, exp, _ = load_workdir_model(out)
     assert exp.model.sampler == "paper" and model.config.sampler == "paper"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the camera model: voxdet_camera_e2e.npz (fixtures/torch_official_camera; README tolerances: outputs rtol 1e-4 /
+# atol 1e-4 through the 3-D U-Nets and the VoxFormer encoder, losses rtol 1e-5, integer outputs exact)
+
+CAMERA_FIXTURE = "voxdet_camera_e2e"
+
+
+def _camera_fixture_path():
+    from conftest import in_ci
+
+    path = fixtures_dir().parent / "torch_official_camera" / f"{CAMERA_FIXTURE}.npz"
+    if not path.is_file():
+        if in_ci():
+            pytest.fail(f"official camera fixture {path} not found")
+        pytest.skip(f"official camera fixture {path} not found")
+    return path
+
+
+@pytest.fixture(scope="module")
+def cam_e2e():
+    with np.load(_camera_fixture_path(), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.fixture(scope="module")
+def cam_model(cam_e2e):
+    sd = state_dict_from_fixture(cam_e2e)
+    return from_torch(sd, config_from_official(str(cam_e2e["meta_json"]), state_dict=sd))
+
+
+@pytest.mark.slow
+def test_camera_train_parity_losses_and_grads(cam_e2e, cam_model):
+    """forward_train (BN batch statistics, the aux head on img_voxel_feats, the car filter) + the official losses
+    with the fixture's loss weights (CE 3 / sem 1 / geo 1 / reg 1 / aux 0.2), and d(loss_total)/d(param) of the
+    VoxFormer head and both heads (gsd/*), in one compile."""
+    rows = parity.run_train_parity(cam_model, cam_e2e, grads=True)
+    table = parity.format_rows(rows)
+    names = {r.name for r in rows}
+    meta_losses = json.loads(str(cam_e2e["meta_json"]))["losses"]
+    assert {f"out/train/{k}" for k in meta_losses} | {"out/train/loss_total", "out/train/gt_occ_refined"} <= names
+    assert sum(n.startswith("gsd/") for n in names) == 128
+    assert all(r.ok for r in rows), table
+
+
+def test_camera_cli_convert_parity_and_back(tmp_path, capsys, cam_e2e):
+    """The whole camera detector through the CLI: convert the official state dict, parity of every eval output
+    and intermediate (one compile), and back to the official layout bit for bit."""
+    ref = _camera_fixture_path()
+    sd = state_dict_from_fixture(cam_e2e)
+    src = write_state_dict(sd, tmp_path / "official.safetensors")  # keys "model.*", no torch needed
+    out = tmp_path / "converted"
+    assert cli.main(["convert", "--from-torch", str(src), "--official-config", str(ref), "--out", str(out)]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["params"] == 7_597_590
+    assert cli.main(["parity", "--ckpt", str(out), "--reference", str(ref), "--json"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    rows = {r["name"]: r for r in (json.loads(x) for x in lines if x.startswith("{"))}
+    assert set(rows) == {
+        "out/eval/cls_logits_lowres", "out/eval/output_bbox", "out/eval/pred", "mid/eval/context",
+        "mid/eval/depth_b0", "mid/eval/lss_volume", "mid/eval/proposal", "mid/eval/img_voxel_feats",
+    }  # fmt: skip
+    assert all(r["ok"] for r in rows.values()) and lines[-1] == "parity: 8/8 within tolerance", lines
+    assert rows["out/eval/pred"]["max_abs"] == 0 and rows["mid/eval/proposal"]["max_abs"] == 0
+    assert rows["out/eval/output_bbox"]["max_abs"] < 1e-5 and rows["out/eval/cls_logits_lowres"]["max_rel"] < 1e-5
+    back_path = tmp_path / "back.npz"
+    assert cli.main(["convert", "--to-torch", str(out), "--out", str(back_path)]) == 0
+    back = dict(np.load(back_path))
+    assert set(back) == {"model." + k for k in sd}
+    for k, v in sd.items():
+        b = back["model." + k]
+        assert b.dtype == v.dtype and b.shape == v.shape and b.tobytes() == v.tobytes(), k

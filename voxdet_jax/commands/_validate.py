@@ -95,7 +95,13 @@ def check_dataset(
 def check_run_data(exp, data: str | None, splits: dict[str, str], command: str, *, labels: bool = True) -> None:
     """:func:`check_dataset` of ``data`` (the ``--data`` flag) or else the experiment's ``data.root``, at the file
     grid (the model's label grid times ``data.label_downsample``); nothing to check for synthetic data. Without
-    ``labels`` the ground-truth files are not required (``predict``)."""
+    ``labels`` the ground-truth files are not required (``predict``). A camera model is refused: its input
+    pipeline (images, calibration, stereo depth) is not part of voxdet-jax yet."""
+    if getattr(type(exp.model), "kind", None) == "voxdet_c":
+        raise ValueError(
+            f"{command}: the camera model (model.kind 'voxdet_c') has no input pipeline in voxdet-jax yet; "
+            "`voxdet-jax convert` and `voxdet-jax parity` run it, and voxdet_jax.models.VoxDetCamera takes arrays"
+        )
     root = data if data is not None else exp.data.root
     if root is None:
         return

@@ -7,18 +7,20 @@ from __future__ import annotations
 
 from flax import nnx
 
+from voxdet_jax.models.voxdet_camera import VoxDetCamera
 from voxdet_jax.models.voxdet_lidar import VoxDetLiDAR
 
-__all__ = ["MODELS", "VoxDetLiDAR", "build_model"]
+__all__ = ["MODELS", "VoxDetCamera", "VoxDetLiDAR", "build_model"]
 
 # config kind (voxdet_jax.configs.model.MODEL_CONFIGS) -> model class
-MODELS: dict[str, type[nnx.Module]] = {"voxdet_l": VoxDetLiDAR}
+MODELS: dict[str, type[nnx.Module]] = {"voxdet_l": VoxDetLiDAR, "voxdet_c": VoxDetCamera}
 
 
 def build_model(config, *, seed: int = 0) -> nnx.Module:
     """A freshly initialised model for ``config`` (``params`` RNG ``seed``, ``dropout`` RNG ``seed + 1``).
 
-    ``config`` is any registered model config (e.g. :class:`voxdet_jax.configs.VoxDetLiDARConfig`). For a
+    ``config`` is any registered model config (:class:`voxdet_jax.configs.VoxDetLiDARConfig`,
+    :class:`voxdet_jax.configs.VoxDetCameraConfig`). For a
     parameter count without materialising the weights: ``nnx.eval_shape(lambda: build_model(cfg))``.
     """
     kind = getattr(type(config), "kind", None)

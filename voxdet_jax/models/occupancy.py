@@ -93,13 +93,24 @@ class OccEncoder(nnx.Module):
 class OccupancyDetector(nnx.Module):
     """Base of the detectors: attaches the shared 3-D half and runs it on the front end's voxel features.
 
-    A subclass sets ``self.options`` (:class:`~voxdet_jax.nn.options.BuildOptions`) and builds its front end,
+    A subclass sets ``self.options`` (:class:`~voxdet_jax.nn.options.BuildOptions`; :meth:`_set_config` sets it
+    with the config) and builds its front end,
     then calls :meth:`_build_occupancy` (which sets ``occ_encoder_backbone``, ``pts_bbox_head`` and
     ``pts_bbox_head_aux``, in that order), and in ``__call__`` passes its voxel features to
     :meth:`_occupancy_forward`. ``self.deterministic`` (``model.eval()`` sets it True) turns the aux head off.
     """
 
     options: BuildOptions
+
+    def _set_config(self, config, config_class: type) -> BuildOptions:
+        """Check ``config`` is a ``config_class``; set ``self.config``, ``self.deterministic = False`` (training
+        mode, as ``build_model`` returns models) and ``self.options``; return the options."""
+        if not isinstance(config, config_class):
+            raise ValueError(f"config must be a {config_class.__name__}, got {type(config).__name__}")
+        self.config = config
+        self.deterministic = False
+        self.options = BuildOptions.from_config(config)
+        return self.options
 
     def _build_occupancy(self, cfg, *, occ_encoder_layers, rngs: nnx.Rngs) -> None:
         """Attach the shared modules from a model config (fields ``channels``, ``num_classes``, ``label_shape``,

@@ -28,7 +28,6 @@ from voxdet_jax.configs.model import VoxDetLiDARConfig
 from voxdet_jax.models.occupancy import OccupancyDetector
 from voxdet_jax.nn.fpn import GeneralizedLSSFPN
 from voxdet_jax.nn.lidar_encoder import LidarEncoder
-from voxdet_jax.nn.options import BuildOptions
 from voxdet_jax.nn.resnet3d import ResNet3D
 
 __all__ = ["VoxDetLiDAR"]
@@ -53,12 +52,8 @@ class VoxDetLiDAR(OccupancyDetector):
     """
 
     def __init__(self, config: VoxDetLiDARConfig, *, rngs: nnx.Rngs):
-        if not isinstance(config, VoxDetLiDARConfig):
-            raise ValueError(f"config must be a VoxDetLiDARConfig, got {type(config).__name__}")
+        options = self._set_config(config, VoxDetLiDARConfig)
         cfg = config
-        self.config = cfg
-        self.deterministic = False
-        self.options = options = BuildOptions.from_config(cfg)
         c = cfg.channels
         self.lidar_tokenizer = LidarEncoder(cfg.feature_shape, cfg.point_in_channels, c, rngs=rngs)
         self.voxel_backbone = ResNet3D(

@@ -398,7 +398,8 @@ def load_workdir_model(workdir: str | os.PathLike, *, which: str = "latest"):
     from voxdet_jax.train.loop import restore_from_workdir
     from voxdet_jax.train.state import merge_model
 
-    run, meta, _ = restore_from_workdir(workdir, which)
+    with _cheap_tracer_errors():  # its abstract model build (nnx.eval_shape)
+        run, meta, _ = restore_from_workdir(workdir, which)
     warn_if_converted_not_official(Path(workdir), run.cfg)
     return merge_model(run.defs, run.state, train=False), run.cfg, meta
 
