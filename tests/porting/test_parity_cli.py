@@ -192,9 +192,11 @@ def test_camera_train_parity_losses_and_grads(cam_e2e, cam_model):
     assert all(r.ok for r in rows), table
 
 
-def test_camera_cli_convert_parity_and_back(tmp_path, capsys, cam_e2e):
-    """The whole camera detector through the CLI: convert the official state dict, parity of every eval output
-    and intermediate (one compile), and back to the official layout bit for bit."""
+def test_camera_cli_convert_and_parity(tmp_path, capsys, cam_e2e):
+    """The whole camera detector through the CLI: convert the official state dict, then parity of every eval
+    output and intermediate (one compile). (The way back, ``to_torch``, is bit-exact on the full-size camera key
+    set in test_convert.py; ``convert --to-torch`` itself is model-agnostic and run above with VoxDet-L: a second
+    restore of this work directory would add ~40 s.)"""
     ref = _camera_fixture_path()
     sd = state_dict_from_fixture(cam_e2e)
     src = write_state_dict(sd, tmp_path / "official.safetensors")  # keys "model.*", no torch needed
@@ -211,10 +213,3 @@ def test_camera_cli_convert_parity_and_back(tmp_path, capsys, cam_e2e):
     assert all(r["ok"] for r in rows.values()) and lines[-1] == "parity: 8/8 within tolerance", lines
     assert rows["out/eval/pred"]["max_abs"] == 0 and rows["mid/eval/proposal"]["max_abs"] == 0
     assert rows["out/eval/output_bbox"]["max_abs"] < 1e-5 and rows["out/eval/cls_logits_lowres"]["max_rel"] < 1e-5
-    back_path = tmp_path / "back.npz"
-    assert cli.main(["convert", "--to-torch", str(out), "--out", str(back_path)]) == 0
-    back = dict(np.load(back_path))
-    assert set(back) == {"model." + k for k in sd}
-    for k, v in sd.items():
-        b = back["model." + k]
-        assert b.dtype == v.dtype and b.shape == v.shape and b.tobytes() == v.tobytes(), k

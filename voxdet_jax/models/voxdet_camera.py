@@ -198,7 +198,7 @@ class VoxDetCamera(OccupancyDetector):
         fh, fw = context.shape[1:3]
         context = context.reshape(b, n, fh, fw, -1)
         depth_bn = depth.reshape(b, n, fh, fw, -1)
-        lss_volume = self.img_view_transformer(context, jnp.moveaxis(depth_bn, -1, 2), cams)
+        lss_volume = self.img_view_transformer(context, depth_bn, cams)
         proposal = self.proposal_layer(cams, stereo_depth, key=key)
         img_voxel_feats = self.VoxFormer_head(context, depth_bn, lss_volume, proposal, cams)
         if mid is not None:
