@@ -13,11 +13,16 @@ Measured per case, in this process (``bench_camera.py`` runs each part in its ow
 * ``peak_rss_mib``: the process's peak resident set (``resource.getrusage(...).ru_maxrss``) after the case: an
   upper bound of what the case needed (it includes the earlier cases of the same process and the parameters).
 
-Cases: ``quick=True``: ``tiny_camera_synthetic`` (96x320 images, 7.6M parameters) eval forward at batch 1 and
-train step at batch 2 (the depth net's BatchNorm1d on the camera vector needs two samples in training, as in
-torch). ``quick=False`` adds ``voxdet_c_semantickitti`` (384x1280, 52.8M parameters): eval forward at batch 1, and
-the train step at batch 2 only when ``VOXDET_BENCH_FULL_TRAIN=1`` (its 112-bin 3-D depth aggregation at 48x160
-needs tens of GiB: a GPU/TPU job, not a 2-core CPU one).
+Cases: ``quick=True``: ``tiny_camera_synthetic`` (96x320 images, 7.6M parameters) eval forward at batch 1 (a
+smoke test; its compile alone is ~30 s on the 2-core CPU). ``quick=False`` adds the tiny train step at batch 2 (the
+depth net's BatchNorm1d on the camera vector needs two samples in training, as in torch), the
+``voxdet_c_semantickitti`` eval forward at batch 1 (384x1280, 52.8M parameters), and its train step at batch 2
+only when ``VOXDET_BENCH_FULL_TRAIN=1`` (its 112-bin 3-D depth aggregation at 48x160 needs tens of GiB: a GPU/TPU
+job, not a 2-core CPU one).
+
+Measured 2026-12-18 on the shared 2-core CPU (load ~4, so upper bounds): tiny eval compile 30.5 s, step 1.0 s,
+XLA temp 29 MiB, peak RSS 1.3 GiB; tiny train (batch 2) compile 122 s, step 12.8 s, XLA temp 475 MiB, peak RSS
+3.0 GiB. The released size was not run here (other jobs shared the machine).
 
 Inputs: a random normalised image, a smooth random stereo depth in metres, and KITTI sequence 00's calibration
 (the camera fixture's sample 0) with the released resize (``post_rot = diag(W_in / 1241)``, crop 0 rows).
@@ -143,9 +148,9 @@ def cases(quick: bool) -> Iterator[dict]:
     with jax.default_matmul_precision("float32"):
         tiny = get_model_config("tiny_camera_synthetic")
         yield _case("tiny_camera_synthetic", tiny, "eval", 1, 3)
-        yield _case("tiny_camera_synthetic", tiny, "train", 2, 3)
         if quick:
             return
+        yield _case("tiny_camera_synthetic", tiny, "train", 2, 3)
         full = get_model_config("voxdet_c_semantickitti")
         yield _case("voxdet_c_semantickitti", full, "eval", 1, 3)
         if os.environ.get("VOXDET_BENCH_FULL_TRAIN") == "1":

@@ -55,8 +55,9 @@ TRAIN_ATOL = 1e-6
 
 # README (camera): "atol 1e-4 through the 3-D U-Nets and the VoxFormer encoder" -- the camera e2e goes through both
 CAMERA_ATOL = 1e-4
-# parameter gradients of the whole training loss (README: gradients w.r.t. sampling locations atol 1e-3)
-GRAD_ATOL = 1e-4
+# parameter gradients of the whole training loss (observed on voxdet_camera_e2e: max |err| 1.7e-6 over the 128
+# gsd/* arrays; the key_norm biases' gradients are float noise around 0 (softmax-invariant), hence an atol)
+GRAD_ATOL = 1e-5
 GRAD_RTOL = 1e-3
 
 _OUTPUTS = {"out/eval/output_voxels": "logits", "out/eval/output_bbox": "offsets"}
