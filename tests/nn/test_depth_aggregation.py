@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import assert_close, fixtures_dir, in_ci, to_channels_first, to_channels_last
+from conftest import assert_close, load_fixture, to_channels_first, to_channels_last
 from flax import nnx
 
 from voxdet_jax.nn.depth_aggregation import ChannelAttention3D, DepthAggregation, StereoVolumeEncoder
@@ -34,11 +34,8 @@ T_OUT, A_OUT, A_GRAD = 1e-4, 2e-5, 2e-5
 
 
 def _depth_net_fixture() -> dict[str, np.ndarray]:
-    path = fixtures_dir().parent / "torch_official_camera" / "depth_net.npz"
-    if not path.exists():
-        (pytest.fail if in_ci() else pytest.skip)(f"official camera fixture {path} not found")
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files if k.startswith(("stereo/", "agg/", "in/stereo/", "in/agg/"))}
+    """conftest's ``load_fixture`` (skip / CI-fail rule) for ``torch_official_camera/`` next to the LiDAR fixtures."""
+    return load_fixture("../torch_official_camera/depth_net")
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fixtures_dir, in_ci
+from conftest import load_fixture
 from flax import nnx
 
 from voxdet_jax.nn.geometry_depth import GeometryDepth_Net
@@ -24,15 +24,10 @@ from voxdet_jax.porting.torch_state import check_torch_state_dict, load_torch_st
 
 
 def _e2e_depth_net_sd() -> tuple[dict, dict[str, np.ndarray]]:
-    path = fixtures_dir().parent / "torch_official_camera" / "voxdet_camera_e2e.npz"
-    if not path.exists():
-        (pytest.fail if in_ci() else pytest.skip)(f"official camera fixture {path} not found")
-    import json
-
-    with np.load(path, allow_pickle=False) as z:
-        meta = json.loads(str(z["meta_json"]))
-        sd = {k[len("sd/depth_net.") :]: z[k] for k in z.files if k.startswith("sd/depth_net.")}
-    return meta["model_cfg"]["depth_net"], sd
+    """The e2e fixture's depth_net config and ``sd/depth_net.*`` (conftest's ``load_fixture`` skip / CI rule)."""
+    fx = load_fixture("../torch_official_camera/voxdet_camera_e2e")
+    sd = {k[len("sd/depth_net.") :]: v for k, v in fx.items() if k.startswith("sd/depth_net.")}
+    return fx["meta"]["model_cfg"]["depth_net"], sd
 
 
 def test_e2e_state_dict_accounting():

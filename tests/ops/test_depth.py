@@ -9,19 +9,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fixtures_dir, in_ci
+from conftest import load_fixture
 
 from voxdet_jax.ops.depth import depth_bins, downsampled_depth_one_hot, downsampled_depth_values
 
-CAMERA_FIXTURES = fixtures_dir().parent / "torch_official_camera"
-
 
 def _stereo_fixture() -> dict[str, np.ndarray]:
-    path = CAMERA_FIXTURES / "depth_net.npz"
-    if not path.exists():
-        (pytest.fail if in_ci() else pytest.skip)(f"official camera fixture {path} not found")
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files if k.startswith("stereo/")}
+    """conftest's ``load_fixture`` (skip / CI-fail rule) for ``torch_official_camera/`` next to the LiDAR fixtures."""
+    return load_fixture("../torch_official_camera/depth_net")
 
 
 def _loop_reference(depth: np.ndarray, downsample: int, dbound) -> np.ndarray:
