@@ -1,7 +1,11 @@
 """VoxFormerHeadCrossAttention (the camera model's VoxFormer_head) against the official voxformer_head fixture:
 strict key accounting (parameters + buffers), outputs and intermediates, gradients w.r.t. inputs and parameters,
 the proposal.sum() < 2 fallback (p0/), and the batched formulation: a batch of 2 with different proposal counts
-equals two batch-1 calls (the official head runs per sample)."""
+equals two batch-1 calls (the official head runs per sample).
+
+The head under test has a static query capacity (max_queries = CAP): the fixture batch (528 proposals + the p0/
+sample with all 1,024 voxels as queries) exceeds it and takes the all-voxel path (the code of max_queries=None),
+a batch within it the capped path; both run through ONE jitted forward + gradient (one compile for the file)."""
 
 from __future__ import annotations
 
@@ -17,7 +21,7 @@ from ops.test_voxformer import CAM_KEYS, CAMERA_FIXTURE
 from voxdet_jax.nn.layers import Frozen, count_params
 from voxdet_jax.nn.voxformer import VoxFormerHeadCrossAttention
 from voxdet_jax.ops.lss import create_image_grid
-from voxdet_jax.ops.voxformer import voxel_indices
+from voxdet_jax.ops.voxformer import gather_query_slots, voxel_indices
 from voxdet_jax.porting.convert import official_key_shapes
 from voxdet_jax.porting.torch_state import (
     check_torch_state_dict,
@@ -30,9 +34,10 @@ from voxdet_jax.porting.torch_state import (
 )
 
 BUFFERS = ("image_grid", "vox_coords", "ref_3d")
+CAP = 600  # query capacity of the head under test: the fixture's 528 proposals fit, the p0/ sample's 1,024 do not
 
 
-def _build(fx, rngs_seed=0):
+def _build(fx, rngs_seed=0, max_queries=None):
     cfg = fx["meta"]["head_cfg"]
     enc = cfg["cross_transformer"]["encoder"]
     attn = enc["transformerlayers"]["attn_cfgs"][0]["deformable_attention"]
@@ -45,6 +50,7 @@ def _build(fx, rngs_seed=0):
         num_points=attn["num_points"],
         num_levels=attn["num_levels"],
         num_cams=cfg["cross_transformer"]["num_cams"],
+        max_queries=max_queries,
         rngs=nnx.Rngs(params=rngs_seed, dropout=rngs_seed + 1),
     )
 
@@ -73,7 +79,7 @@ def _concrete_rng(s: jax.ShapeDtypeStruct):
 def head(fx):
     """The fixture's head in eval mode, built abstractly and filled by a strict load (no initialiser runs: ~3x
     faster than building it); the only other state, the dropout RNG streams (unused in eval), made concrete."""
-    model = nnx.eval_shape(lambda: _build(fx))
+    model = nnx.eval_shape(lambda: _build(fx, max_queries=CAP))
     load_torch_state_dict(model, state_dict_from_fixture(fx))
     nnx.update(model, jax.tree.map(_concrete_rng, nnx.state(model, nnx.RngState)))
     model.eval()
@@ -197,6 +203,7 @@ def test_fallback_every_voxel_a_query(fx, result):
     """p0/: an all-zero proposal (sum < 2) makes every voxel a query; mlp_prior is not used."""
     feats, _ = result
     assert feats["is_query"][1].all()
+    assert not feats["capped"]  # 1,024 queries > CAP: the whole batch took the all-voxel path
     assert_close("p0/vox_feats", feats["vox_feats"][1], np.moveaxis(fx["p0/out/vox_feats"], 1, -1)[0], 1e-4, 1e-4)
 
 
@@ -220,6 +227,56 @@ def test_varying_proposals_do_not_recompile(fx, head, run, result):
     flat = feats["vox_feats"][1].reshape(-1, lss.shape[-1])
     assert_close("queries", flat[q], result[0]["seed"][-1, 1][q], 1e-5, 1e-5)
     assert_close("prior", flat[~q], feats["prior"][1][~q], 0, 0)
+
+
+def test_capped_equals_uncapped(fx, run, result):
+    """A batch within the capacity (the fixture + a sample with 300 of its proposals) runs the encoder on CAP slots:
+    sample 0's outputs and gradients equal the all-voxel run's (and torch's); sample 1 holds the per-slot encoder
+    output at its query voxels and mlp_prior elsewhere; other counts reuse the compiled program."""
+    context, depth, lss, proposal, cams = _inputs(fx)
+    n_compiled = run.jitted._cache_size()
+    idx = fx["mid/unmasked_idx"]
+    fewer = np.zeros(proposal.size, np.float32)
+    fewer[idx[:300]] = 1.0
+    fewer = jnp.asarray(fewer.reshape(proposal.shape))
+    loss_w = jnp.asarray(np.moveaxis(fx["in/loss_w"], 1, -1))
+    batch = _batch((context, depth, lss, proposal, cams), (context, depth, lss, fewer, cams))
+    feats, grads = jax.tree.map(np.asarray, run(*batch, jnp.concatenate([loss_w, jnp.zeros_like(loss_w)])))
+    assert run.jitted._cache_size() == n_compiled
+    assert feats["capped"]
+    ref_feats, ref_grads = result
+    assert_close("capped vox_feats", feats["vox_feats"][0], ref_feats["vox_feats"][0], 1e-5, 1e-5)
+    for layer in range(feats["seed"].shape[0]):
+        got, want = feats["seed"][layer, 0, idx], ref_feats["seed"][layer, 0, idx]
+        assert_close(f"capped layers.{layer}", got, want, 1e-5, 1e-5)
+    assert_close("capped vs torch", feats["vox_feats"][0], np.moveaxis(fx["out/vox_feats"], 1, -1)[0], 1e-4, 1e-4)
+    g_params, *g_inputs = grads
+    ref_params, *ref_inputs = ref_grads
+    for name, got, want in zip(("context", "depth", "lss_volume"), g_inputs, ref_inputs):
+        assert_close(f"capped grad/{name}", got[0], want[0], 1e-5, 1e-5)
+        assert not np.any(got[1]), name
+    for (path, got), (_, want) in zip(jax.tree.leaves_with_path(g_params), jax.tree.leaves_with_path(ref_params)):
+        scale = max(1.0, float(np.max(np.abs(want))))
+        assert_close(f"capped grad{jax.tree_util.keystr(path)}", got, want, 1e-5, 1e-5 * scale)
+    q = feats["is_query"][1]
+    assert int(q.sum()) == 300
+    flat = feats["vox_feats"][1].reshape(-1, lss.shape[-1])
+    assert_close("capped queries", flat[q], ref_feats["seed"][-1, 1][q], 1e-5, 1e-5)  # p0/: every slot a query
+    assert_close("capped prior", flat[~q], feats["prior"][1][~q], 0, 0)
+    assert not np.any(feats["seed"][:, 1][:, ~q])  # the capped path leaves 0 at non-query voxels
+
+
+def test_gather_query_slots():
+    is_query = jnp.asarray([[False, True, False, True, True], [True, False, False, False, False]])
+    index, valid = (np.asarray(a) for a in jax.jit(gather_query_slots, static_argnums=1)(is_query, 3))
+    np.testing.assert_array_equal(index, [[1, 3, 4], [0, 5, 5]])
+    np.testing.assert_array_equal(valid, [[True, True, True], [True, False, False]])
+    with pytest.raises(ValueError, match="is_query"):
+        gather_query_slots(is_query.astype(jnp.float32), 3)
+    with pytest.raises(ValueError, match="capacity"):
+        gather_query_slots(is_query, 0)
+    with pytest.raises(ValueError, match="max_queries"):
+        VoxFormerHeadCrossAttention(max_queries=0, rngs=nnx.Rngs(0))
 
 
 def test_bad_inputs(fx, head):

@@ -17,6 +17,18 @@ sampling never runs on garbage), and the output takes the encoder result at prop
 encoder has no self-attention), so a slot never influences another: the numbers at the query voxels are the
 per-sample torch numbers, and varying proposal counts never change a shape (no recompilation). The cost is the
 encoder running on all voxels instead of the proposal ones.
+
+Static query capacity (``max_queries = K``, opt-in; ``None`` keeps the all-voxel slots above): each sample's
+query voxels are gathered into ``K`` slots (:func:`~voxdet_jax.ops.voxformer.gather_query_slots`, in the voxel order; slots past the
+sample's count are padding, invisible, and dropped on the way back), the encoder runs on ``(B, K)`` queries --
+what torch computes, at the cost of the proposals rather than of every voxel -- and the results are scattered back
+into ``(B, X*Y*Z)``. If any sample of the batch has more than ``K`` query voxels (a sample on the ``sum < 2``
+fallback has ``X*Y*Z``), the whole batch takes the all-voxel path instead: ``lax.cond`` (``nnx.cond``) on the
+batch maximum, both branches compiled once, so the result is exact either way, no query is ever dropped and a
+varying count never recompiles. Under ``jax.vmap`` over the head a batched predicate turns the cond into a
+select that runs BOTH branches (JAX's documented ``lax.cond`` batching rule): call the head batched, not vmapped.
+Under sharding (``jit`` with a sharded batch) the predicate is a global reduction and the cond is one program for
+all devices, as JAX documents for ``lax.cond``.
 """
 
 from __future__ import annotations
@@ -31,7 +43,7 @@ from voxdet_jax.choices import FIDELITIES, check_choice
 from voxdet_jax.nn.dfa3d_attention import DeformCrossAttention_DFA3D, MSDeformableAttention3D_DFA3D
 from voxdet_jax.nn.layers import Frozen, LayerNorm, Linear, Sequential, relu
 from voxdet_jax.ops.lss import create_image_grid
-from voxdet_jax.ops.voxformer import point_sampling, voxel_indices
+from voxdet_jax.ops.voxformer import gather_query_slots, point_sampling, voxel_indices
 
 __all__ = [
     "FFN",
@@ -210,6 +222,63 @@ class PerceptionTransformer_DFA3D(nnx.Module):
         return self.encoder(query, value, dpt, reference_points_cam, bev_mask, ((H, W),), return_intermediate)
 
 
+def _encode_all(transformer, queries, context, depth, points, visible, is_query, return_intermediate):
+    """The encoder on every voxel slot; non-query slots are masked out of the attention like invisible queries."""
+    bev_mask = visible & is_query[:, None, :]
+    return transformer(queries, context, depth, points, bev_mask, return_intermediate)  # f32 points
+
+
+def _encode_capped(transformer, capacity, queries, context, depth, points, visible, is_query, return_intermediate):
+    """The encoder on the first ``capacity`` query voxels of each sample, scattered back into ``(B, Q, E)`` (0 at
+    the other voxels; with ``return_intermediate`` ``(num_layers, B, Q, E)``)."""
+    B, Q, E = queries.shape
+    index, valid = gather_query_slots(is_query, capacity)
+    take = jnp.minimum(index, Q - 1)  # padding slots read a real voxel (finite numbers) and are masked out
+    q_k = jnp.take_along_axis(queries, take[..., None], axis=1)
+    points_k = jnp.take_along_axis(points, take[:, None, :, None], axis=2)
+    bev_mask = jnp.take_along_axis(visible, take[:, None, :], axis=2) & valid[:, None, :]
+    seed_k = transformer(q_k, context, depth, points_k, bev_mask, return_intermediate)
+    rows = jnp.arange(B)[:, None]
+    if return_intermediate:
+        seed = jnp.zeros((seed_k.shape[0], B, Q, E), seed_k.dtype)
+        return seed.at[:, rows, index].set(seed_k, mode="drop")
+    return jnp.zeros((B, Q, E), seed_k.dtype).at[rows, index].set(seed_k, mode="drop")
+
+
+def _cond_encode(transformer, capped, capacity, args, return_intermediate):
+    """``lax.cond(capped, _encode_capped, _encode_all)`` with the transformer's state threaded through.
+
+    The only state the encoder changes is its dropout RNG streams (train mode); they go through the cond and are
+    written back (both branches call every dropout once, so the states have one structure). In eval mode nothing
+    is written back. (``nnx.cond`` writes every variable back, which fails for a module merged inside a
+    ``jax.grad`` of a ``jax.jit``: "Cannot mutate RngCount from a different trace level".)
+    """
+    graphdef, rng_state, rest = nnx.split(transformer, nnx.RngState, ...)
+    training = any(
+        isinstance(m, nnx.Dropout) and not m.deterministic and m.rate > 0 for _, m in nnx.iter_graph(transformer)
+    )
+
+    def branch(fn):
+        def run(rng_state, rest, *a):
+            t = nnx.merge(graphdef, rng_state, rest)
+            out = fn(t, *a)
+            return out, nnx.state(t, nnx.RngState)
+
+        return run
+
+    seed, new_rng = jax.lax.cond(
+        capped,
+        branch(lambda t, *a: _encode_capped(t, capacity, *a, return_intermediate)),
+        branch(lambda t, *a: _encode_all(t, *a, return_intermediate)),
+        rng_state,
+        rest,
+        *args,
+    )
+    if training:
+        nnx.update(transformer, new_rng)
+    return seed
+
+
 class VoxFormerHeadCrossAttention(nnx.Module):
     """The camera model's ``VoxFormer_head``: LSS volume + proposal + image features -> voxel features.
 
@@ -224,6 +293,10 @@ class VoxFormerHeadCrossAttention(nnx.Module):
       fidelity: ``"official"`` (released visibility mask with the view bug) or ``"paper"``; see
         :func:`~voxdet_jax.ops.voxformer.point_sampling`.
       dropout: attention-output and FFN dropout (0.1, train mode only).
+      max_queries: static query capacity ``K`` per sample (see the module docstring), or ``None`` (default): every
+        voxel is a query slot. A batch whose samples all have at most ``K`` query voxels runs the encoder on
+        ``K`` slots per sample; otherwise the all-voxel path runs. Exact either way. ``K >= X*Y*Z`` is the same
+        as ``None``. The released size with ~10 % proposals: ``K = 32768`` of 262,144 voxels.
 
     Buffers (:class:`~voxdet_jax.nn.layers.Frozen`, torch ``register_buffer``; in the state dict, not parameters):
     ``vox_coords (X*Y*Z, 4)`` int32 (int64 in torch), ``ref_3d (X*Y*Z, 3)``, ``image_grid (1, H_img, W_img, 2)``
@@ -253,9 +326,14 @@ class VoxFormerHeadCrossAttention(nnx.Module):
         d_bound: Sequence[float] = (2.0, 58.0),
         fidelity: str = "official",
         dropout: float = 0.1,
+        max_queries: int | None = None,
         rngs: nnx.Rngs,
     ):
         check_choice("fidelity", fidelity, FIDELITIES)
+        if max_queries is not None and (
+            isinstance(max_queries, bool) or not isinstance(max_queries, int) or max_queries < 1
+        ):
+            raise ValueError(f"max_queries must be a positive int or None, got {max_queries!r}")
         if len(pc_range) != 6:
             raise ValueError(f"pc_range must have 6 values, got {tuple(pc_range)}")
         self.volume_shape = tuple(int(s) for s in volume_shape)
@@ -265,6 +343,8 @@ class VoxFormerHeadCrossAttention(nnx.Module):
         self.embed_dims = embed_dims
         self.num_cams = num_cams
         self.fidelity = fidelity
+        n_voxels = self.volume_shape[0] * self.volume_shape[1] * self.volume_shape[2]
+        self.max_queries = None if max_queries is None or max_queries >= n_voxels else int(max_queries)
         vox_coords, ref_3d = voxel_indices(self.volume_shape)
         self.image_grid = Frozen(jnp.asarray(create_image_grid(self.input_size))[None])
         self.vox_coords = Frozen(jnp.asarray(vox_coords))
@@ -327,9 +407,10 @@ class VoxFormerHeadCrossAttention(nnx.Module):
         Returns a dict: ``vox_feats (B, X, Y, Z, E)`` (the output); ``queries (B, X*Y*Z, E)`` (``mlp_lss`` of
         the volume, torch ``mid/mlp_lss:out``); ``is_query (B, X*Y*Z)`` bool (the proposal voxels after the
         fallback); ``reference_points_cam (B, N, X*Y*Z, 3)`` and ``visible (B, N, X*Y*Z)`` (point_sampling of
-        every voxel); ``seed (B, X*Y*Z, E)`` (the encoder output, meaningful at query voxels; with
-        ``return_intermediate`` ``(num_layers, B, X*Y*Z, E)``, every layer's); ``prior (B, X*Y*Z, E)``
-        (``mlp_prior(queries)``, used at the other voxels).
+        every voxel); ``seed (B, X*Y*Z, E)`` (the encoder output, meaningful at query voxels only: elsewhere the
+        all-voxel path leaves a non-query slot's output, the capped path 0; with ``return_intermediate``
+        ``(num_layers, B, X*Y*Z, E)``, every layer's); ``prior (B, X*Y*Z, E)`` (``mlp_prior(queries)``, used at
+        the other voxels); ``capped ()`` bool (whether the encoder ran on the ``max_queries`` slots).
 
         torch counterpart: ``VoxFormerHeadCrossAttention.forward`` called once per sample by ``VoxDet``.
         """
@@ -363,8 +444,15 @@ class VoxFormerHeadCrossAttention(nnx.Module):
         )  # first: it validates the camera parameters
         queries = self.mlp_lss(lss_volume.reshape(B, X * Y * Z, E))
         is_query = self.query_mask(proposal)
-        bev_mask = visible & is_query[:, None, :]
-        seed = self.cross_transformer(queries, context, depth, points, bev_mask, return_intermediate)  # f32 points
+        args = (queries, context, depth, points, visible, is_query)
+        ri = return_intermediate
+        if self.max_queries is None:
+            capped = jnp.asarray(False)
+            seed = _encode_all(self.cross_transformer, *args, ri)
+        else:
+            K = self.max_queries
+            capped = jnp.max(jnp.sum(is_query, axis=-1)) <= K
+            seed = _cond_encode(self.cross_transformer, capped, K, args, ri)
         prior = self.mlp_prior(queries)
         out = jnp.where(is_query[..., None], seed[-1] if return_intermediate else seed, prior)
         return {
@@ -375,4 +463,5 @@ class VoxFormerHeadCrossAttention(nnx.Module):
             "visible": visible,
             "seed": seed,
             "prior": prior,
+            "capped": capped,
         }

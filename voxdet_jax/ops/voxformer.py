@@ -4,7 +4,8 @@ torch counterparts (official VoxDet, spec ``official_voxdet.md`` section 2.6; fi
 ``torch_official_camera/voxformer_head.npz``, README behaviours 1 and 3):
 
 * :func:`voxel_indices` -- ``VoxFormerHeadCrossAttention.get_voxel_indices`` (buffers ``vox_coords``, ``ref_3d``);
-* :func:`point_sampling` -- ``VoxFormerEncoder_DFA3D.point_sampling``.
+* :func:`point_sampling` -- ``VoxFormerEncoder_DFA3D.point_sampling``;
+* :func:`gather_query_slots` -- the proposal gather ``unmasked_idx`` of the head's forward, into a static capacity.
 
 Voxel order everywhere is the official flat order ``x * Y * Z + y * Z + z`` (a C-order reshape of a channel-last
 ``(X, Y, Z, C)`` volume to ``(X * Y * Z, C)``).
@@ -28,7 +29,7 @@ import numpy as np
 from voxdet_jax.choices import FIDELITIES, check_choice
 from voxdet_jax.ops.lss import check_camera_params
 
-__all__ = ["EPS", "point_sampling", "voxel_indices"]
+__all__ = ["EPS", "gather_query_slots", "point_sampling", "voxel_indices"]
 
 EPS = 1e-5
 """``eps`` of ``point_sampling``: the depth clamp of the perspective divide and the margin of the mask tests."""
@@ -137,3 +138,21 @@ def point_sampling(
     chex.assert_shape(points, (B, N, Q, 3))
     chex.assert_shape(mask, (B, N, Q))
     return points, mask
+
+
+def gather_query_slots(is_query: jax.Array, capacity: int) -> tuple[jax.Array, jax.Array]:
+    """The first ``capacity`` query voxels of each sample, in the voxel order, as gather / scatter indices.
+
+    ``is_query (B, Q)`` bool -> ``(index (B, K) int32, valid (B, K) bool)``: ``index[b, k]`` is the k-th query voxel
+    of sample ``b`` for ``k < count_b`` and ``Q`` (out of range: a scatter with ``mode="drop"`` ignores it; clip
+    it for gathering) for the padding slots, ``valid = k < count_b``. A sample with more than ``K`` queries keeps
+    its first ``K`` (the caller checks the counts). No torch counterpart: the official head gathers a list of
+    varying length (``unmasked_idx``, spec section 2.6).
+    """
+    if is_query.ndim != 2 or is_query.dtype != jnp.bool_:
+        raise ValueError(f"is_query must be a (B, Q) bool array, got {is_query.dtype} {tuple(is_query.shape)}")
+    if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+        raise ValueError(f"capacity must be a positive int, got {capacity!r}")
+    q = is_query.shape[1]
+    index = jax.vmap(lambda m: jnp.nonzero(m, size=capacity, fill_value=q)[0])(is_query).astype(jnp.int32)
+    return index, index < q
