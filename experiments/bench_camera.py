@@ -28,7 +28,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-PARTS = ("na", "dfa3d", "lss", "model")
+PARTS = ("na", "dfa3d", "lss", "voxformer", "model")
 HERE = Path(__file__).resolve().parent
 
 
