@@ -1,7 +1,8 @@
 """The VoxFormer head: all-voxel query slots vs the static query capacity (``max_queries``) vs torch on proposals.
 
 Part ``voxformer`` of ``experiments/bench_camera.py`` (``cases(quick)``); runnable alone:
-``python experiments/_bench_camera_voxformer.py [--quick] [--volume X Y Z] [--skip-all]``.
+``python experiments/_bench_camera_voxformer.py [--quick] [--volume X Y Z] [--layers N] [--cases fwd,fwdbwd]
+[--skip-all]``.
 
 Released width (spec section 2.6): embed 128, 3 encoder layers, 8 heads, 8 points, one value map 48x160 (input
 384x1280), 112 depth bins, the released ``pc_range``. Released volume 128x128x16 = 262,144 voxels with a
@@ -231,34 +232,36 @@ def run_jax(case, head, x, repeats):
 
     graphdef, params, rest = nnx.split(head, nnx.Param, ...)
     args = [jnp.asarray(x[k]) for k in ("context", "depth", "lss")]
-    proposal = jnp.asarray(x["proposal"])
-    cams = tuple(jnp.asarray(c) for c in x["cams"])
-    cot = jnp.asarray(x["cot"])
+    data = (jnp.asarray(x["proposal"]), tuple(jnp.asarray(c) for c in x["cams"]), jnp.asarray(x["cot"]))
 
-    def forward(params, context, depth, lss):
+    def forward(params, context, depth, lss, proposal, cams):
         f = nnx.merge(graphdef, params, rest).features(context, depth, lss, proposal, cams)
         return f["vox_feats"], f["capped"]
 
     if case == "fwd":
-        fn_ = forward
+
+        def fn_(params, context, depth, lss, data):
+            return forward(params, context, depth, lss, *data[:2])
     else:
 
-        def fn_(params, context, depth, lss):
+        def fn_(params, context, depth, lss, data):
+            proposal, cams, cot = data
+
             def loss(*a):
-                out, capped = forward(*a)
+                out, capped = forward(*a, proposal, cams)
                 return jnp.sum(out * cot), (out, capped)
 
-            (_, aux), grads = jax.value_and_grad(loss, argnums=(0, 1, 2, 3), has_aux=True)(params, *args)
+            (_, aux), grads = jax.value_and_grad(loss, argnums=(0, 1, 2, 3), has_aux=True)(params, context, depth, lss)
             return aux, grads
 
     t0 = time.perf_counter()
-    compiled = jax.jit(fn_).lower(params, *args).compile()
+    compiled = jax.jit(fn_).lower(params, *args, data).compile()  # the proposal is data, not a constant
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     result = {}
 
     def fn():
-        result["out"] = jax.block_until_ready(compiled(params, *args))
+        result["out"] = jax.block_until_ready(compiled(params, *args, data))
 
     res = measure(fn, repeats)
     res["compile_s"] = round(compile_s, 1)
@@ -270,7 +273,12 @@ def run_jax(case, head, x, repeats):
 
 
 def cases(
-    quick: bool, volume=None, repeats: int = 3, skip_all: bool = False, layers: int | None = None
+    quick: bool,
+    volume=None,
+    repeats: int = 3,
+    skip_all: bool = False,
+    layers: int | None = None,
+    which: tuple[str, ...] = CASES,
 ) -> Iterator[dict]:
     """JSON-able records: per case (fwd, fwdbwd) torch, jax_all, jax_capped (with ratios)."""
     volume = tuple(volume or (QUICK_VOLUME if quick else RELEASED_VOLUME))
@@ -294,7 +302,7 @@ def cases(
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         **shape,
     }
-    for case in CASES:
+    for case in which:
         ref, ref_out, recs = None, None, {}
         for impl in ("torch", "jax_all", "jax_capped"):
             if impl == "jax_all" and skip_all:
@@ -324,12 +332,16 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--volume", type=int, nargs=3, default=None, metavar=("X", "Y", "Z"))
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {','.join(CASES)}")
     ap.add_argument("--layers", type=int, default=None, help="encoder layers (default 3; --quick: 1)")
     ap.add_argument("--skip-all", action="store_true", help="skip the all-voxel path (slow at the released size)")
     args = ap.parse_args(argv)
     if args.repeats < 3:
         ap.error("--repeats must be >= 3")
-    for rec in cases(args.quick, args.volume, args.repeats, args.skip_all, args.layers):
+    which = tuple(c for c in args.cases.split(",") if c)
+    if not which or set(which) - set(CASES):
+        ap.error(f"--cases must be a subset of {','.join(CASES)}, got {args.cases!r}")
+    for rec in cases(args.quick, args.volume, args.repeats, args.skip_all, args.layers, which):
         print(json.dumps(rec), flush=True)
     return 0
 

@@ -28,7 +28,8 @@ batch maximum, both branches compiled once, so the result is exact either way, n
 varying count never recompiles. Under ``jax.vmap`` over the head a batched predicate turns the cond into a
 select that runs BOTH branches (JAX's documented ``lax.cond`` batching rule): call the head batched, not vmapped.
 Under sharding (``jit`` with a sharded batch) the predicate is a global reduction and the cond is one program for
-all devices, as JAX documents for ``lax.cond``.
+all devices, as JAX documents for ``lax.cond``. In train mode the dropout masks are drawn per slot, so the two
+paths draw different (identically distributed) masks; in eval mode they agree to float rounding.
 """
 
 from __future__ import annotations
@@ -248,6 +249,11 @@ def _encode_capped(transformer, capacity, queries, context, depth, points, visib
 def _cond_encode(transformer, capped, capacity, args, return_intermediate):
     """``lax.cond(capped, _encode_capped, _encode_all)`` with the transformer's state threaded through.
 
+    Memory: differentiated, a ``lax.cond`` keeps the residuals of BOTH branches (the untaken one's as zeros), so
+    the all-voxel branch is rematerialised (``jax.checkpoint``: it saves only its inputs and recomputes its forward
+    in the backward pass). The capped branch, the common one, keeps its K-slot residuals and runs at full speed;
+    the fallback costs one extra encoder forward over ``max_queries=None`` in training, with the same peak.
+
     The only state the encoder changes is its dropout RNG streams (train mode); they go through the cond and are
     written back (both branches call every dropout once, so the states have one structure). In eval mode nothing
     is written back. (``nnx.cond`` writes every variable back, which fails for a module merged inside a
@@ -269,7 +275,7 @@ def _cond_encode(transformer, capped, capacity, args, return_intermediate):
     seed, new_rng = jax.lax.cond(
         capped,
         branch(lambda t, *a: _encode_capped(t, capacity, *a, return_intermediate)),
-        branch(lambda t, *a: _encode_all(t, *a, return_intermediate)),
+        jax.checkpoint(branch(lambda t, *a: _encode_all(t, *a, return_intermediate))),
         rng_state,
         rest,
         *args,
