@@ -30,7 +30,10 @@ Measurement: medians of ``repeats`` (>= 3) wall-clock runs after one warm-up (co
 first, then JAX). Memory: ``peak_rss_mb`` = peak RSS (sampled every 1 ms) during the timed runs minus the RSS just
 before them (allocator-dependent: a lower bound for buffers reused between runs); for JAX also ``xla_temp_mb`` =
 ``compiled.memory_analysis().temp_size_in_bytes`` (XLA's peak of intermediates, inputs/outputs excluded) and
-``compile_s`` (lower + compile; the capped head compiles both branches of its cond). ``ratio`` = JAX / torch wall median; ``speedup_vs_all`` = jax_all / jax_capped.
+``compile_s`` (lower + compile; the capped head compiles both branches of its cond). XLA's buffer assignment is
+static, so the capped head's ``xla_temp_mb`` covers its all-voxel fallback branch too (a reservation: on CPU the
+pages the capped branch never touches stay out of the RSS, so ``peak_rss_mb`` is the figure to compare; on GPU the
+reservation is real device memory). ``ratio`` = JAX / torch wall median; ``speedup_vs_all`` = jax_all / jax_capped.
 """
 
 from __future__ import annotations
