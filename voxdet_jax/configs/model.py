@@ -221,6 +221,9 @@ class VoxDetCameraConfig(OccupancyConfig):
       aspp_dropout: the depth net's ASPP ``Dropout`` rate (0.5); voxformer_dropout: the VoxFormer layers'
         attention-output and FFN dropout (0.1). Train mode only; 0 makes training deterministic (the official
         fixtures' setting).
+      voxformer_max_queries: the VoxFormer head's static query capacity per sample (``max_queries`` of
+        :class:`voxdet_jax.nn.voxformer.VoxFormerHeadCrossAttention`: less memory, the all-voxel path as the
+        fallback when a sample has more proposal voxels), or ``None`` (every voxel is a query slot).
       visibility_mask: the VoxFormer encoder's visibility mask, ``"official"`` (the released view bug: the depth
         test on the normalised depth, spec §2.6) or ``"paper"`` (depth > 1e-5 m).
 
@@ -244,6 +247,7 @@ class VoxDetCameraConfig(OccupancyConfig):
     voxformer_points: int = 8
     aspp_dropout: float = 0.5
     voxformer_dropout: float = 0.1
+    voxformer_max_queries: int | None = None
     visibility_mask: str = "official"
 
     def __post_init__(self):
@@ -276,6 +280,8 @@ class VoxDetCameraConfig(OccupancyConfig):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
         check_choice("visibility_mask", self.visibility_mask, FIDELITIES)
+        if self.voxformer_max_queries is not None and self.voxformer_max_queries < 1:
+            raise ValueError(f"voxformer_max_queries must be None or >= 1, got {self.voxformer_max_queries}")
         if self.depth_agg_channels % 2:
             raise ValueError(
                 f"depth_agg_channels must be even (GroupNorm(2) in its U-Net), got {self.depth_agg_channels}"

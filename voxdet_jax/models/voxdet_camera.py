@@ -119,6 +119,7 @@ class VoxDetCamera(OccupancyDetector):
             num_cams=1,
             fidelity=cfg.visibility_mask,
             dropout=cfg.voxformer_dropout,
+            max_queries=cfg.voxformer_max_queries,
             rngs=rngs,
         )
         self._build_occupancy(cfg, occ_encoder_layers=cfg.occ_encoder_layers, rngs=rngs)
