@@ -17,8 +17,8 @@ Cases: ``quick=True``: ``tiny_camera_synthetic`` (96x320 images, 7.6M parameters
 smoke test; its compile alone is ~30 s on the 2-core CPU). ``quick=False`` adds the tiny train step at batch 2 (the
 depth net's BatchNorm1d on the camera vector needs two samples in training, as in torch), the
 ``voxdet_c_semantickitti`` eval forward at batch 1 (384x1280, 52.8M parameters), and its train step at batch 2
-only when ``VOXDET_BENCH_FULL_TRAIN=1`` (its 112-bin 3-D depth aggregation at 48x160 needs tens of GiB: a GPU/TPU
-job, not a 2-core CPU one).
+only when ``VOXDET_BENCH_FULL_TRAIN=1``. A case whose XLA buffers (``memory_analysis``) exceed 90 % of the
+available memory is compiled but not run; its record says ``not_run`` with the figures.
 
 Measured 2026-12-18 on the shared 2-core CPU (load ~4, so upper bounds): tiny eval compile 30.5 s, step 1.0 s,
 XLA temp 29 MiB, peak RSS 1.3 GiB; tiny train (batch 2) compile 122 s, step 12.8 s, XLA temp 475 MiB, peak RSS
@@ -123,6 +123,19 @@ def _case(name: str, cfg, mode: str, batch: int, repeats: int) -> dict:
     compiled = jitted.lower(*args).compile()
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
+    record = {"name": name, "mode": mode, "batch": batch, "compile_s": round(compile_s, 2)}
+    if mem is not None:
+        import psutil
+
+        need = mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes
+        available = psutil.virtual_memory().available
+        if need > 0.9 * available:  # running it would swap or be killed: say so instead of guessing
+            record.update(
+                not_run=f"needs {_mib(need)} MiB of XLA buffers, {_mib(available)} MiB available",
+                temp_mib=_mib(mem.temp_size_in_bytes),
+                params=int(count_params(model)),
+            )
+            return record
     step_ms = _time(compiled, args, repeats)
     return {
         "name": name,

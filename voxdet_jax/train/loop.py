@@ -80,7 +80,7 @@ def build_run(cfg: ExperimentConfig, devices=None, *, abstract: bool = False) ->
     else:
         model = build_model(cfg.model, seed=cfg.train.seed)
     tx = make_tx(cfg)
-    defs, state = create_train_state(model, tx)
+    defs, state = create_train_state(model, tx, abstract=abstract)
     shardings = state_shardings(state, mesh)
     state = ckpt_lib.abstract_like(state, shardings) if abstract else jax.device_put(state, shardings)
     step_cfg = step_config(cfg)

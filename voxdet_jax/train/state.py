@@ -47,13 +47,20 @@ def split_model(model: nnx.Module) -> tuple[ModelDefs, Any, Any, Any]:
     return ModelDefs(gdef_train, gdef_eval), params, batch_stats, other
 
 
-def create_train_state(model: nnx.Module, tx: optax.GradientTransformation) -> tuple[ModelDefs, TrainState]:
-    """Split ``model`` and initialise the optimiser on its parameters."""
+def create_train_state(
+    model: nnx.Module, tx: optax.GradientTransformation, *, abstract: bool = False
+) -> tuple[ModelDefs, TrainState]:
+    """Split ``model`` and initialise the optimiser on its parameters.
+
+    ``abstract``: ``model`` comes from ``nnx.eval_shape`` and the optimiser state is only shaped
+    (``jax.eval_shape(tx.init, params)``): no array is allocated and nothing is compiled (an eager ``tx.init`` on
+    abstract parameters compiles one ``zeros`` program per distinct leaf shape).
+    """
     defs, params, batch_stats, other = split_model(model)
     state = TrainState(
-        step=jnp.zeros((), jnp.int32),
+        step=jax.ShapeDtypeStruct((), jnp.int32) if abstract else jnp.zeros((), jnp.int32),
         params=params,
-        opt_state=tx.init(params),
+        opt_state=jax.eval_shape(tx.init, params) if abstract else tx.init(params),
         batch_stats=batch_stats,
         other=other,
     )
