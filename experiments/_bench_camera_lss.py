@@ -30,11 +30,11 @@ from __future__ import annotations
 import ctypes
 import functools
 import resource
-import threading
 import time
 from collections.abc import Iterator
 
 import numpy as np
+from bench_ops import RssSampler  # noqa: E402  (experiments/ is on sys.path: the shared RSS sampler)
 
 # KITTI odometry sequence 00: P2 and Tr (velodyne -> cam0), as calib.txt gives them
 P2_SEQ00 = [[718.856, 0.0, 607.1928, 45.38225], [0.0, 718.856, 185.2157, -0.1130887], [0.0, 0.0, 1.0, 0.003779761]]
@@ -47,34 +47,6 @@ IMAGE_WH = (1241, 376)
 
 RELEASED = {"D_step": 0.5, "input_size": (384, 1280), "C": 128, "voxel": 0.4}
 QUICK = {"D_step": 2.0, "input_size": (192, 640), "C": 32, "voxel": 1.6}
-
-
-class RssSampler:
-    """Samples this process's RSS every ``interval`` seconds in a thread; ``peak`` in bytes."""
-
-    def __init__(self, interval: float = 0.001):
-        import psutil
-
-        self._proc = psutil.Process()
-        self.interval = interval
-        self.base = self._proc.memory_info().rss
-        self.peak = self.base
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self._stop.is_set():
-            self.peak = max(self.peak, self._proc.memory_info().rss)
-            time.sleep(self.interval)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        self.peak = max(self.peak, self._proc.memory_info().rss)
 
 
 def _malloc_trim() -> None:
