@@ -47,6 +47,16 @@ def _kaiming_normal_fan_out(key, shape, fan_out, dtype=jnp.float32):
 # convolutions
 
 
+def _checked_weight(layer, x: jax.Array) -> jax.Array:
+    """A conv layer's weight in ``x``'s dtype, after checking ``x`` is ``(B, *spatial, in_channels)``."""
+    if x.ndim != layer.ndim + 2 or x.shape[-1] != layer.in_channels:
+        raise ValueError(
+            f"{type(layer).__name__} expects x of shape (B, {layer.ndim} spatial dims, {layer.in_channels}), "
+            f"got {x.shape}"
+        )
+    return layer.weight[...].astype(x.dtype)
+
+
 class Conv(nnx.Module):
     """N-d convolution, channel-last, torch ``nn.ConvNd`` semantics (zero padding, groups, dilation).
 
@@ -114,12 +124,7 @@ class Conv(nnx.Module):
         self.bias = nnx.Param(bias) if use_bias else None
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        if x.ndim != self.ndim + 2 or x.shape[-1] != self.in_channels:
-            raise ValueError(
-                f"{type(self).__name__} expects x of shape (B, {self.ndim} spatial dims, {self.in_channels}), "
-                f"got {x.shape}"
-            )
-        w = self.weight[...].astype(x.dtype)
+        w = _checked_weight(self, x)
         y = conv(
             x, w, stride=self.stride, padding=self.padding, dilation=self.dilation, groups=self.groups, impl=self.impl
         )
@@ -190,12 +195,7 @@ class ConvTranspose(nnx.Module):
         self.bias = nnx.Param(_torch_default_uniform(rngs.params(), (out_channels,), fan_in)) if use_bias else None
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        if x.ndim != self.ndim + 2 or x.shape[-1] != self.in_channels:
-            raise ValueError(
-                f"{type(self).__name__} expects x of shape (B, {self.ndim} spatial dims, {self.in_channels}), "
-                f"got {x.shape}"
-            )
-        w = self.weight[...].astype(x.dtype)
+        w = _checked_weight(self, x)
         y = conv_transpose(
             x, w, stride=self.stride, padding=self.padding, output_padding=self.output_padding, impl=self.impl
         )
