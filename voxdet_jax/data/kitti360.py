@@ -7,6 +7,7 @@ Layout::
     ROOT/data_2d_raw/2013_05_28_drive_00XX_sync/voxels/NNNNNN.bin|.label|.invalid  (no .occluded)
     ROOT/data_3d_raw/2013_05_28_drive_00XX_sync/velodyne_points/data/NNNNNNNNNN.bin  (float32 N x 4)
     LABELS/2013_05_28_drive_00XX_sync/NNNNNN_1_1.npy     preprocessed targets (0..18 / 255)
+    DEPTH/sequences/2013_05_28_drive_00XX_sync/NNNNNN.npy  stereo depth, float32 (376, 1408) (DEPTH = ROOT/depth)
 
 Same 256 x 256 x 32 grid, 0.2 m, origin (0, -25.6, -2) as SemanticKITTI; every 5th frame; the frame list is the
 glob of ``voxels/*.bin``. Classes: :data:`voxdet_jax.data.labels.KITTI360` (19, 0 = empty).
@@ -200,6 +201,12 @@ class Kitti360Layout:
         return (
             self.root / "data_2d_raw" / drive_name(drive) / f"image_0{camera}" / "data_rect" / f"{int(frame):06d}.png"
         )
+
+    def stereo_depth_path(self, drive: int | str, frame: str | int, root: str | os.PathLike | None = None) -> Path:
+        """``DEPTH/sequences/<drive>/NNNNNN.npy``, the stereo depth map (official ``stereo_depth_root``; default
+        ``DEPTH = ROOT/depth``)."""
+        base = self.root / "depth" if root is None else Path(root)
+        return base / "sequences" / drive_name(drive) / f"{int(frame):06d}.npy"
 
     def velodyne_path(self, drive: int | str, frame: str | int) -> Path:
         return self.root / "data_3d_raw" / drive_name(drive) / "velodyne_points" / "data" / f"{int(frame):010d}.bin"

@@ -17,6 +17,27 @@ key             shape / dtype             meaning
 ``frame_id``    ``(B,)`` int32            frame number (the record index for generated records)
 ==============  ========================  =============================================================
 
+Camera batches (``config.camera_input_size = (H, W)`` set; spec §2.1) hold no ``points`` / ``grid_ind`` /
+``point_mask``; instead (``N = 1`` camera, :func:`voxdet_jax.data.camera.camera_inputs`):
+
+================  ==========================  ===========================================================
+key               shape / dtype               meaning
+================  ==========================  ===========================================================
+``img``           ``(B, H, W, 3)`` float32    the left image resized / cropped to ``(H, W)``, ImageNet-normalised
+                                              (ColorJitter first with ``config.color_jitter``)
+``rots``          ``(B, 1, 3, 3)`` float32    camera -> lidar rotation (``inverse(Tr)[:3, :3]``)
+``trans``         ``(B, 1, 3)`` float32       camera -> lidar translation (``inverse(Tr)[:3, 3]``)
+``intrins``       ``(B, 1, 4, 4)`` float32    ``P2`` (4x4)
+``post_rots``     ``(B, 1, 3, 3)`` float32    ``diag(r, r, 1)``, ``r`` the resize factor
+``post_trans``    ``(B, 1, 3)`` float32       ``(-crop_w, -crop_h, 0)``
+``bda``           ``(B, 4, 4)`` float32       identity (no BEV augmentation)
+``stereo_depth``  ``(B, H, W)`` float32       stereo depth through the same resize / crop, metres (0 = none)
+``gt_depths``     ``(B, H, W)`` float32       (``config.depth_targets``) sparse LiDAR depth, 0 = no point
+``gt_semantics``  ``(B, H, W)`` uint8         (``config.depth_targets``) the point's learning id, 255 = none
+================  ==========================  ===========================================================
+
+plus ``labels`` (and ``labels_full``), ``index``, ``sequence``, ``frame_id`` as above.
+
 With ``config.keep_full_labels`` and ``label_downsample = f > 1`` the batches also hold ``labels_full``
 ``(B, fX, fY, fZ)`` uint8: the source labels before downsampling (the dataset's grid, what benchmark scores are
 taken on).
@@ -31,13 +52,20 @@ workers):
   targets from ``voxels/*.label|.invalid`` (or a :mod:`voxdet_jax.data.cache` label cache), points from
   ``velodyne/*.bin``.
 * :class:`Kitti360Source` - an SSCBench-KITTI-360 tree (raw voxel files or the preprocessed ``_1_1.npy``).
+* :class:`SemanticKittiCameraSource` / :class:`Kitti360CameraSource` - the same records plus the raw camera frame
+  (``image``, ``stereo_depth_raw``, ``P2``, ``Tr``; :mod:`voxdet_jax.data.camera`), with ``point_labels`` when
+  the points are read for the depth-pretraining targets.
 * :class:`GeneratorSource` - any picklable callable ``index -> dict(labels=(X,Y,Z) uint8, points=(N,4) float32)``
   (or an object with ``.labels`` / ``.points``, e.g. ``voxdet_jax.data.synthetic.generate_scene``'s result);
-  :func:`synthetic_source` wraps ``generate_scene(seed + index, ...)``.
+  :func:`synthetic_source` wraps ``generate_scene(seed + index, ...)``. The raw camera fields
+  (:data:`CAMERA_RECORD_KEYS`) a generator returns are kept.
 
 Transforms (pure NumPy, in workers): label downsampling (LMSCNet rule, small presets), LiDAR preprocessing to a
 fixed P (grain ``RandomMap``: the sampling rng is derived by grain from the seed and the record, so each record's
-content is deterministic and independent of worker count; batch composition does depend on ``worker_count``).
+content is deterministic and independent of worker count; batch composition does depend on ``worker_count``);
+with a camera config instead of the LiDAR preprocessing the camera transform (a ``RandomMap`` too: the colour
+jitter is drawn from grain's per-record rng, so it is reproducible and resumes with the iterator state) and,
+with ``depth_targets``, the LiDAR-projected depth / semantic maps.
 
 Worker processes (``worker_count > 0``) exit as soon as the process that started them is gone, however it ended
 (``kill -9`` included): grain's workers otherwise wait for a stop event that a killed parent never sets.
@@ -63,19 +91,43 @@ import grain
 import numpy as np
 
 from voxdet_jax.choices import NONFINITE_POINTS, check_choice
+from voxdet_jax.data import camera as _camera
 from voxdet_jax.data import labels as _labels
 from voxdet_jax.data.lidar import downsample_labels, grid_geometry, mirror_y, preprocess_points
-from voxdet_jax.data.semantickitti import GRID_SHAPE, POINT_CLOUD_RANGE, SemanticKittiLayout
+from voxdet_jax.data.semantickitti import (
+    GRID_SHAPE,
+    POINT_CLOUD_RANGE,
+    SemanticKittiLayout,
+    finite_points,
+    read_point_labels,
+    read_points,
+)
 
 BATCH_KEYS: tuple[str, ...] = ("points", "grid_ind", "point_mask", "labels", "index", "sequence", "frame_id")
-"""Keys of every batch."""
+"""Keys of every LiDAR batch."""
+
+CAMERA_BATCH_KEYS: tuple[str, ...] = (
+    "img", "rots", "trans", "intrins", "post_rots", "post_trans", "bda", "stereo_depth",
+    "labels", "index", "sequence", "frame_id",
+)  # fmt: skip
+"""Keys of every camera batch (``PipelineConfig.camera_input_size`` set)."""
+DEPTH_TARGET_KEYS: tuple[str, ...] = ("gt_depths", "gt_semantics")
+"""Added to camera batches by ``PipelineConfig.depth_targets``."""
+
+CAMERA_FRAME_KEYS: tuple[str, ...] = ("image", "stereo_depth_raw", "P2", "Tr")
+"""The raw camera frame a camera record carries (COMMON interface; :func:`voxdet_jax.data.camera.camera_inputs`)."""
+CAMERA_RECORD_KEYS: tuple[str, ...] = (*CAMERA_FRAME_KEYS, "point_labels")
+"""Record fields besides labels / points that sources keep for the camera transform."""
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # Sources
 
 
-def _record(labels: np.ndarray, points: np.ndarray | None, *, index: int, sequence: int, frame_id: int) -> dict:
+def _record(
+    labels: np.ndarray, points: np.ndarray | None, *, index: int, sequence: int, frame_id: int,
+    camera: dict | None = None,
+) -> dict:  # fmt: skip
     rec = {
         "labels": np.asarray(labels),
         "index": np.int64(index),
@@ -84,6 +136,9 @@ def _record(labels: np.ndarray, points: np.ndarray | None, *, index: int, sequen
     }
     if points is not None:
         rec["points"] = np.asarray(points, np.float32)
+    for key, value in (camera or {}).items():
+        if value is not None:
+            rec[key] = np.asarray(value)
     return rec
 
 
@@ -225,12 +280,158 @@ class Kitti360Source(SemanticKittiSource):
         return _record(labels, points, index=int(index), sequence=seq, frame_id=int(frame))
 
 
+def _check_camera_files(src, image_path, depth_path) -> None:
+    """Every frame's image and stereo depth file by stat (``FileNotFoundError`` naming the first missing one)."""
+    for seq, frame in src.frames:
+        for path, what in ((image_path(seq, frame), "camera image"), (depth_path(seq, frame), "stereo depth")):
+            if not path.is_file():
+                raise FileNotFoundError(
+                    f"{what} file {str(path)!r} (frame {_camera.frame_label(seq, frame)}) not found"
+                )
+
+
+class SemanticKittiCameraSource(SemanticKittiSource):
+    """:class:`SemanticKittiSource` records plus the raw camera frame (camera model, spec §2.1).
+
+    Args (besides :class:`SemanticKittiSource`'s):
+      stereo_depth_root: folder holding ``sequences/SS/FFFFFF.npy`` (the official ``stereo_depth_root``; default
+        ``ROOT/depth``).
+      with_points: read ``velodyne/*.bin`` (only for the depth-pretraining targets; off by default).
+      with_point_labels: with the points, also their per-point labels (default: ``with_points``), read from
+        ``sequences/SS/labels/FFFFFF.label`` (the SemanticKITTI release) or, with ``point_label_root``, from
+        ``point_label_root/SS/labels/FFFFFF.label`` (the official depth pretraining reads ``ROOT/lidarseg/SS/labels``);
+        mapped to learning ids with the yaml ``learning_map`` as the official
+        (:func:`voxdet_jax.data.camera.point_labels_to_learning`).
+
+    Records add ``image`` uint8 ``(H0, W0, 3)``, ``stereo_depth_raw`` float32 ``(H0, W0)``, ``P2`` / ``Tr`` float64
+    ``(4, 4)`` and (with point labels) ``point_labels`` uint8 ``(N,)``. ``calib.txt`` of every sequence is read
+    and every frame's image and depth file checked by stat when the source is built, so a calibration without P2 /
+    Tr or a missing file fails then, naming it; a truncated image or a depth map of another shape fails when the
+    record is read (:func:`voxdet_jax.data.camera.read_semantickitti_frame`).
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str | Sequence[str],
+        *,
+        stereo_depth_root: str | os.PathLike | None = None,
+        grid_shape: Sequence[int] = GRID_SHAPE,
+        labelset: _labels.LabelSet | str = _labels.SEMANTIC_KITTI,
+        cache_dir: str | os.PathLike | None = None,
+        with_points: bool = False,
+        with_labels: bool = True,
+        with_point_labels: bool | None = None,
+        point_label_root: str | os.PathLike | None = None,
+        nonfinite_points: str = "drop",
+    ) -> None:
+        super().__init__(root, split, grid_shape=grid_shape, labelset=labelset, cache_dir=cache_dir,
+                         with_points=with_points, with_labels=with_labels, nonfinite_points=nonfinite_points)  # fmt: skip
+        self.with_point_labels = bool(with_points if with_point_labels is None else with_point_labels)
+        if self.with_point_labels and not with_points:
+            raise ValueError("with_point_labels: needs with_points=True (the labels belong to the scan's points)")
+        self.stereo_depth_root = None if stereo_depth_root is None else str(stereo_depth_root)
+        self.point_label_root = None if point_label_root is None else str(point_label_root)
+        self.calibs = {seq: self.layout.load_calib(seq) for seq in sorted({s for s, _ in self.frames})}
+        depth = functools.partial(self.layout.stereo_depth_path, root=self.stereo_depth_root)
+        _check_camera_files(self, self.layout.image_path, depth)
+        if self.with_point_labels:
+            for seq, frame in self.frames:
+                if not self._point_label_path(seq, frame).is_file():
+                    raise FileNotFoundError(
+                        f"point label file {str(self._point_label_path(seq, frame))!r} (frame "
+                        f"{_camera.frame_label(seq, frame)}) not found (needed for the depth-pretraining semantics)"
+                    )
+
+    def __repr__(self) -> str:
+        return (
+            f"SemanticKittiCameraSource(root={str(self.layout.root)!r}, split={self.split!r}, frames={len(self)}, "
+            f"grid_shape={self.layout.grid_shape}, cache={self.cache is not None}, "
+            f"stereo_depth_root={self.stereo_depth_root!r}, points={self.with_points}, "
+            f"point_labels={self.with_point_labels}, point_label_root={self.point_label_root!r})"
+        )
+
+    def _point_label_path(self, seq: str, frame: str) -> Path:
+        if self.point_label_root is None:
+            return self.layout.point_label_path(seq, frame)
+        return Path(self.point_label_root) / seq / "labels" / f"{int(frame):06d}.label"
+
+    def _points_and_labels(self, seq: str, frame: str) -> tuple[np.ndarray, np.ndarray]:
+        """The scan and its learning-id labels, rows with a non-finite value dropped from both (or refused)."""
+        scan = self.layout.velodyne_path(seq, frame)
+        points = read_points(scan)
+        label_file = self._point_label_path(seq, frame)
+        try:
+            semantic, _ = read_point_labels(label_file, len(points))
+        except ValueError as err:
+            raise ValueError(f"{err} (velodyne point file {str(scan)!r} holds {len(points)} points)") from None
+        finite = np.isfinite(points).all(axis=1)
+        points = finite_points(points, self.nonfinite_points, str(scan))
+        learning = _camera.point_labels_to_learning(semantic, self.layout.labelset, source=str(label_file))
+        return points, learning[finite]
+
+    def __getitem__(self, index: int) -> dict:
+        rec = super().__getitem__(index)
+        seq, frame = self.frames[int(index)]
+        cam = _camera.read_semantickitti_frame(
+            self.layout, seq, frame, stereo_depth_root=self.stereo_depth_root, calib=self.calibs[seq]
+        )
+        if self.with_point_labels:
+            rec["points"], cam["point_labels"] = self._points_and_labels(seq, frame)
+        return {**rec, **cam}
+
+
+class Kitti360CameraSource(Kitti360Source):
+    """:class:`Kitti360Source` records plus the raw camera frame (spec §2.8: ``image_00/data_rect``, the hard-coded
+    calibration, stereo depth under ``stereo_depth_root/sequences/<drive>/FFFFFF.npy``, default ``ROOT/depth``).
+
+    ``with_points`` (off by default) reads the velodyne scan for the depth targets; KITTI-360 has no per-point
+    labels in the official depth pretraining (``CreateDepthFromLiDAR`` reads none for it), so records have no
+    ``point_labels`` and ``gt_semantics`` is all 255. Every frame's image and depth file is checked by stat when
+    the source is built.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str | Sequence[str],
+        *,
+        stereo_depth_root: str | os.PathLike | None = None,
+        label_root: str | os.PathLike | None = None,
+        grid_shape: Sequence[int] = GRID_SHAPE,
+        cache_dir: str | os.PathLike | None = None,
+        with_points: bool = False,
+        with_labels: bool = True,
+        nonfinite_points: str = "drop",
+    ) -> None:
+        super().__init__(root, split, label_root=label_root, grid_shape=grid_shape, cache_dir=cache_dir,
+                         with_points=with_points, with_labels=with_labels, nonfinite_points=nonfinite_points)  # fmt: skip
+        self.stereo_depth_root = None if stereo_depth_root is None else str(stereo_depth_root)
+        depth = functools.partial(self.layout.stereo_depth_path, root=self.stereo_depth_root)
+        _check_camera_files(self, self.layout.image_path, depth)
+
+    def __repr__(self) -> str:
+        return (
+            f"Kitti360CameraSource(root={str(self.layout.root)!r}, split={self.split!r}, frames={len(self)}, "
+            f"label_root={self.layout.label_root!r}, cache={self.cache is not None}, "
+            f"stereo_depth_root={self.stereo_depth_root!r}, points={self.with_points})"
+        )
+
+    def __getitem__(self, index: int) -> dict:
+        rec = super().__getitem__(index)
+        drive, frame = self.frames[int(index)]
+        cam = _camera.read_kitti360_frame(self.layout, drive, frame, stereo_depth_root=self.stereo_depth_root)
+        return {**rec, **cam}
+
+
 class GeneratorSource:
     """Source over a callable ``index -> record`` (in-memory generation, e.g. synthetic scenes).
 
     Args:
       fn: picklable callable (module-level function or ``functools.partial``) returning a dict with
-        ``labels`` (X, Y, Z) uint8 and ``points`` (N, 4) float32, or an object with those attributes.
+        ``labels`` (X, Y, Z) uint8 and ``points`` (N, 4) float32, or an object with those attributes; a camera
+        generator adds the raw frame (:data:`CAMERA_RECORD_KEYS`: ``image``, ``stereo_depth_raw``, ``P2``, ``Tr``,
+        optionally ``point_labels``), which the records keep.
       num_records: dataset length.
       name: used in ``repr`` (grain checks the repr when restoring a state), default ``repr(fn)``.
     """
@@ -255,7 +456,8 @@ class GeneratorSource:
         labels = get("labels")
         if labels is None:
             raise ValueError(f"{self!r}: record {index} has no 'labels'")
-        return _record(labels, get("points"), index=index, sequence=-1, frame_id=index)
+        camera = {k: get(k) for k in CAMERA_RECORD_KEYS}
+        return _record(labels, get("points"), index=index, sequence=-1, frame_id=index, camera=camera)
 
 
 def _synthetic_record(index: int, *, seed: int, kwargs: tuple) -> dict:
@@ -301,6 +503,14 @@ class PipelineConfig:
       read_threads, prefetch_buffer_size: grain ``ReadOptions`` per process (grain's defaults, 16 threads and
         500 records read ahead, would hold ~1 GB of full-size labels; these are small on purpose).
       shard_by_jax_process: give each JAX process its own shard (multi-host).
+      camera_input_size: ``(H, W)`` of the camera model's image (released ``(384, 1280)``, KITTI-360 ``(384,
+        1408)``): records carry a raw camera frame (a camera source or generator) and go through
+        :func:`voxdet_jax.data.camera.camera_inputs` instead of the LiDAR point preprocessing (camera batches: see
+        the module docstring). None (default) = the LiDAR pipeline, unchanged.
+      color_jitter: (camera, training only) the released ``ColorJitter(0.4, 0.4, 0.4)``, drawn from grain's
+        per-record rng.
+      depth_targets: (camera) add the LiDAR-projected ``gt_depths`` / ``gt_semantics`` of the depth pretraining
+        (records need ``points``; ``point_labels`` for the semantics, else they are all 255).
     """
 
     batch_size: int = 1
@@ -320,6 +530,9 @@ class PipelineConfig:
     read_threads: int = 2
     prefetch_buffer_size: int = 8
     shard_by_jax_process: bool = False
+    camera_input_size: tuple[int, int] | None = None
+    color_jitter: bool = False
+    depth_targets: bool = False
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -329,6 +542,16 @@ class PipelineConfig:
         if self.label_downsample < 1:
             raise ValueError(f"label_downsample: expected >= 1, got {self.label_downsample}")
         grid_geometry(self.point_cloud_range, self.occ_size, self.coarse_ratio)  # validates
+        if self.camera_input_size is not None:
+            object.__setattr__(self, "camera_input_size", _camera.check_input_size(self.camera_input_size))
+            if self.flip_y:
+                raise ValueError(
+                    "flip_y: not available with camera_input_size (it would mirror the labels, not the image)"
+                )
+        else:
+            for name in ("color_jitter", "depth_targets"):
+                if getattr(self, name):
+                    raise ValueError(f"{name}: needs camera_input_size (a camera pipeline)")
 
 
 class _PrepareLabels(grain.transforms.Map):
@@ -396,6 +619,39 @@ class _PreprocessPoints(grain.transforms.RandomMap):
         return el
 
 
+class _CameraInputs(grain.transforms.RandomMap):
+    """The raw camera frame -> the camera record (:func:`voxdet_jax.data.camera.camera_inputs`; the colour jitter
+    from grain's per-record rng) and, with ``depth_targets``, the LiDAR depth / semantic maps; the raw frame,
+    ``points`` and ``point_labels`` leave the record."""
+
+    def __init__(self, config: PipelineConfig) -> None:
+        self.config = config
+
+    def random_map(self, element: dict, rng: np.random.Generator) -> dict:
+        cfg = self.config
+        el = dict(element)
+        missing = [k for k in CAMERA_FRAME_KEYS if k not in el]
+        if missing:
+            raise ValueError(
+                f"record {int(el['index'])}: a camera pipeline (camera_input_size={cfg.camera_input_size}) needs the "
+                f"raw camera fields {list(CAMERA_FRAME_KEYS)}, missing {missing} (use a camera source or generator)"
+            )
+        cam = _camera.camera_inputs(
+            el.pop("image"), el.pop("stereo_depth_raw"), el.pop("P2"), el.pop("Tr"), cfg.camera_input_size,
+            train=cfg.color_jitter, jitter_rng=rng, color_jitter=_camera.COLOR_JITTER if cfg.color_jitter else None,
+        )  # fmt: skip
+        points, point_labels = el.pop("points", None), el.pop("point_labels", None)
+        if cfg.depth_targets:
+            if points is None:
+                raise ValueError(f"record {int(el['index'])}: depth_targets needs the scan's points (with_points=True)")
+            el["gt_depths"], el["gt_semantics"] = _camera.lidar_depth_targets(
+                points, point_labels, cam["rots"], cam["trans"], cam["intrins"], cam["post_rots"], cam["post_trans"],
+                cfg.camera_input_size,
+            )  # fmt: skip
+        el.update(cam)
+        return el
+
+
 _watching_parent = False
 _watch_lock = threading.Lock()
 
@@ -431,12 +687,13 @@ class _ExitWithParent(grain.transforms.Map):
 
 def make_operations(config: PipelineConfig) -> list:
     """The grain operations of the pipeline: (with workers) exit with the parent, (``flip_y``) the random mirror,
-    labels, points, then ``Batch``."""
+    labels, points (camera: the camera transform instead), then ``Batch``."""
+    camera = config.camera_input_size is not None
     return [
         *([_ExitWithParent()] if config.worker_count > 0 else []),
         *([_RandomFlipY(config)] if config.flip_y else []),
         _PrepareLabels(config),
-        _PreprocessPoints(config),
+        _CameraInputs(config) if camera else _PreprocessPoints(config),
         grain.transforms.Batch(config.batch_size, drop_remainder=config.drop_remainder),
     ]
 
@@ -537,7 +794,13 @@ _REMOVED_FIELDS = {"voxnt": "off", "gt_refine": False, "car_class": 1, "car_scal
 
 
 # PipelineConfig fields added since earlier releases, with the value a state saved before them meant
-_ADDED_FIELDS = {"keep_full_labels": False, "flip_y": False}
+_ADDED_FIELDS = {
+    "keep_full_labels": False,
+    "flip_y": False,
+    "camera_input_size": None,
+    "color_jitter": False,
+    "depth_targets": False,
+}
 
 
 def _with_added_keys(saved: dict[str, Any] | None) -> dict[str, Any] | None:

@@ -3,10 +3,12 @@
 Layout (``shared/spec/semantickitti_format.md`` §1)::
 
     ROOT/sequences/SS/calib.txt, poses.txt
+    ROOT/sequences/SS/image_2/NNNNNN.png           left colour camera (camera model, voxdet_jax.data.camera)
     ROOT/sequences/SS/velodyne/NNNNNN.bin          float32 (N, 4) x, y, z, remission
     ROOT/sequences/SS/labels/NNNNNN.label          uint32 per point (semantic = & 0xFFFF, instance = >> 16)
     ROOT/sequences/SS/voxels/NNNNNN.bin|.invalid|.occluded   1 bit per voxel, 262,144 bytes
     ROOT/sequences/SS/voxels/NNNNNN.label          uint16 raw id per voxel, 4,194,304 bytes
+    DEPTH/sequences/SS/NNNNNN.npy                  stereo depth, float32 (H0, W0) metres (DEPTH = ROOT/depth)
 
 ``ROOT`` is the folder holding ``sequences/`` (the official ``dataset/`` folder). Every per-voxel file is C-order
 ``[x, y, z]`` with z fastest (flat index ``(i * 256 + j) * 32 + k``). Bit files store voxel ``n`` in byte
@@ -469,6 +471,16 @@ class SemanticKittiLayout:
 
     def calib_path(self, seq: int | str) -> Path:
         return self.sequence_dir(seq) / "calib.txt"
+
+    def image_path(self, seq: int | str, frame: str | int, camera: int = 2) -> Path:
+        """``sequences/SS/image_<camera>/NNNNNN.png`` (2 = the left colour camera VoxDet-C reads, 3 = right)."""
+        return self.sequence_dir(seq) / f"image_{int(camera)}" / f"{frame_name(frame)}.png"
+
+    def stereo_depth_path(self, seq: int | str, frame: str | int, root: str | os.PathLike | None = None) -> Path:
+        """``DEPTH/sequences/SS/NNNNNN.npy``, the stereo depth map (the official ``stereo_depth_root``, a folder
+        apart from the dataset; default ``DEPTH = ROOT/depth``)."""
+        base = self.root / "depth" if root is None else Path(root)
+        return base / "sequences" / sequence_name(seq) / f"{frame_name(frame)}.npy"
 
     def poses_path(self, seq: int | str) -> Path:
         return self.sequence_dir(seq) / "poses.txt"
