@@ -288,6 +288,42 @@ def _train_args(bad: Path, tmp: Path, *extra: str) -> list[str]:
 # The cases
 
 
+def _camera_frame(tmp: Path, *, image: bool = True, drop: str | None = None) -> sk.SemanticKittiLayout:
+    """Frame 08/000000 of ``_frame`` with a camera: a 6x8 ``image_2`` PNG, its stereo depth and a calib.txt
+    (without the key ``drop``)."""
+    from PIL import Image
+
+    layout = _frame(tmp / "ds")
+    cal = {k: np.eye(4) for k in sk.CALIB_KEYS}
+    sk.write_calib(layout.calib_path("08"), cal)
+    if drop is not None:
+        text = layout.calib_path("08").read_text().splitlines()
+        layout.calib_path("08").write_text("\n".join(ln for ln in text if not ln.startswith(drop + ":")) + "\n")
+    if image:
+        layout.image_path("08", 0).parent.mkdir(parents=True, exist_ok=True)
+        rgb = np.random.default_rng(0).integers(0, 256, (6, 8, 3), dtype=np.uint8)
+        Image.fromarray(rgb).save(layout.image_path("08", 0))
+    layout.stereo_depth_path("08", 0).parent.mkdir(parents=True, exist_ok=True)
+    np.save(layout.stereo_depth_path("08", 0), np.ones((6, 8), np.float32))
+    return layout
+
+
+def _truncated_png(tmp: Path) -> Path:
+    p = _camera_frame(tmp).image_path("08", 0)
+    p.write_bytes(p.read_bytes()[:100])  # cut in the image data
+    return p
+
+
+def _camera_source(tmp: Path):
+    return _pipeline().SemanticKittiCameraSource(tmp / "ds", "val", grid_shape=G)
+
+
+def _camera():
+    from voxdet_jax.data import camera
+
+    return camera
+
+
 def _lib(fn: Callable[..., Any]) -> Callable[[Path, Path], Any]:
     return lambda bad, tmp: fn(bad)
 
@@ -349,6 +385,17 @@ CASES: list[Case] = [
          call=_lib(lambda p: _npfile().load_npy(p))),
     Case("pipeline-source-truncated-label", _truncated(lambda lay: lay.voxel_path("08", 0, "label")),
          "truncated or another grid", call=lambda bad, tmp: _pipeline().SemanticKittiSource(tmp / "ds", "val", grid_shape=G)),
+    # voxdet_jax.data.camera (and the camera source)
+    Case("camera-image-truncated", _truncated_png, "is truncated or not a readable image",
+         call=lambda bad, tmp: _camera_source(tmp)[0]),
+    Case("camera-image-missing", lambda t: _camera_frame(t, image=False).image_path("08", 0), "frame 08/000000",
+         error=FileNotFoundError, call=lambda bad, tmp: _camera_source(tmp)),
+    Case("camera-depth-wrong-shape", _npy("d.npy", np.ones((6, 7), np.float32)), "expected shape the image's",
+         call=_lib(lambda p: _camera().read_stereo_depth(p, (6, 8)))),
+    Case("camera-depth-objects", _npy("d.npy", OBJECTS), "refused for safety",
+         call=_lib(lambda p: _camera().read_stereo_depth(p))),
+    Case("camera-calib-without-p2", lambda t: _camera_frame(t, drop="P2").calib_path("08"), "missing ['P2']",
+         call=lambda bad, tmp: _camera_source(tmp)),
     Case("lidar-points-shape", lambda t: t, "points: expected shape (N, 4)", names="points",
          call=lambda bad, tmp: _lidar().preprocess_points(np.zeros((5, 3), np.float32), max_points=4)),
     Case("render-labels-shape", lambda t: t, "labels: expected shape (X, Y, Z)", names="labels",

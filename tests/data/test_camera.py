@@ -330,3 +330,12 @@ def test_semantickitti_camera_source_records_and_frame_named_errors(tmp_path):
     other, _ = _camera_tree(tmp_path / "other", image_hw=(36, 124))
     with pytest.raises(ValueError, match=r"000000\.npy.*frame 08/000000.*\(36, 124\), got \(37, 124\)"):
         P.SemanticKittiCameraSource(other.root, ["08"], grid_shape=SMALL)[0]
+
+
+def test_truncated_png_is_refused_even_when_pil_would_decode_it(tmp_path):
+    path = tmp_path / "000000.png"
+    Image.fromarray(np.random.default_rng(0).integers(0, 256, (6, 8, 3), dtype=np.uint8)).save(path)
+    np.testing.assert_array_equal(C.read_image(path).shape, (6, 8, 3))
+    path.write_bytes(path.read_bytes()[:-12])  # without IEND: PIL alone reads it
+    with pytest.raises(ValueError, match=r"000000\.png' \(frame 08/000000\) is truncated.*no PNG end chunk"):
+        C.read_image(path, frame="08/000000")

@@ -76,6 +76,9 @@ IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 COLOR_JITTER: tuple[float, float, float] = (0.4, 0.4, 0.4)
 """The released ``ColorJitter(brightness, contrast, saturation)`` strengths (train only)."""
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # the IEND chunk: length 0, type, CRC
+
 _ENHANCERS = (ImageEnhance.Brightness, ImageEnhance.Contrast, ImageEnhance.Color)
 """torchvision's ColorJitter op ids 0, 1, 2 on a PIL image (op 3, hue, is off in the released configs)."""
 
@@ -375,12 +378,21 @@ def read_image(path: str | os.PathLike, *, frame: str | None = None) -> np.ndarr
     """A camera PNG -> uint8 ``(H0, W0, 3)`` RGB (``Image.open(path).convert('RGB')``).
 
     The whole file is decoded here (PIL opens lazily), so a truncated or undecodable file raises ``ValueError``
-    naming it (and ``frame``); a missing one ``FileNotFoundError``.
+    naming it (and ``frame``); a missing one ``FileNotFoundError``. A PNG must also end with its ``IEND`` chunk:
+    PIL decodes a PNG cut after (or in the last bytes of) its image data without complaint.
     """
     path = Path(path)
     what = f" (frame {frame})" if frame else ""
     if not path.is_file():
         raise FileNotFoundError(f"camera image file {str(path)!r}{what} not found")
+    with open(path, "rb") as f:
+        head = f.read(len(_PNG_SIGNATURE))
+        f.seek(max(0, path.stat().st_size - len(_PNG_END)))
+        tail = f.read()
+    if head == _PNG_SIGNATURE and tail != _PNG_END:
+        raise ValueError(
+            f"camera image file {str(path)!r}{what} is truncated or not a readable image: no PNG end chunk"
+        )
     try:
         with Image.open(path) as im:
             im.load()
