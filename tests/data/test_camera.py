@@ -339,3 +339,29 @@ def test_truncated_png_is_refused_even_when_pil_would_decode_it(tmp_path):
     path.write_bytes(path.read_bytes()[:-12])  # without IEND: PIL alone reads it
     with pytest.raises(ValueError, match=r"000000\.png' \(frame 08/000000\) is truncated.*no PNG end chunk"):
         C.read_image(path, frame="08/000000")
+
+
+def test_kitti360_camera_source_pads_the_top_rows(tmp_path):
+    """A KITTI-360 tree at 1/8 scale: a 47x176 image at input (48, 176) gets 1 black row on top (8 at 376x1408)."""
+    layout = k360.Kitti360Layout(tmp_path, grid_shape=SMALL)
+    drive = k360.drive_name(9)
+    sk.write_label(layout.voxel_path(drive, 0, "label"), np.zeros(SMALL, np.uint16))
+    sk.write_bitfile(layout.voxel_path(drive, 0, "invalid"), np.zeros(SMALL))
+    sk.write_bitfile(layout.voxel_path(drive, 0, "bin"), np.zeros(SMALL))
+    image = np.random.default_rng(0).integers(0, 256, (47, 176, 3), dtype=np.uint8)
+    layout.image_path(drive, 0).parent.mkdir(parents=True)
+    Image.fromarray(image).save(layout.image_path(drive, 0))
+    with pytest.raises(FileNotFoundError, match=r"stereo depth file .*sequences/2013_05_28_drive_0009_sync/000000"):
+        P.Kitti360CameraSource(tmp_path, [9], grid_shape=SMALL)
+    layout.stereo_depth_path(drive, 0).parent.mkdir(parents=True)
+    np.save(layout.stereo_depth_path(drive, 0), np.full((47, 176), 5.0, np.float32))
+    src = P.Kitti360CameraSource(tmp_path, [9], grid_shape=SMALL)
+    rec = src[0]
+    np.testing.assert_array_equal(rec["P2"], k360.P2)
+    np.testing.assert_allclose(rec["Tr"] @ k360.CAM2VELO, np.eye(4), atol=1e-12)
+    assert rec["Tr"][3].tolist() == [0, 0, 0, 1] and rec["sequence"] == 9
+    batch = next(P.InputPipeline(src, camera_config(batch_size=1, color_jitter=False, camera_input_size=(48, 176))))
+    np.testing.assert_array_equal(batch["post_trans"][0, 0], [0, 1, 0])
+    np.testing.assert_allclose(batch["img"][0, 0], np.broadcast_to(BLACK, (176, 3)), atol=1e-6)
+    np.testing.assert_array_equal(batch["img"][0, 1:], C.normalize_image(image)[:47])
+    assert (batch["stereo_depth"][0, 0] == 0).all() and (batch["stereo_depth"][0, 1:] == 5).all()

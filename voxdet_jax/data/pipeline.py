@@ -603,7 +603,7 @@ class _PreprocessPoints(grain.transforms.RandomMap):
 
     def random_map(self, element: dict, rng: np.random.Generator) -> dict:
         cfg = self.config
-        el = dict(element)
+        el = {k: v for k, v in element.items() if k not in CAMERA_RECORD_KEYS}  # a camera record read for LiDAR
         pts = el.pop("points", None)
         if pts is None:
             pts = np.zeros((0, 4), np.float32)
