@@ -210,6 +210,9 @@ class SemanticKittiSource:
         )
 
     def __getitem__(self, index: int) -> dict:
+        return self._read(index, points=self.with_points)
+
+    def _read(self, index: int, *, points: bool) -> dict:
         seq, frame = self.frames[int(index)]
         if not self.with_labels:
             labels = np.zeros(self.layout.grid_shape, np.uint8)
@@ -217,8 +220,8 @@ class SemanticKittiSource:
             labels = self.cache[int(index)]
         else:
             labels = self.layout.load_target(seq, frame)
-        points = self.layout.load_points(seq, frame, self.nonfinite_points) if self.with_points else None
-        return _record(labels, points, index=int(index), sequence=int(seq), frame_id=int(frame))
+        scan = self.layout.load_points(seq, frame, self.nonfinite_points) if points else None
+        return _record(labels, scan, index=int(index), sequence=int(seq), frame_id=int(frame))
 
 
 class Kitti360Source(SemanticKittiSource):
@@ -371,7 +374,7 @@ class SemanticKittiCameraSource(SemanticKittiSource):
         return points, learning[finite]
 
     def __getitem__(self, index: int) -> dict:
-        rec = super().__getitem__(index)
+        rec = self._read(index, points=self.with_points and not self.with_point_labels)  # else read with the labels
         seq, frame = self.frames[int(index)]
         cam = _camera.read_semantickitti_frame(
             self.layout, seq, frame, stereo_depth_root=self.stereo_depth_root, calib=self.calibs[seq]
