@@ -10,6 +10,7 @@ from __future__ import annotations
 __all__ = [
     "CHECKPOINT_WHICH",
     "CONV_IMPLS",
+    "DATASETS",
     "DTYPES",
     "FIDELITIES",
     "LABEL_DOWNSAMPLES",
@@ -39,6 +40,8 @@ LABEL_DOWNSAMPLES = (1, 2, 4)
 # what to do with a point of a velodyne file whose x, y, z or remission is NaN or infinite: drop it (counted, with
 # a warning naming the file) or refuse the file
 NONFINITE_POINTS = ("drop", "error")
+# the datasets a training run reads (data.dataset): class table, layout and evaluation
+DATASETS = ("semantickitti", "kitti360")
 # which checkpoint of a work directory to restore
 CHECKPOINT_WHICH = ("best", "latest")
 

@@ -40,7 +40,7 @@ def _torch_shapes(model) -> dict[str, tuple[tuple[int, ...], bool]]:
 
 @pytest.mark.parametrize(
     "preset, expected",
-    [("voxdet_c_semantickitti", 52_757_158), ("voxdet_c_kitti360", 52_757_030), ("tiny_camera_synthetic", 7_597_590)],
+    [("voxdet_c_semantickitti", 52_757_158), ("voxdet_c_kitti360", 52_757_030), ("tiny_camera_synthetic", 6_500_907)],
 )
 def test_param_counts(preset, expected):
     """Spec §4.8 (released 52,757,158; KITTI-360 64 fewer in each head); tiny = the e2e fixture's n_params."""
@@ -116,13 +116,3 @@ def test_bad_inputs_name_the_argument():
         model.check_inputs(img, dict(zip(("rots", "trans", "intrins", "post_rots", "post_trans"), cams)), depth)
     with pytest.raises(ValueError, match=r"stereo_depth must be a float depth map \(B, H, W\) = \(2, 96, 320\)"):
         model.check_inputs(img, cams, np.zeros((2, 48, 160), np.float32))
-
-
-def test_train_evaluate_predict_refuse_the_camera_model_clearly():
-    """No camera input pipeline yet: the commands that need one say so before anything runs."""
-    from voxdet_jax.commands._validate import check_run_data
-    from voxdet_jax.configs import get_experiment
-
-    for command in ("train", "evaluate", "predict"):
-        with pytest.raises(ValueError, match=f"{command}: the camera model .* has no input pipeline"):
-            check_run_data(get_experiment("voxdet_c_semantickitti"), None, {}, command)

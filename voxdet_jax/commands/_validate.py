@@ -43,7 +43,15 @@ def check_output_dir(path: str, arg: str) -> Path:
 
 
 def check_dataset(
-    root: str, splits: dict[str, str], grid, command: str, arg: str = "--data", *, labels: bool = True
+    root: str,
+    splits: dict[str, str],
+    grid,
+    command: str,
+    arg: str = "--data",
+    *,
+    labels: bool = True,
+    camera: bool = False,
+    stereo_depth_root: str | None = None,
 ) -> dict[str, int]:
     """Check a SemanticKITTI-layout tree for the given splits (``{"train": "train", "val": "08"}``) by stat only.
 
@@ -52,7 +60,9 @@ def check_dataset(
     reads none) or ``velodyne/NNNNNN.bin`` is missing or has the wrong size
     (:meth:`~voxdet_jax.data.semantickitti.SemanticKittiLayout.check_frames`). Warnings (:func:`warn`, the count
     and the first file): empty velodyne scans (they train on no points) and ``voxels/NNNNNN.bin`` files of the
-    wrong size (input occupancy: the LiDAR model does not read them, but they list the frames). Returns the frame
+    wrong size (input occupancy: the LiDAR model does not read them, but they list the frames). With ``camera``
+    the velodyne scans are not needed; each frame's ``image_2/NNNNNN.png`` and stereo depth
+    ``STEREO_DEPTH_ROOT/sequences/SS/NNNNNN.npy`` (default ``ROOT/depth``) must exist instead. Returns the frame
     count per split.
     """
     from voxdet_jax.data.semantickitti import SemanticKittiLayout
@@ -77,9 +87,15 @@ def check_dataset(
         if not frames:
             raise FileNotFoundError(f"{arg} {root!r}: {name} split {split!r} has no frame (no voxels/NNNNNN.bin)")
         try:
-            found = layout.check_frames(frames, labels=labels)
+            found = layout.check_frames(frames, labels=labels, points=not camera)
         except (FileNotFoundError, ValueError) as err:
             raise type(err)(f"{arg} {root!r}: {err}") from None
+        if camera:
+            for seq, frame in frames:
+                for what, path in (("image", layout.image_path(seq, frame)),
+                                   ("stereo depth", layout.stereo_depth_path(seq, frame, stereo_depth_root))):  # fmt: skip
+                    if not path.is_file():
+                        raise FileNotFoundError(f"{arg} {root!r}: frame {seq}/{frame}: {what} {str(path)!r} missing")
         empty_scans += found["empty_scans"]
         bad_bits += found["bad_occupancy"]
         counts[name] = len(frames)
@@ -95,15 +111,13 @@ def check_dataset(
 def check_run_data(exp, data: str | None, splits: dict[str, str], command: str, *, labels: bool = True) -> None:
     """:func:`check_dataset` of ``data`` (the ``--data`` flag) or else the experiment's ``data.root``, at the file
     grid (the model's label grid times ``data.label_downsample``); nothing to check for synthetic data. Without
-    ``labels`` the ground-truth files are not required (``predict``). A camera model is refused: its input
-    pipeline (images, calibration, stereo depth) is not part of voxdet-jax yet."""
-    if getattr(type(exp.model), "kind", None) == "voxdet_c":
-        raise ValueError(
-            f"{command}: the camera model (model.kind 'voxdet_c') has no input pipeline in voxdet-jax yet; "
-            "`voxdet-jax convert` and `voxdet-jax parity` run it, and voxdet_jax.models.VoxDetCamera takes arrays"
-        )
+    ``labels`` the ground-truth files are not required (``predict``). A camera model (``model.kind`` ``voxdet_c``)
+    needs images and stereo depth instead of velodyne scans. A KITTI-360 tree (``data.dataset``) is checked by its
+    source when the run builds it."""
     root = data if data is not None else exp.data.root
-    if root is None:
+    if root is None or exp.data.dataset != "semantickitti":
         return
     grid = tuple(s * exp.data.label_downsample for s in exp.model.label_shape)
-    check_dataset(root, splits, grid, command, "--data" if data is not None else "data.root", labels=labels)
+    camera = getattr(type(exp.model), "kind", None) == "voxdet_c"
+    check_dataset(root, splits, grid, command, "--data" if data is not None else "data.root", labels=labels,
+                  camera=camera, stereo_depth_root=exp.data.stereo_depth_root)  # fmt: skip

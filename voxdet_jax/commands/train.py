@@ -79,7 +79,9 @@ def run(args: argparse.Namespace) -> int:
     from voxdet_jax.train.loop import train
 
     report = train(cfg, workdir, resume=not args.no_resume, progress=not args.no_progress)
-    summary = {k: report[k] for k in ("start", "baseline_lidar_majority", "end") if k in report}
+    summary = {
+        k: report[k] for k in ("start", "baseline_lidar_majority", "baseline_stereo_majority", "end") if k in report
+    }
     print(json.dumps({k: {**{m: round(v[m], 4) for m in ("completion_iou", "miou")}, "grid": v["grid"]}
                       for k, v in summary.items()}))  # fmt: skip
     return 0

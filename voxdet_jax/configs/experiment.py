@@ -18,7 +18,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 
-from voxdet_jax.choices import FIDELITIES, LABEL_DOWNSAMPLES, LOSS_WEIGHT_PRESETS, NONFINITE_POINTS
+from voxdet_jax.choices import DATASETS, FIDELITIES, LABEL_DOWNSAMPLES, LOSS_WEIGHT_PRESETS, NONFINITE_POINTS
 from voxdet_jax.configs._fields import check, from_fields
 from voxdet_jax.configs.model import OccupancyConfig, model_config_from_dict, model_config_to_dict
 
@@ -46,6 +46,15 @@ class DataConfig:
       seed: shuffling and sampling seed.
       nonfinite_points: points of a ``velodyne/*.bin`` with a NaN / infinite x, y, z or remission: ``"drop"``
         (removed and counted, a warning names the file) or ``"error"`` (the file is refused).
+      dataset: one of :data:`voxdet_jax.choices.DATASETS`: the class table and, with ``root``, the tree's layout
+        (``semantickitti``: ``sequences/SS/...``; ``kitti360``: SSCBench-KITTI-360 ``data_2d_raw/<drive>/...``).
+      stereo_depth_root: camera models: the folder holding ``sequences/SS/FFFFFF.npy`` stereo depth maps
+        (the official ``stereo_depth_root``); ``None`` = ``<root>/depth`` (where ``voxdet-jax synth --camera``
+        writes them).
+      label_root: KITTI-360: the SSCBench preprocessed ``<drive>/FFFFFF_1_1.npy`` labels (``None`` = built from
+        the raw voxel files).
+      color_jitter: camera models: the released training ``ColorJitter(0.4, 0.4, 0.4)`` (spec §2.1, §7); never
+        applied to validation or prediction.
     """
 
     root: str | None = None
@@ -60,6 +69,10 @@ class DataConfig:
     worker_count: int = 0
     seed: int = 0
     nonfinite_points: str = "drop"
+    dataset: str = "semantickitti"
+    stereo_depth_root: str | None = None
+    label_root: str | None = None
+    color_jitter: bool = True
 
     def __post_init__(self):
         check(self.label_downsample in LABEL_DOWNSAMPLES, "data.label_downsample", "1, 2 or 4", self.label_downsample)
@@ -74,6 +87,7 @@ class DataConfig:
             f"one of {NONFINITE_POINTS}",
             self.nonfinite_points,
         )
+        check(self.dataset in DATASETS, "data.dataset", f"one of {DATASETS}", self.dataset)
 
 
 @dataclass(frozen=True)

@@ -11,10 +11,10 @@ Named after the paper setting they reproduce or the CPU job they serve:
 * ``voxdet_c_semantickitti`` -- the released camera VoxDet (``configs/voxdet-semantickitti-cam.py``, spec §2, §7):
   52,757,158 trainable parameters; ``voxdet_c_kitti360`` -- its KITTI-360 variant
   (``configs/voxdet-kitt360-cam.py``, spec §2.8): 19 classes, 1408x376 images padded to 384 rows, 48x176 feature
-  maps, 52,757,030 parameters; ``tiny_camera_synthetic`` -- the camera model at the widths of the official e2e
-  fixture (96x320 images, 32x32x8 labels) for CPU work. Their data and training sections are the released
-  settings; the camera input pipeline and training loop are not part of voxdet-jax yet (model, conversion and
-  parity are).
+  maps, 52,757,030 parameters, ``data.dataset = "kitti360"``; ``tiny_camera_synthetic`` -- the README's camera
+  job on the built-in synthetic camera benchmark (the camera model at the widths of the official e2e fixture,
+  96x320 images, 32x32x8 labels of 0.8 m; 6,500,907 parameters; CPU, minutes). The released presets' data and
+  training sections are the released settings.
 
 :func:`get_experiment` returns a preset, :func:`get_model_config` just its model (``voxdet-jax convert
 --preset``), and a name's default work directory is ``runs/<name>``.
@@ -59,20 +59,31 @@ _STUDY_MODEL = _TINY_MODEL.replace(label_shape=(64, 64, 8), channels=16, head_ch
 _CAMERA_MODEL = VoxDetCameraConfig()
 _CAMERA_KITTI360_MODEL = VoxDetCameraConfig(num_classes=19, input_size=(384, 1408))
 
-# The camera model at the widths of the official e2e fixture (voxdet_camera_e2e.npz): 96x320 images, a
-# ResNet-50d with stem 8 and widths (4, 8, 16, 32), SECONDFPN 4 x 16, 16 channels with GN(4) and 32x32x8 labels;
-# the depth bins stay 112 (the depth aggregation's attention is hard-coded to 112). 7,597,590 parameters, most of
-# them in the 112-wide stereo U-Net.
+# The camera model for CPU work on the synthetic camera benchmark: the widths of the official e2e fixture
+# (voxdet_camera_e2e.npz: 96x320 images, a ResNet-50d with stem 8 and widths (4, 8, 16, 32), SECONDFPN 4 x 16,
+# 16 channels with GN(4)) on 32x32x8 labels of 0.8 m (the synthetic 128x128x32 scenes of 0.2 m downsampled 4x:
+# 25.6 m ahead, +-12.8 m to the sides). The depth bins stay 112 (the depth aggregation's attention is hard-coded
+# to 112); the depth aggregation's 3-D U-Net runs at 8 channels instead of 32 and the 3-D convs fold depth into
+# the batch ("fold"): at 32 channels that U-Net over (112, 12, 40) volumes took 5.5 of the 5.7 s of a batch-2
+# train step here (docs/performance.md).
 _TINY_CAMERA_MODEL = VoxDetCameraConfig(
     channels=16,
     label_shape=(32, 32, 8),
+    point_cloud_range=(0.0, -12.8, -2.0, 25.6, 12.8, 4.4),
     num_groups=4,
     head_channels=8,
     input_size=(96, 320),
     img_stem_width=8,
     img_widths=(4, 8, 16, 32),
     neck_channels=16,
+    depth_agg_channels=8,
+    conv_impl="fold",
 )
+
+
+# The camera configs set optimizer_config = dict(grad_clip=dict(max_norm=20)), which the released trainer never
+# reads (spec §7): the camera presets clip at 20 as the configs say; `--set train.clip_norm=None` is the released run.
+CAMERA_CLIP_NORM = 20.0
 
 
 def _voxdet_c_semantickitti(model: VoxDetCameraConfig = _CAMERA_MODEL, name: str = "voxdet_c_semantickitti"):
@@ -83,7 +94,7 @@ def _voxdet_c_semantickitti(model: VoxDetCameraConfig = _CAMERA_MODEL, name: str
         data=DataConfig(batch_size=4, worker_count=4),
         train=TrainConfig(
             steps=25_000, max_lr=3e-4, loss_weights="camera_semantickitti", eval_every=958, checkpoint_every=958,
-            seed=42,
+            seed=42, clip_norm=CAMERA_CLIP_NORM,
         ),
     )  # fmt: skip
 
@@ -93,10 +104,10 @@ def _voxdet_c_kitti360(model: VoxDetCameraConfig = _CAMERA_KITTI360_MODEL, name:
     return ExperimentConfig(
         name=name,
         model=model,
-        data=DataConfig(batch_size=4, worker_count=4),
+        data=DataConfig(batch_size=4, worker_count=4, dataset="kitti360", train_split="train", val_split="test"),
         train=TrainConfig(
             steps=27_000, max_lr=2e-4, loss_weights="camera_kitti360", gt_refine=False, eval_every=530,
-            checkpoint_every=530, seed=42,
+            checkpoint_every=530, seed=42, clip_norm=CAMERA_CLIP_NORM,
         ),
     )  # fmt: skip
 
@@ -105,10 +116,10 @@ def _tiny_camera_synthetic(model: VoxDetCameraConfig = _TINY_CAMERA_MODEL, name:
     return ExperimentConfig(
         name=name,
         model=model,
-        data=DataConfig(num_train_scenes=16, num_val_scenes=4, batch_size=2),
+        data=DataConfig(num_train_scenes=32, num_val_scenes=6, label_downsample=4, batch_size=2),
         train=TrainConfig(
-            steps=200, max_lr=1e-3, pct_start=0.1, loss_weights="camera_semantickitti", eval_every=100,
-            checkpoint_every=100, log_every=10, seed=0,
+            steps=600, max_lr=2e-3, pct_start=0.1, loss_weights="camera_semantickitti", eval_every=200,
+            checkpoint_every=300, log_every=10, seed=0, clip_norm=CAMERA_CLIP_NORM,
         ),
     )  # fmt: skip
 

@@ -19,15 +19,28 @@ from typing import Any
 import jax
 import numpy as np
 
+from voxdet_jax.configs.model import VoxDetCameraConfig
+from voxdet_jax.data import labels as label_tables
 from voxdet_jax.data import pipeline as pl
+from voxdet_jax.data import scene_bank
 from voxdet_jax.data.lidar import grid_geometry
 from voxdet_jax.data.scene_bank import SceneList
 
 VAL_SEED_OFFSET = 100_000
 
 
+def is_camera(cfg) -> bool:
+    """Whether ``cfg``'s model takes camera batches (image, camera parameters, stereo depth) instead of points."""
+    return isinstance(cfg.model, VoxDetCameraConfig)
+
+
 def labelset_name(cfg) -> str:
-    return "semantickitti"
+    """The class table of the run (``data.dataset``); ``ValueError`` when the model's class count differs."""
+    name = cfg.data.dataset
+    n = len(label_tables.get_labelset(name).class_names)
+    if cfg.model.num_classes != n:
+        raise ValueError(f"model.num_classes is {cfg.model.num_classes}, but data.dataset {name!r} has {n} classes")
+    return name
 
 
 def _coarse_ratio(cfg) -> int:
@@ -59,6 +72,8 @@ def pipeline_config(cfg, *, train: bool) -> pl.PipelineConfig:
         drop_remainder=train,
         worker_count=cfg.data.worker_count if train else 0,
         shard_by_jax_process=nproc > 1 and train,
+        camera_input_size=tuple(cfg.model.input_size) if is_camera(cfg) else None,
+        color_jitter=cfg.data.color_jitter and train and is_camera(cfg),
     )
 
 
@@ -73,7 +88,7 @@ def synthetic_point_cloud_range(grid: tuple[int, int, int]) -> tuple[float, ...]
     return (0.0, -0.1 * y, -2.0, 0.2 * x, 0.1 * y, -2.0 + 0.2 * z)
 
 
-def _source(cfg, *, train: bool):
+def _source(cfg, *, train: bool, with_labels: bool = True):
     if cfg.data.root is None:
         grid = file_grid(cfg)
         expected = synthetic_point_cloud_range(grid)
@@ -84,12 +99,20 @@ def _source(cfg, *, train: bool):
             )
         seed = cfg.data.seed + (0 if train else VAL_SEED_OFFSET)
         count = cfg.data.num_train_scenes if train else cfg.data.num_val_scenes
-        fn = SceneList(seed, count, grid, "train" if train else "val")
+        generator = scene_bank.generate_camera if is_camera(cfg) else scene_bank.generate
+        fn = SceneList(seed, count, grid, "train" if train else "val", generator=generator)
         return pl.GeneratorSource(fn, count, name=repr(fn))
-    split = cfg.data.train_split if train else cfg.data.val_split
-    return pl.SemanticKittiSource(
-        cfg.data.root, _split(split), grid_shape=file_grid(cfg), nonfinite_points=cfg.data.nonfinite_points
-    )
+    split = _split(cfg.data.train_split if train else cfg.data.val_split)
+    d = cfg.data
+    common = dict(grid_shape=file_grid(cfg), with_labels=with_labels, nonfinite_points=d.nonfinite_points)
+    if d.dataset == "kitti360":
+        if is_camera(cfg):
+            return pl.Kitti360CameraSource(d.root, split, stereo_depth_root=d.stereo_depth_root,
+                                           label_root=d.label_root, **common)  # fmt: skip
+        return pl.Kitti360Source(d.root, split, label_root=d.label_root, with_points=True, **common)
+    if is_camera(cfg):
+        return pl.SemanticKittiCameraSource(d.root, split, stereo_depth_root=d.stereo_depth_root, **common)
+    return pl.SemanticKittiSource(d.root, split, **common)
 
 
 class TrainData:
@@ -134,6 +157,31 @@ def train_class_counts(cfg) -> np.ndarray:
     return counts
 
 
+def observed_occupancy(batch: dict, label_shape, cfg) -> np.ndarray:
+    """``(B, X, Y, Z) bool``: the voxels of a ``label_shape`` grid the sensor input of the batch shows occupied --
+    LiDAR: voxels holding a point (:func:`points_occupancy`); camera: voxels holding a pixel of the stereo depth
+    map unprojected through the camera parameters (:func:`stereo_occupancy`)."""
+    return (stereo_occupancy if is_camera(cfg) else points_occupancy)(batch, label_shape, cfg)
+
+
+def stereo_occupancy(batch: dict, label_shape, cfg) -> np.ndarray:
+    """``(B, X, Y, Z) bool``: voxels of a ``label_shape`` grid over the model's range that hold at least one pixel
+    of the batch's stereo depth (``depth > 0``), unprojected as the model's voxel proposal does (official
+    ``VoxelProposalLayer.depth2lidar``: :func:`voxdet_jax.ops.lss.unproject_depth`, the same range filter and
+    quantisation, :func:`voxdet_jax.ops.lss.proposal_occupancy`, without its random fallback)."""
+    import jax.numpy as jnp
+
+    from voxdet_jax.ops import lss
+
+    depth = np.asarray(batch["stereo_depth"], np.float32)
+    grid = lss.create_image_grid(depth.shape[1:])
+    cams = [np.asarray(batch[k], np.float32) for k in ("rots", "trans", "intrins", "post_rots", "post_trans", "bda")]
+    pts = np.asarray(lss.unproject_depth(jnp.asarray(depth), grid, *cams))
+    pts[~(depth.reshape(depth.shape[0], -1) > 0)] = np.nan  # no depth: never kept
+    occ = lss.proposal_occupancy(jnp.asarray(pts), tuple(cfg.model.point_cloud_range), tuple(label_shape))
+    return np.asarray(occ) > 0
+
+
 def points_occupancy(batch: dict, label_shape, cfg) -> np.ndarray:
     """``(B, X, Y, Z) bool``: voxels of a ``label_shape`` grid over the model's range (the model's label grid,
     or the dataset's) that contain at least one valid LiDAR point of the batch.
@@ -166,16 +214,13 @@ def prediction_batches(cfg):
     and the velodyne scans need to exist."""
     if cfg.data.root is None:
         return val_batches(cfg)
-    src = pl.SemanticKittiSource(cfg.data.root, _split(cfg.data.val_split), grid_shape=file_grid(cfg),
-                                 with_labels=False, nonfinite_points=cfg.data.nonfinite_points)  # fmt: skip
+    src = _source(cfg, train=False, with_labels=False)
     return pl.InputPipeline(src, dataclasses.replace(pipeline_config(cfg, train=False), keep_full_labels=False))
 
 
 def prediction_sequences(cfg) -> list[str]:
-    """The sequences :func:`prediction_batches` covers (``["08"]`` for the built-in synthetic scenes)."""
+    """The sequences (KITTI-360: drives) :func:`prediction_batches` covers (``["08"]`` for the built-in synthetic
+    scenes)."""
     if cfg.data.root is None:
         return ["08"]
-    from voxdet_jax.data.semantickitti import SemanticKittiLayout
-
-    frames = SemanticKittiLayout(cfg.data.root, grid_shape=file_grid(cfg)).frame_list(_split(cfg.data.val_split))
-    return sorted({s for s, _ in frames})
+    return sorted({s for s, _ in _source(cfg, train=False, with_labels=False).frames})

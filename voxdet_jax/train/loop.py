@@ -30,7 +30,16 @@ from voxdet_jax.train import checkpoint as ckpt_lib
 from voxdet_jax.train import data as data_lib
 from voxdet_jax.train.optim import make_optimizer
 from voxdet_jax.train.state import TrainState, create_train_state
-from voxdet_jax.train.step import StepConfig, jit_eval_step, jit_train_step, make_mesh, put_batch, state_shardings
+from voxdet_jax.train.step import (
+    CAMERA_BATCH_KEYS,
+    LIDAR_BATCH_KEYS,
+    StepConfig,
+    jit_eval_step,
+    jit_train_step,
+    make_mesh,
+    put_batch,
+    state_shardings,
+)
 
 
 @dataclasses.dataclass
@@ -91,9 +100,14 @@ def build_run(cfg: ExperimentConfig, devices=None, *, abstract: bool = False) ->
         tx=tx,
         step_cfg=step_cfg,
         state=state,
-        train_step=jit_train_step(defs, tx, step_cfg, mesh, state),
+        train_step=jit_train_step(defs, tx, step_cfg, mesh, state, keys=batch_keys_of(cfg)),
         eval_step=jit_eval_step(defs, step_cfg, mesh, state),
     )
+
+
+def batch_keys_of(cfg: ExperimentConfig) -> tuple[str, ...]:
+    """The batch keys ``cfg``'s model trains on (:data:`~voxdet_jax.train.step.CAMERA_BATCH_KEYS` or the LiDAR ones)."""
+    return CAMERA_BATCH_KEYS if data_lib.is_camera(cfg) else LIDAR_BATCH_KEYS
 
 
 def workdir_config(workdir: str | Path, data: dict | None = None) -> ExperimentConfig:
@@ -168,20 +182,27 @@ def run_evaluation(run: Run, batches: Iterable[dict], *, progress: bool = False,
     return cm, kept
 
 
-def lidar_majority_baseline(batches: Iterable[dict], train_counts: np.ndarray, cfg: ExperimentConfig) -> np.ndarray:
+def baseline_name(cfg: ExperimentConfig) -> str:
+    """The key of the trivial baseline's scores in ``metrics.json``: ``baseline_lidar_majority`` (LiDAR models)
+    or ``baseline_stereo_majority`` (camera models)."""
+    return "baseline_stereo_majority" if data_lib.is_camera(cfg) else "baseline_lidar_majority"
+
+
+def majority_baseline(batches: Iterable[dict], train_counts: np.ndarray, cfg: ExperimentConfig) -> np.ndarray:
     """Confusion matrix of a trivial baseline on ``batches``.
 
-    Every label voxel that contains a LiDAR point is labelled with the most frequent non-empty class of the
-    training labels; every other voxel is empty. A model that learned nothing about geometry or semantics
-    cannot beat this by much. Scored on ``labels_full`` (the dataset's grid) when the batches hold them, as the
-    model is.
+    Every label voxel the sensor input shows occupied (:func:`voxdet_jax.train.data.observed_occupancy`: a voxel
+    holding a LiDAR point, or, for a camera model, a pixel of the stereo depth unprojected) is labelled with the
+    most frequent non-empty class of the training labels; every other voxel is empty. A model that learned
+    nothing about geometry or semantics cannot beat this by much. Scored on ``labels_full`` (the dataset's grid)
+    when the batches hold them, as the model is.
     """
     c = cfg.model.num_classes
     majority = int(np.argmax(train_counts[1:]) + 1)
     cm = np.zeros((c, c), np.int64)
     for batch in batches:
         labels = np.asarray(batch.get("labels_full", batch["labels"]))
-        occupied = data_lib.points_occupancy(batch, labels.shape[1:], cfg)
+        occupied = data_lib.observed_occupancy(batch, labels.shape[1:], cfg)
         pred = np.where(occupied, majority, 0).astype(np.uint8)
         cm = metrics.update(cm, pred, labels, num_classes=c)
     return cm
@@ -342,9 +363,10 @@ def _start_report(run: Run, val_batches, class_names, logger: _Logger) -> dict:
     _print_scores("start (step 0)", s0)
     logger.log(0, "val", s0)
     counts = data_lib.train_class_counts(cfg)
-    base = _scores(lidar_majority_baseline(val_batches, counts, cfg), class_names, cfg)
-    _print_scores("trivial baseline (LiDAR-seen voxels -> most frequent class)", base)
-    return {"start": s0, "baseline_lidar_majority": base}
+    base = _scores(majority_baseline(val_batches, counts, cfg), class_names, cfg)
+    seen = "stereo-depth-seen" if data_lib.is_camera(cfg) else "LiDAR-seen"
+    _print_scores(f"trivial baseline ({seen} voxels -> most frequent class)", base)
+    return {"start": s0, baseline_name(cfg): base}
 
 
 def _log_train(run: Run, done: int, m: dict, rate: float | None, logger: _Logger) -> float:
@@ -457,7 +479,8 @@ def train(
 
     Writes ``workdir/{config.json, log.jsonl, tb/, checkpoints/, metrics.json, predictions.png}`` and returns
     the metrics report (also printed): completion IoU / mIoU at the start, the end, the best checkpoint, and the
-    trivial LiDAR-majority baseline computed on the same validation scenes. ``stop_at`` stops after that many
+    trivial majority baseline (:func:`majority_baseline`: LiDAR- or stereo-seen voxels) computed on the same
+    validation scenes. ``stop_at`` stops after that many
     steps (with a checkpoint), as a preemption would; a later call resumes exactly. The train and eval steps are
     compiled ahead of time, each announced with its compile time; the progress line shows steps/s and ETA of
     completed steps and the last validation scores.

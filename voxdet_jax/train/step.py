@@ -7,10 +7,13 @@ volumes and of the output logits (for samples too large for one device). Paramet
 replicated. Under ``jit`` every reduction is global, so BatchNorm statistics are SyncBatchNorm's and the
 confusion matrix of ``eval_step`` sums exactly over devices.
 
-Batch keys (see :mod:`voxdet_jax.data.pipeline`): ``points (B, P, 6) float32``, ``grid_ind (B, P, 3) int32``,
-``point_mask (B, P) bool``, ``labels (B, X, Y, Z) uint8`` (255 = ignore), and for evaluation optionally
-``labels_full (B, fX, fY, fZ) uint8``: the dataset's labels before the ``data.label_downsample`` by ``f``, which
-``eval_step`` scores against instead.
+Batch keys (see :mod:`voxdet_jax.data.pipeline`), LiDAR (:data:`LIDAR_BATCH_KEYS`): ``points (B, P, 6)
+float32``, ``grid_ind (B, P, 3) int32``, ``point_mask (B, P) bool``; camera (:data:`CAMERA_BATCH_KEYS`, a batch
+with ``img``): ``img (B, H, W, 3) float32``, the camera parameters ``rots (B, 1, 3, 3)``, ``trans (B, 1, 3)``,
+``intrins (B, 1, 4, 4)``, ``post_rots (B, 1, 3, 3)``, ``post_trans (B, 1, 3)``, ``bda (B, 4, 4)`` and
+``stereo_depth (B, H, W) float32``; both: ``labels (B, X, Y, Z) uint8`` (255 = ignore), and for evaluation
+optionally ``labels_full (B, fX, fY, fZ) uint8``: the dataset's labels before the ``data.label_downsample`` by
+``f``, which ``eval_step`` scores against instead. The two detectors share everything after their forward.
 """
 
 from __future__ import annotations
@@ -27,11 +30,19 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from voxdet_jax import losses, metrics
+from voxdet_jax.models.voxdet_camera import CAMERA_PARAM_NAMES
 from voxdet_jax.ops import voxnt
 from voxdet_jax.train.state import ModelDefs, TrainState, merge_model
 
-BATCH_KEYS = ("points", "grid_ind", "point_mask", "labels")
+LIDAR_BATCH_KEYS = ("points", "grid_ind", "point_mask", "labels")
+CAMERA_BATCH_KEYS = ("img", *CAMERA_PARAM_NAMES, "stereo_depth", "labels")
+BATCH_KEYS = LIDAR_BATCH_KEYS  # the keys of a LiDAR batch (earlier releases' name)
 OPTIONAL_BATCH_KEYS = ("labels_full",)
+
+
+def batch_keys(batch) -> tuple[str, ...]:
+    """The required keys of ``batch``: :data:`CAMERA_BATCH_KEYS` when it holds ``img``, else the LiDAR ones."""
+    return CAMERA_BATCH_KEYS if "img" in batch else LIDAR_BATCH_KEYS
 
 
 @dataclass(frozen=True)
@@ -60,16 +71,12 @@ def make_mesh(data: int = -1, spatial: int = 1, devices=None) -> Mesh:
 
 def batch_shardings(mesh: Mesh, keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, NamedSharding]:
     """Shardings of the batch entries ``keys``: batch over ``data``; label X (both grids) over ``spatial``."""
-    known = {
-        "points": NamedSharding(mesh, P("data")),
-        "grid_ind": NamedSharding(mesh, P("data")),
-        "point_mask": NamedSharding(mesh, P("data")),
-        "labels": NamedSharding(mesh, P("data", "spatial")),
-        "labels_full": NamedSharding(mesh, P("data", "spatial")),
-    }
+    per_sample = NamedSharding(mesh, P("data"))
+    known = {k: per_sample for k in (*LIDAR_BATCH_KEYS, *CAMERA_BATCH_KEYS)}
+    known["labels"] = known["labels_full"] = NamedSharding(mesh, P("data", "spatial"))
     unknown = sorted(set(keys) - set(known))
     if unknown:
-        raise ValueError(f"batch: unknown keys {unknown}; expected {list(BATCH_KEYS + OPTIONAL_BATCH_KEYS)}")
+        raise ValueError(f"batch: unknown keys {unknown}; expected {sorted(known)}")
     return {k: known[k] for k in keys}
 
 
@@ -85,7 +92,10 @@ def _targets(labels: jax.Array, gt_refine: bool) -> tuple[jax.Array, jax.Array]:
     return target.astype(jnp.int32), offsets
 
 
-def _forward(model, batch):
+def _forward(model, batch, key: jax.Array | None = None):
+    """The detector's forward on a LiDAR or a camera batch (``key``: the camera voxel proposal's fallback RNG)."""
+    if "img" in batch:
+        return model(batch["img"], tuple(batch[k] for k in CAMERA_PARAM_NAMES), batch["stereo_depth"], key=key)
     return model(batch["points"], batch["grid_ind"], batch["point_mask"])
 
 
@@ -108,7 +118,7 @@ def loss_and_grads(
         # Fresh copies of the mutable state, created at this trace level so BatchNorm / RNG updates are allowed.
         batch_stats, other = jax.tree.map(lambda x: x, (state.batch_stats, state.other))
         model = nnx.merge(defs.train, params, batch_stats, other)
-        outputs = _forward(model, batch)
+        outputs = _forward(model, batch, jax.random.fold_in(jax.random.key(0), state.step))
         if logits_sharding is not None:
             outputs = dict(outputs)
             outputs["logits"] = jax.lax.with_sharding_constraint(outputs["logits"], logits_sharding)
@@ -143,14 +153,17 @@ def train_step(
     return new_state, out
 
 
-def jit_loss_and_grads(defs: ModelDefs, cfg: StepConfig, mesh: Mesh, state: TrainState) -> Callable:
-    """``jax.jit(loss_and_grads)`` with the train step's shardings (for gradient checks and accumulation)."""
+def jit_loss_and_grads(
+    defs: ModelDefs, cfg: StepConfig, mesh: Mesh, state: TrainState, keys: tuple[str, ...] = LIDAR_BATCH_KEYS
+) -> Callable:
+    """``jax.jit(loss_and_grads)`` with the train step's shardings (for gradient checks and accumulation);
+    ``keys``: the batch's (:data:`LIDAR_BATCH_KEYS` or :data:`CAMERA_BATCH_KEYS`)."""
     s_sh = state_shardings(state, mesh)
 
     def fn(state, batch):
         return loss_and_grads(defs, cfg, state, batch)
 
-    return jax.jit(fn, in_shardings=(s_sh, batch_shardings(mesh)))
+    return jax.jit(fn, in_shardings=(s_sh, batch_shardings(mesh, keys)))
 
 
 def upsample_prediction(pred: jax.Array, shape: tuple[int, ...]) -> jax.Array:
@@ -197,11 +210,18 @@ def state_shardings(state: TrainState, mesh: Mesh):
 
 
 def jit_train_step(
-    defs: ModelDefs, tx, cfg: StepConfig, mesh: Mesh, state: TrainState, donate: bool = True
+    defs: ModelDefs,
+    tx,
+    cfg: StepConfig,
+    mesh: Mesh,
+    state: TrainState,
+    donate: bool = True,
+    keys: tuple[str, ...] = LIDAR_BATCH_KEYS,
 ) -> Callable:
-    """``jax.jit(train_step)`` with explicit shardings over ``mesh`` (state replicated, batch data-parallel)."""
+    """``jax.jit(train_step)`` with explicit shardings over ``mesh`` (state replicated, batch data-parallel);
+    ``keys``: the batch's (:data:`LIDAR_BATCH_KEYS` or :data:`CAMERA_BATCH_KEYS`)."""
     s_sh = state_shardings(state, mesh)
-    b_sh = batch_shardings(mesh)
+    b_sh = batch_shardings(mesh, keys)
     logits_sh = NamedSharding(mesh, P("data", "spatial")) if mesh.shape["spatial"] > 1 else None
 
     def step(state, batch):
@@ -256,12 +276,14 @@ def jit_eval_step(defs: ModelDefs, cfg: StepConfig, mesh: Mesh, state: TrainStat
 def put_batch(batch: dict[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Array]:
     """Place a host batch (global arrays on every process) onto the mesh with the batch shardings.
 
-    Takes ``BATCH_KEYS`` (all required) and ``OPTIONAL_BATCH_KEYS`` present in ``batch``; other keys stay behind.
+    Takes the keys of :func:`batch_keys` (all required; LiDAR or camera) and ``OPTIONAL_BATCH_KEYS`` present in
+    ``batch``; other keys stay behind.
     """
-    missing = [k for k in BATCH_KEYS if k not in batch]
+    required = batch_keys(batch)
+    missing = [k for k in required if k not in batch]
     if missing:
-        raise ValueError(f"batch is missing keys {missing}; expected {list(BATCH_KEYS)}")
-    keys = BATCH_KEYS + tuple(k for k in OPTIONAL_BATCH_KEYS if k in batch)
+        raise ValueError(f"batch is missing keys {missing}; expected {list(required)}")
+    keys = required + tuple(k for k in OPTIONAL_BATCH_KEYS if k in batch)
     sh = batch_shardings(mesh, keys)
     if jax.process_count() == 1:
         return {k: jax.device_put(np.asarray(batch[k]), sh[k]) for k in keys}
