@@ -123,6 +123,9 @@ class SyntheticScene:
       occluded: ``(X, Y, Z) bool``, not seen as free space from the first (current) position.
       occupancy: ``(X, Y, Z) bool``, the input ``.bin``: voxels containing a point of the current scan.
       points: ``(N, 4) float32`` ``(x, y, z, remission)`` in the velodyne frame of the current scan.
+      point_labels: ``(N,) uint8`` learning id of the voxel each point hit (from ``labels_clean``: the per-scan
+        annotation, which the voxel faults do not touch); what ``labels/NNNNNN.label`` holds for the camera
+        tree's depth pretraining (spec §7, ``CreateDepthFromLiDAR`` with ``load_seg=True``).
       fault_masks: ``{"smear", "isolated"}`` -> ``(X, Y, Z) bool`` voxels whose annotation is wrong (all False
         when ``faults=False``).
       instances: ``(X, Y, Z) int32`` object id per voxel of things (vehicles, people, poles, signs, trunks),
@@ -138,6 +141,7 @@ class SyntheticScene:
     occluded: np.ndarray
     occupancy: np.ndarray
     points: np.ndarray
+    point_labels: np.ndarray
     fault_masks: dict[str, np.ndarray]
     instances: np.ndarray
     scan_positions: np.ndarray
@@ -699,6 +703,7 @@ def cast_rays(
     max_range_vox: float = 400.0,
     seen: np.ndarray | None = None,
     free: np.ndarray | None = None,
+    t_begin: np.ndarray | None = None,
 ):
     """Traverse rays through a voxel grid with a vectorised Amanatides-Woo DDA; stop at the first occupied voxel.
 
@@ -708,10 +713,13 @@ def cast_rays(
     Args:
       occupied: ``(X, Y, Z) bool``.
       origin_grid: ``(3,)`` ray origin in voxel units (voxel (i, j, k) spans ``[i, i+1) x ...``).
-      dirs: ``(R, 3)`` unit directions.
+      dirs: ``(R, 3)`` unit directions (any non-zero length works: the ray parameters ``t`` below and
+        ``max_range_vox`` are then in units of ``|dirs|`` voxels).
       max_range_vox: maximum range in voxels.
       seen: optional flat ``(X*Y*Z,) bool`` updated in place with every voxel traversed or hit.
       free: optional flat ``(X*Y*Z,) bool`` updated in place with every voxel traversed before the hit.
+      t_begin: optional ``(R,)`` ray parameters (voxel units) where each ray starts; the voxels before it are
+        skipped (the camera renderer passes the entry into the first occupied block of a coarse grid).
 
     Returns:
       ``(ray_idx, flat_voxel, t_enter, t_exit)`` for the rays that hit: indices into ``dirs``, flat voxel index
@@ -731,6 +739,8 @@ def cast_rays(
         t0 = (0.0 - o) / dsafe
         t1 = (dims - o) / dsafe
     tmin = np.maximum(np.minimum(t0, t1).max(axis=1), 0.0)
+    if t_begin is not None:
+        tmin = np.maximum(tmin, np.asarray(t_begin, np.float64))
     tmax = np.minimum(np.maximum(t0, t1).min(axis=1), max_range_vox)
     rid = np.flatnonzero(tmin < tmax)
     d, dsafe = d[rid], dsafe[rid]
@@ -986,6 +996,7 @@ def generate_scene(
         occluded=occluded,
         occupancy=occupancy,
         points=points,
+        point_labels=cls.astype(np.uint8),
         fault_masks=masks,
         instances=b.instances,
         scan_positions=np.stack(positions),
@@ -1078,6 +1089,8 @@ def write_sequences(
     progress: bool = True,
     *,
     overwrite: bool = False,
+    camera: bool = False,
+    image_size: tuple[int, int] = (1241, 376),
     **scene_kwargs,
 ) -> dict:
     """Write a complete SemanticKITTI-layout tree of synthetic frames, atomically.
@@ -1094,15 +1107,26 @@ def write_sequences(
     ``velodyne``, ``calib.txt`` and ``poses.txt``, no ground truth (no ``.label``/``.invalid``/``.occluded``/
     ``.faults.npz``), so ``predict --submission`` on them writes a zip the official validator accepts.
 
+    With ``camera`` every frame also gets the left colour camera of
+    :func:`voxdet_jax.data.synthetic_camera.render_camera` (its rig seeded by the scene's own seed,
+    :func:`~voxdet_jax.data.synthetic_camera.camera_rng`): ``sequences/SS/image_2/NNNNNN.png`` (RGB uint8,
+    ``image_size``), the stereo-like depth ``depth/sequences/SS/NNNNNN.npy`` (float32 metres, 0 = none; the
+    official layout's ``stereo_depth_root`` is ``OUT/depth``) and, for labelled sequences, the per-point labels
+    ``sequences/SS/labels/NNNNNN.label`` (uint32 raw semantic id | instance << 16, the depth pretraining's
+    segmentation targets); ``calib.txt`` holds :func:`~voxdet_jax.data.synthetic_camera.camera_calib` of
+    ``image_size`` (for 1241 x 376 exactly the LiDAR tree's). The LiDAR files are the same as without ``camera``.
+
     Args:
       out_dir: output root (built in a temporary sibling and renamed, ``io_utils.atomic_directory``).
       spec: ``"SS:N,..."`` sequences and their number of labelled frames.
       seed: base seed. faults: inject label faults. progress: tqdm progress bar.
       overwrite: replace an existing non-empty ``out_dir`` (else ``FileExistsError``).
+      camera: also write the camera files (above). image_size: their ``(W, H)``.
       **scene_kwargs: forwarded to :func:`generate_scene` (e.g. ``grid_shape``).
 
     Returns:
-      ``{"frames": int, "seconds_per_scene": float (generation only), "out": str}``.
+      ``{"frames": int, "seconds_per_scene": float (generation only), "out": str}``; with ``camera`` also
+      ``"seconds_per_render"`` (camera rendering only).
     """
     from tqdm.auto import tqdm
 
@@ -1113,20 +1137,37 @@ def write_sequences(
     total = sum(n for _, n in seqs)
     gen_time = 0.0
     shape = tuple(scene_kwargs.get("grid_shape", GRID_SHAPE))
+    if camera:
+        from voxdet_jax.data import synthetic_camera as cam
+
+        calib = cam.camera_calib(image_size)  # checks image_size before anything is written
+    else:
+        calib = calib_matrices()
+    render_time = 0.0
     with atomic_directory(out_dir, overwrite=overwrite) as tmp:
         layout = SemanticKittiLayout(tmp, grid_shape=shape)
         bar = tqdm(total=total, desc="synth", unit="frame", disable=not progress)
         for name, count in seqs:
-            write_calib(layout.calib_path(name), calib_matrices())
+            write_calib(layout.calib_path(name), calib)
             write_poses(layout.poses_path(name), nominal_poses(5 * (count - 1) + 1))
             for f in range(count):
                 t0 = time.perf_counter()
                 scene = generate_scene(frame_seed(seed, name, f), faults=faults, **scene_kwargs)
                 gen_time += time.perf_counter() - t0
-                save_frame(layout, name, f"{5 * f:06d}", scene, faults, ground_truth=name not in SPLITS["test"])
+                ground_truth = name not in SPLITS["test"]
+                save_frame(layout, name, f"{5 * f:06d}", scene, faults, ground_truth=ground_truth)
+                if camera:
+                    t0 = time.perf_counter()
+                    frame_camera = cam.render_camera(scene, calib=calib, image_size=image_size,
+                                                     rng=cam.camera_rng(scene.seed))  # fmt: skip
+                    render_time += time.perf_counter() - t0
+                    cam.save_camera_frame(layout, name, f"{5 * f:06d}", scene, frame_camera, ground_truth=ground_truth)
                 bar.update(1)
         bar.close()
-    return {"frames": total, "seconds_per_scene": gen_time / max(1, total), "out": str(out_dir)}
+    info = {"frames": total, "seconds_per_scene": gen_time / max(1, total), "out": str(out_dir)}
+    if camera:
+        info["seconds_per_render"] = render_time / max(1, total)
+    return info
 
 
 def load_fault_masks(path: str | os.PathLike) -> dict[str, np.ndarray]:
