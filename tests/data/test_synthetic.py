@@ -137,6 +137,9 @@ def test_points_inside_occupied_voxels(scenes):
         assert np.all((v >= 0) & (v < [X, Y, Z]))
         assert sc.occupancy[v[:, 0], v[:, 1], v[:, 2]].all()
         assert (sc.labels_clean[v[:, 0], v[:, 1], v[:, 2]] != 0).all()
+        # per-point labels: the class of the (true) voxel each point hit
+        assert sc.point_labels.dtype == np.uint8 and sc.point_labels.shape == (len(sc.points),)
+        np.testing.assert_array_equal(sc.point_labels, sc.labels_clean[v[:, 0], v[:, 1], v[:, 2]])
         assert not sc.invalid[v[:, 0], v[:, 1], v[:, 2]].any()
         # occupancy is exactly the set of voxels with points
         occ = np.zeros(sc.grid_shape, bool)

@@ -26,12 +26,13 @@ cast at full resolution (one ray each), first on a coarser occupancy grid (block
 free space in front of the first occupied block (exact: the fine traversal starts half a voxel before that block).
 
 Appearance, so that classes are distinguishable but not trivially by colour: a per-class base albedo (similar
-greys for road / parking / sidewalk / other-ground, two greens for vegetation and terrain, ...), per-instance
-colours for things (car paints, clothes, sign plates; ``SyntheticScene.instances``), per-building facade colours
-with window rows, car windows and tyres, fence slats; Lambertian shading from the normal of the voxel face the ray
-entered (the slab the ray entered last) with a sun that varies per scene plus ambient light; per-voxel and
-per-pixel texture noise; a sky gradient where rays escape upwards and a hazy distant ground where they escape
-downwards; mild distance haze, a per-scene exposure and a slight optical blur.
+greys for road / parking / sidewalk / other-ground, two greens for vegetation and terrain, ...) that varies by
++-12 % from scene to scene, per-instance colours for things (car paints, clothes, sign plates;
+``SyntheticScene.instances``), per-building facade colours with window rows, car windows and tyres, fence slats;
+Lambertian shading from the normal of the voxel face the ray entered (the slab the ray entered last) with a sun
+that varies per scene plus ambient light; per-voxel and per-pixel texture noise; a sky gradient where rays escape
+upwards and a hazy distant ground where they escape downwards; mild distance haze, a per-scene exposure and a
+slight optical blur.
 
 Stereo-like depth: the true depth (and the ground plane beyond the grid) perturbed in *disparity*, ``disp = f B /
 d`` with KITTI's focal length and the P2-P3 baseline (0.53 m), by a smooth field plus per-pixel noise (together
@@ -83,10 +84,10 @@ for _name, _rgb, _tex in (
     ("person", (0.3, 0.3, 0.35), 0.06),
     ("bicyclist", (0.3, 0.3, 0.35), 0.06),
     ("motorcyclist", (0.2, 0.2, 0.22), 0.06),
-    ("road", (0.33, 0.33, 0.34), 0.05),
-    ("parking", (0.39, 0.38, 0.37), 0.06),
-    ("sidewalk", (0.5, 0.48, 0.45), 0.06),
-    ("other-ground", (0.44, 0.41, 0.36), 0.08),
+    ("road", (0.33, 0.33, 0.34), 0.09),
+    ("parking", (0.38, 0.37, 0.36), 0.1),
+    ("sidewalk", (0.46, 0.45, 0.43), 0.1),
+    ("other-ground", (0.42, 0.4, 0.36), 0.12),
     ("building", (0.65, 0.6, 0.52), 0.05),
     ("fence", (0.5, 0.45, 0.36), 0.08),
     ("vegetation", (0.2, 0.36, 0.14), 0.28),
@@ -312,7 +313,8 @@ def _albedo(labels, instances, vox, axis, salt):
     cls = labels.ravel()[vox].astype(np.int64)
     inst = instances.ravel()[vox].astype(np.int64)
     ii, jj, kk = np.unravel_index(vox, shape)
-    col = _ALBEDO[cls].copy()
+    # every class's base colour varies from scene to scene (+-12 %), so no fixed colour identifies it
+    col = _ALBEDO[cls] * (1.0 + 0.12 * (2.0 * _hash01(np.arange(256), salt + 8) - 1.0))[cls, None]
     kmin, kmax = _instance_extent(instances)
     rel = np.where(inst > 0, (kk - kmin[inst]) / np.maximum(kmax[inst] - kmin[inst], 1), 0.0)
     m = cls == _C["car"]
@@ -528,10 +530,11 @@ def stereo_like_depth(
     disp = np.where(edge, ndimage.uniform_filter(disp, k), disp)
     out = np.where(disp > fb / max_depth, fb / np.maximum(disp, 1e-6), 0.0)
     out = np.where(out > 0, out + floor * rng.standard_normal((H, W)), 0.0)
-    # holes: textureless blobs
+    # holes: blobs where matching fails (textureless surfaces), centred on pixels that have a depth
     yy, xx = np.mgrid[0:H, 0:W]
-    for _ in range(int(rng.integers(2, 7))):
-        cy, cx = rng.uniform(0, H), rng.uniform(0, W)
+    has = np.flatnonzero(out > 0)
+    for _ in range(int(rng.integers(2, 7)) if has.size else 0):
+        cy, cx = np.unravel_index(has[rng.integers(0, has.size)], (H, W))
         ry, rx = rng.uniform(0.015, 0.06) * W * np.array([0.6, 1.0])
         out[((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1.0] = 0.0
     return np.maximum(out, 0.0).astype(np.float32)
