@@ -308,7 +308,8 @@ def _instance_extent(instances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _albedo(labels, instances, vox, axis, salt):
-    """Per-hit albedo ``(M, 3) float32``: class base colour, instance / building colours and their details."""
+    """Albedo ``(M, 3) float32`` of voxel faces (flat voxel index, entered axis): class base colour, instance /
+    building colours and their details (car glass and tyres, bus windows, heads, trousers, facade windows)."""
     shape = labels.shape
     cls = labels.ravel()[vox].astype(np.int64)
     inst = instances.ravel()[vox].astype(np.int64)
@@ -445,7 +446,8 @@ def render_camera(
     normal[np.arange(r.size), axis] = -np.sign(unit[r, axis])
     shade = 0.48 + 0.62 * np.maximum(normal @ sun, 0.0)
     rgb = np.empty((n_pix, 3), np.float32)
-    col = _albedo(labels, instances, vox, axis, salt) * shade[:, None].astype(np.float32)
+    faces, inverse = np.unique(vox * 3 + axis, return_inverse=True)  # a near face covers many pixels
+    col = _albedo(labels, instances, faces // 3, faces % 3, salt)[inverse] * shade[:, None].astype(np.float32)
     haze = (1.0 - np.exp(-depth[r] * norm[r] / 180.0)).astype(np.float32)[:, None]
     rgb[r] = col * (1 - haze) + _HAZE * haze
     # --- rays that escape: sky above the horizon, a hazy ground plane below it
@@ -531,12 +533,14 @@ def stereo_like_depth(
     out = np.where(disp > fb / max_depth, fb / np.maximum(disp, 1e-6), 0.0)
     out = np.where(out > 0, out + floor * rng.standard_normal((H, W)), 0.0)
     # holes: blobs where matching fails (textureless surfaces), centred on pixels that have a depth
-    yy, xx = np.mgrid[0:H, 0:W]
     has = np.flatnonzero(out > 0)
     for _ in range(int(rng.integers(2, 7)) if has.size else 0):
         cy, cx = np.unravel_index(has[rng.integers(0, has.size)], (H, W))
         ry, rx = rng.uniform(0.015, 0.06) * W * np.array([0.6, 1.0])
-        out[((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1.0] = 0.0
+        y0, y1 = max(0, int(cy - ry)), min(H, int(cy + ry) + 2)
+        x0, x1 = max(0, int(cx - rx)), min(W, int(cx + rx) + 2)
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        out[y0:y1, x0:x1][((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1.0] = 0.0
     return np.maximum(out, 0.0).astype(np.float32)
 
 
