@@ -100,3 +100,99 @@ def test_spatial_sharding_gives_the_same_outputs(four_devices):
     assert res["pred_equal_frac"] > 0.999 and res["cm_diff"] <= 2 * res["n_voxels"] * 0.001, res
     np.testing.assert_allclose(res["loss"][0], res["loss"][1], rtol=1e-5)
     assert res["g_err"] < 1e-4, res
+
+
+# The camera detector: 2 train steps (loss_and_grads + the AdamW update, as train_step composes them) on 1 device
+# and on a data=4 mesh, from the same state, on one batch of 4 camera samples (two cameras, so the depth net's
+# BatchNorm1d over the camera vector has something to normalise). A small camera model: 64x96 images, 8 channels,
+# one layer or block wherever the config allows, 16x16x8 labels; dropout and drop path off (deterministic); 1000
+# steps planned, so both updates run at the schedule's start lr0 = max_lr / 25.
+#
+# Gradients are compared from the same state (each step's 1-device state, fed to both meshes): the whole gradient
+# to 1e-4 of its norm (measured: 3e-6 and 3e-7), and every leaf whose gradient is >= 1e-3 of the largest leaf's to
+# 1e-3 of its own scale (measured: <= 2.5e-4, at the image backbone's BatchNorm scales and shortcut convs: a
+# BatchNorm scale's gradient is sum(g * x_hat) over a zero-mean x_hat, a difference of nearly equal sums, so float
+# reassociation across the 4 shards shows in its last digits). The smaller leaves (the mono depth branch behind
+# train-mode BatchNorms, gradients ~5e-6 against ~1) differ by reassociation alone by up to a few % of their own
+# scale. The losses and parameters are also compared along each mesh's own 2-step trajectory.
+CAMERA_SCRIPT = """
+    import optax
+    from voxdet_jax.data.camera import camera_inputs
+    from voxdet_jax.data.synthetic_camera import camera_calib
+    from voxdet_jax.train.state import TrainState
+    from voxdet_jax.train.step import CAMERA_BATCH_KEYS, jit_loss_and_grads, state_shardings
+    assert jax.device_count() == 4
+    cfg = apply_overrides(get_experiment("tiny_camera_synthetic"), [
+        "model.input_size=(64, 96)", "model.label_shape=(16, 16, 8)",
+        "model.point_cloud_range=(0, -6.4, -2, 12.8, 6.4, 4.4)", "model.channels=8", "model.num_groups=2",
+        "model.head_channels=8", "model.voxformer_heads=2", "model.voxformer_layers=1",
+        "model.img_layers=(1, 1, 1, 1)", "model.occ_encoder_layers=(1, 1, 1)", "model.num_inst_layer=1",
+        "model.drop_path_rate=0.0", "model.img_drop_path_rate=0.0", "model.aspp_dropout=0.0",
+        "model.voxformer_dropout=0.0", "data.batch_size=4", "data.label_downsample=1", "train.steps=1000",
+    ])
+    rng = np.random.default_rng(0)
+    samples = []
+    for i, (w, h) in enumerate([(1241, 376), (1226, 370)] * 2):
+        calib = camera_calib((w, h))
+        image = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
+        depth = np.repeat(np.repeat(rng.uniform(2.0, 14.0, (h // 8 + 1, w // 8 + 1)), 8, 0), 8, 1)[:h, :w]
+        samples.append(camera_inputs(image, depth.astype(np.float32), calib["P2"], calib["Tr"], (64, 96), train=False))
+    batch = {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+    labels = rng.integers(0, 20, (4, 16, 16, 8)).astype(np.uint8)
+    labels[:, :, :, :2] = 9
+    labels[:, 3:6, 6:9, 2:4] = 1
+    labels[:, 12:, 12:, 5:] = 255
+    batch["labels"] = labels
+    assert set(CAMERA_BATCH_KEYS) <= set(batch)
+
+    def leaves(tree):
+        return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+    def rel_err(ref, got):
+        top = max(float(np.max(np.abs(a))) for a in ref)
+        return max(float(np.max(np.abs(a - b)) / np.max(np.abs(a)))
+                   for a, b in zip(ref, got) if np.max(np.abs(a)) >= 1e-3 * top)
+
+    out = {}
+    for name, devices in (("one", jax.devices()[:1]), ("four", None)):
+        run = build_run(cfg, devices=devices)
+        dev = put_batch(batch, run.mesh)
+        if name == "four":
+            assert len(dev["img"].sharding.device_set) == 4 and len(dev["rots"].sharding.device_set) == 4
+        grads_fn = jit_loss_and_grads(run.defs, run.step_cfg, run.mesh, run.state, CAMERA_BATCH_KEYS)
+        update = jax.jit(lambda g, s, p: (lambda u: (optax.apply_updates(p, u[0]), u[1]))(run.tx.update(g, s, p)))
+        state, losses, grads = run.state, [], []
+        for step in range(2):
+            if name == "four":  # the gradient of the 1-device state of this step, on this mesh
+                ref_state = jax.device_put(out["one"]["states"][step], state_shardings(run.state, run.mesh))
+                grads.append(leaves(grads_fn(ref_state, dev)[1]))
+            else:
+                out.setdefault("one", {"states": []})["states"].append(jax.device_get(state))
+            (loss, _), g, bs, other = grads_fn(state, dev)
+            params, opt_state = update(g, state.opt_state, state.params)
+            state = TrainState(step=state.step + 1, params=params, opt_state=opt_state, batch_stats=bs, other=other)
+            losses.append(float(loss))
+            if name == "one":
+                grads.append(leaves(g))
+        out[name] = {**out.get(name, {}), "losses": losses, "grads": grads, "params": leaves(state.params)}
+    def norm_err(ref, got):
+        num = sum(float(np.sum((a.astype(np.float64) - b) ** 2)) for a, b in zip(ref, got))
+        return (num / sum(float(np.sum(a.astype(np.float64) ** 2)) for a in ref)) ** 0.5
+
+    one, four = out["one"], out["four"]
+    print(json.dumps({
+        "losses": [one["losses"], four["losses"]],
+        "g_err": [rel_err(a, b) for a, b in zip(one["grads"], four["grads"])],
+        "g_norm_err": [norm_err(a, b) for a, b in zip(one["grads"], four["grads"])],
+        "p_err": max(float(np.max(np.abs(a - b))) for a, b in zip(one["params"], four["params"])),
+        "lr0": cfg.train.max_lr / 25,
+    }))
+    """
+
+
+def test_camera_train_steps_on_four_devices_equal_one_device():
+    res = run(CAMERA_SCRIPT, FOUR_DEVICES, timeout=1800)
+    np.testing.assert_allclose(res["losses"][1], res["losses"][0], rtol=1e-6)
+    assert max(res["g_norm_err"]) < 1e-4, res  # all leaves together, from the same state
+    assert max(res["g_err"]) < 1e-3, res  # leaf by leaf (those >= 1e-3 of the largest), from the same state
+    assert res["p_err"] <= 4.5 * res["lr0"], res  # 2 AdamW steps of <= ~2 lr0 each where a gradient is ~0

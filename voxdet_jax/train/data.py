@@ -157,13 +157,6 @@ def train_class_counts(cfg) -> np.ndarray:
     return counts
 
 
-def observed_occupancy(batch: dict, label_shape, cfg) -> np.ndarray:
-    """``(B, X, Y, Z) bool``: the voxels of a ``label_shape`` grid the sensor input of the batch shows occupied --
-    LiDAR: voxels holding a point (:func:`points_occupancy`); camera: voxels holding a pixel of the stereo depth
-    map unprojected through the camera parameters (:func:`stereo_occupancy`)."""
-    return (stereo_occupancy if is_camera(cfg) else points_occupancy)(batch, label_shape, cfg)
-
-
 def stereo_occupancy(batch: dict, label_shape, cfg) -> np.ndarray:
     """``(B, X, Y, Z) bool``: voxels of a ``label_shape`` grid over the model's range that hold at least one pixel
     of the batch's stereo depth (``depth > 0``), unprojected as the model's voxel proposal does (official
@@ -176,7 +169,7 @@ def stereo_occupancy(batch: dict, label_shape, cfg) -> np.ndarray:
     depth = np.asarray(batch["stereo_depth"], np.float32)
     grid = lss.create_image_grid(depth.shape[1:])
     cams = [np.asarray(batch[k], np.float32) for k in ("rots", "trans", "intrins", "post_rots", "post_trans", "bda")]
-    pts = np.asarray(lss.unproject_depth(jnp.asarray(depth), grid, *cams))
+    pts = np.array(lss.unproject_depth(jnp.asarray(depth), grid, *cams))
     pts[~(depth.reshape(depth.shape[0], -1) > 0)] = np.nan  # no depth: never kept
     occ = lss.proposal_occupancy(jnp.asarray(pts), tuple(cfg.model.point_cloud_range), tuple(label_shape))
     return np.asarray(occ) > 0

@@ -191,18 +191,29 @@ def baseline_name(cfg: ExperimentConfig) -> str:
 def majority_baseline(batches: Iterable[dict], train_counts: np.ndarray, cfg: ExperimentConfig) -> np.ndarray:
     """Confusion matrix of a trivial baseline on ``batches``.
 
-    Every label voxel the sensor input shows occupied (:func:`voxdet_jax.train.data.observed_occupancy`: a voxel
-    holding a LiDAR point, or, for a camera model, a pixel of the stereo depth unprojected) is labelled with the
-    most frequent non-empty class of the training labels; every other voxel is empty. A model that learned
-    nothing about geometry or semantics cannot beat this by much. Scored on ``labels_full`` (the dataset's grid)
-    when the batches hold them, as the model is.
+    Every label voxel the sensor input shows occupied is labelled with the most frequent non-empty class of the
+    training labels; every other voxel is empty. A model that learned nothing about geometry or semantics cannot
+    beat this by much. Scored on ``labels_full`` (the dataset's grid) when the batches hold them, as the model is.
+
+    * LiDAR: the voxels holding a point (:func:`voxdet_jax.train.data.points_occupancy`), at the grid scored.
+    * Camera: the voxels holding a pixel of the stereo depth map unprojected as the model's voxel proposal does
+      (:func:`voxdet_jax.train.data.stereo_occupancy`), taken at the model's label grid and upsampled to the grid
+      scored as the model's prediction is (:func:`voxdet_jax.train.step.upsample_prediction`'s rule). Stereo
+      depth errs by 0.1-0.4 m at 10-20 m, more than a 0.2 m voxel: taken at the 0.2 m grid directly, the
+      baseline loses most of its surface voxels (completion IoU 3 % instead of 13 % on the synthetic camera
+      benchmark), which would flatter the model.
     """
     c = cfg.model.num_classes
     majority = int(np.argmax(train_counts[1:]) + 1)
     cm = np.zeros((c, c), np.int64)
     for batch in batches:
         labels = np.asarray(batch.get("labels_full", batch["labels"]))
-        occupied = data_lib.observed_occupancy(batch, labels.shape[1:], cfg)
+        if data_lib.is_camera(cfg):
+            occupied = data_lib.stereo_occupancy(batch, batch["labels"].shape[1:], cfg)
+            for axis, (n, m) in enumerate(zip(labels.shape[1:], occupied.shape[1:], strict=True), start=1):
+                occupied = occupied.repeat(n // m, axis=axis)
+        else:
+            occupied = data_lib.points_occupancy(batch, labels.shape[1:], cfg)
         pred = np.where(occupied, majority, 0).astype(np.uint8)
         cm = metrics.update(cm, pred, labels, num_classes=c)
     return cm
