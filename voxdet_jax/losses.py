@@ -10,6 +10,9 @@ so eager calls compile once per shape; inside a jitted train step they simply in
 * :func:`regression_loss` -- ``VoxDetHead.reg_loss`` in two fidelities (``official``: the released, unmasked form;
   ``paper``: a masked mean over valid voxels).
 * :class:`LossWeights` and :func:`voxdet_loss` -- the weighted sum with the released loss-dict keys.
+* the camera depth pretraining (``CGFormerSegDepth``, spec §7): :func:`depth_kld_loss` (``GeometryDepth_Net``'s
+  KLD depth loss, target :func:`gaussian_depth_target`), :func:`masked_segmentation_loss` (the 2-D segmentation
+  head's CE on LiDAR pixels) and their sum :func:`depth_pretrain_loss`.
 
 Losses are always computed in float32 (bfloat16 logits are upcast first), whatever the compute dtype of the model.
 Class weights are an argument (``1 / ln(freq + 0.001)``, see ``voxdet_jax.data.labels``); this module does not import
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Mapping
 from typing import Literal
 
@@ -30,6 +34,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from voxdet_jax.choices import FIDELITIES, check_choice
 from voxdet_jax.ops.schedule import after
 
 __all__ = [
@@ -45,6 +50,11 @@ __all__ = [
     "geo_scal_loss",
     "regression_loss",
     "voxdet_loss",
+    "DEPTH_PRETRAIN_TERMS",
+    "gaussian_depth_target",
+    "depth_kld_loss",
+    "masked_segmentation_loss",
+    "depth_pretrain_loss",
 ]
 
 IGNORE_INDEX = 255
@@ -617,3 +627,220 @@ def _voxdet_loss_jit(outputs, target_refined, gt_offsets_full, class_weights, *,
         terms["loss_aux_voxel_geo_scal"] = weights.aux_geo_scal * geo
     total = sum(terms.values(), jnp.zeros((), jnp.float32))
     return total, terms
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# depth pretraining (CGFormerSegDepth, spec §7): the KLD depth loss and the 2-D segmentation loss
+# ----------------------------------------------------------------------------------------------------------------
+
+KLD_DEPTH_STD = 0.5
+"""``GeometryDepth_Net.constant_std``: the std (metres) of the Gaussian depth target (the released KLD path)."""
+KLD_LOG_EPS = 1e-4
+"""``torch.log(depth_preds + 1e-4)`` of the official KLD loss."""
+
+
+def _depth_edges(dbound, num_bins: int) -> jax.Array:
+    """The ``D + 1`` bin edges ``torch.arange(start - step / 2, stop, step)`` of the Gaussian target (float32)."""
+    start, stop, step = (float(v) for v in dbound)
+    lo = start - step / 2
+    n = int(math.ceil((stop - lo) / step))
+    if n != num_bins + 1:
+        raise ValueError(
+            f"dbound {tuple(dbound)}: the official Gaussian target has arange(start - step/2, stop, step) = {n} edges, "
+            f"which does not give the {num_bins} depth bins of the predictions ({num_bins + 1} edges needed)"
+        )
+    return (lo + step * jnp.arange(n, dtype=jnp.float32)).astype(jnp.float32)
+
+
+def _check_depth_map(x, name: str, ndim: int = 3) -> None:
+    if x.ndim != ndim or not jnp.issubdtype(x.dtype, jnp.floating):
+        raise ValueError(f"{name}: expected a float array of rank {ndim}, got shape {tuple(x.shape)} dtype {x.dtype}")
+
+
+def _patch_min_depth(gt_depths: jax.Array, downsample: int) -> jax.Array:
+    """The minimum non-zero depth of every ``downsample x downsample`` patch, 0 where the patch has none:
+    ``(B, H, W)`` -> ``(B, H / downsample, W / downsample)`` (the official ``F.unfold`` + ``min`` with 1e10 for the
+    empty entries, then 0 for an empty patch)."""
+    b, h, w = gt_depths.shape
+    if h % downsample or w % downsample:
+        raise ValueError(f"gt_depths: H and W must be multiples of downsample={downsample}, got (H, W) = ({h}, {w})")
+    p = gt_depths.astype(jnp.float32).reshape(b, h // downsample, downsample, w // downsample, downsample)
+    m = jnp.min(jnp.where(p != 0.0, p, 1e10), axis=(2, 4))
+    return jnp.where(m == 1e10, 0.0, m)
+
+
+def gaussian_depth_target(
+    gt_depths: jax.Array,
+    *,
+    downsample: int = 8,
+    dbound=(2.0, 58.0, 0.5),
+    std: float = KLD_DEPTH_STD,
+    fidelity: Fidelity = "official",
+) -> tuple[jax.Array, jax.Array]:
+    """The Gaussian depth target of the KLD depth loss: ``(target (B, h, w, D), min_depth (B, h, w))``.
+
+    torch counterpart: ``generate_guassian_depth_target(depth, stride, cam_depth_range, constant_std=0.5)``
+    (``mmdet3d_plugin/utils/gaussian.py``; the released config always passes ``constant_std``, so the branch that
+    estimates the std from the patch is not ported). Per ``downsample x downsample`` patch, ``min_depth`` is the
+    nearest LiDAR depth (0: none) and ``target[k] = cdf(e[k + 1]) - cdf(e[k])`` over the edges
+    ``e = arange(start - step / 2, stop, step)`` (metres) of a Normal distribution:
+
+    * ``"official"``: ``Normal(min_depth / step, std / step)`` evaluated at the edges in metres (as released: the
+      mean and std are in bin units, the edges are not; with the released 0.5 m bins the target peaks near
+      ``2 * min_depth`` and holds little mass for ``min_depth`` beyond ~29 m);
+    * ``"paper"``: ``Normal(min_depth, std)`` at the same edges, the target peaks at ``min_depth``.
+
+    Args:
+      gt_depths: ``(B, H, W)`` float LiDAR depth in metres at the input resolution, 0 = none (official ``(B, N, H,
+        W)`` with ``N = 1``).
+      downsample: feature stride (8); ``H``, ``W`` multiples of it.
+      dbound: ``(start, stop, step)`` of the ``D`` depth bins.
+      std: ``constant_std`` in metres (0.5).
+      fidelity: ``"official"`` or ``"paper"`` (above).
+
+    Returns float32 arrays without gradient (a target).
+    """
+    _check_depth_map(gt_depths, "gt_depths")
+    check_choice("fidelity", fidelity, FIDELITIES)
+    start, stop, step = (float(v) for v in dbound)
+    num_bins = int(math.ceil((stop - start) / step))
+    edges = _depth_edges(dbound, num_bins)
+    min_depth = jax.lax.stop_gradient(_patch_min_depth(gt_depths, downsample))
+    loc, scale = (min_depth / step, std / step) if fidelity == "official" else (min_depth, std)
+    # torch Normal.cdf: 0.5 * (1 + erf((value - loc) * scale.reciprocal() / sqrt(2)))
+    cdf = 0.5 * (1.0 + jax.lax.erf((edges - loc[..., None]) * (1.0 / scale) / math.sqrt(2.0)))
+    target = cdf[..., 1:] - cdf[..., :-1]
+    return jax.lax.stop_gradient(target), min_depth
+
+
+@functools.partial(jax.jit, static_argnames=("downsample", "dbound", "fidelity"))
+def depth_kld_loss(
+    depth_probs: jax.Array,
+    gt_depths: jax.Array,
+    *,
+    downsample: int = 8,
+    dbound: tuple[float, float, float] = (2.0, 58.0, 0.5),
+    fidelity: Fidelity = "official",
+) -> jax.Array:
+    """The depth net's KLD depth loss (``loss_depth_type='kld'``), unweighted.
+
+    torch counterpart: ``GeometryDepth_Net.get_klv_depth_loss(depth_labels, depth_preds)``
+    (``mmdet3d_plugin/models/img2bev/GeometryDepth_Net.py``, under ``@force_fp32``): the Gaussian target of
+    :func:`gaussian_depth_target` (``constant_std=0.5``), the feature pixels whose nearest LiDAR depth lies in
+    ``[start, stop - step]`` (``fg_mask``) and ``F.kl_div(log(depth_probs + 1e-4), target, reduction='batchmean')``
+    over them: ``sum_fg sum_k t_k (log t_k - log(p_k + 1e-4)) / n_fg`` (``xlogy``: a zero target contributes 0).
+
+    Args:
+      depth_probs: ``(B, h, w, D)`` float depth distribution (the depth net's softmax ``depth``; official ``(B, D,
+        h, w)``), upcast to float32.
+      gt_depths: ``(B, h * downsample, w * downsample)`` float LiDAR depth in metres, 0 = none.
+      downsample, dbound, fidelity: as :func:`gaussian_depth_target` (``dbound`` a tuple: a static argument).
+
+    Returns:
+      Scalar float32. Without any foreground pixel torch returns NaN (0 / 0); this returns 0 with a zero
+      gradient. A bin whose target rounds below 0 (two float32 CDFs in the wrong order; torch: NaN) counts 0.
+    """
+    _check_depth_map(depth_probs, "depth_probs", 4)
+    _check_depth_map(gt_depths, "gt_depths")
+    b, h, w, d = depth_probs.shape
+    if tuple(gt_depths.shape) != (b, h * downsample, w * downsample):
+        raise ValueError(
+            f"gt_depths: expected shape {(b, h * downsample, w * downsample)} (depth_probs {tuple(depth_probs.shape)} "
+            f"x downsample {downsample}), got {tuple(gt_depths.shape)}"
+        )
+    target, min_depth = gaussian_depth_target(gt_depths, downsample=downsample, dbound=dbound, fidelity=fidelity)
+    if target.shape[-1] != d:
+        raise ValueError(f"depth_probs: expected {target.shape[-1]} depth bins for dbound {dbound}, got {d}")
+    start, stop, step = (float(v) for v in dbound)
+    fg = (min_depth >= start) & (min_depth <= stop - step)
+    t = jnp.maximum(target, 0.0)
+    logp = jnp.log(depth_probs.astype(jnp.float32) + KLD_LOG_EPS)
+    pointwise = jax.scipy.special.xlogy(t, t) - t * logp
+    total = jnp.sum(jnp.where(fg[..., None], pointwise, 0.0))
+    return _safe_div(total, jnp.sum(fg).astype(jnp.float32))
+
+
+@functools.partial(jax.jit, static_argnames=("ignore_index",))
+def masked_segmentation_loss(
+    seg_logits: jax.Array, target: jax.Array, depth: jax.Array, ignore_index: int = IGNORE_INDEX
+) -> jax.Array:
+    """The 2-D segmentation head's loss on the pixels with LiDAR depth, unweighted.
+
+    torch counterpart: ``plugin_segmentation_head.loss(pred, target, depth)``
+    (``mmdet3d_plugin/models/dense_heads/plugin_segmentation_head.py``): for every sample, ``nn.CrossEntropyLoss(
+    weight=None, ignore_index=255, reduction='mean')`` over the pixels with ``depth > 0`` (the LiDAR-projected
+    pixels), then the sum over samples divided by ``B``: ``mean_b [sum_{p: depth > 0, y != 255} -log softmax(z_p)[y_p]
+    / #{p: depth > 0, y != 255}]``. No class weights.
+
+    Args:
+      seg_logits: ``(B, H, W, C)`` float logits at the input resolution (official ``(B, C, H, W)``), upcast to
+        float32.
+      target: ``(B, H, W)`` integer projected labels in ``[0, C)`` or ``ignore_index`` (official ``gt_semantics[:,
+        0]``).
+      depth: ``(B, H, W)`` float LiDAR depth (official ``gt_depths[:, 0]``); only ``depth > 0`` counts.
+      ignore_index: label value that is skipped (255).
+
+    Returns:
+      Scalar float32. A sample without any counted pixel contributes 0 (torch: NaN, 0 / 0) and still counts in
+      the division by ``B``.
+    """
+    if seg_logits.ndim != 4 or not jnp.issubdtype(seg_logits.dtype, jnp.floating):
+        raise ValueError(
+            f"seg_logits: expected a float array (B, H, W, C), got shape {tuple(seg_logits.shape)} dtype "
+            f"{seg_logits.dtype}"
+        )
+    if tuple(target.shape) != tuple(seg_logits.shape[:-1]) or not jnp.issubdtype(target.dtype, jnp.integer):
+        raise ValueError(
+            f"target: expected integer labels of shape {tuple(seg_logits.shape[:-1])}, got shape {tuple(target.shape)} "
+            f"dtype {target.dtype}"
+        )
+    if tuple(depth.shape) != tuple(target.shape):
+        raise ValueError(f"depth: expected shape {tuple(target.shape)} (as target), got {tuple(depth.shape)}")
+    c = seg_logits.shape[-1]
+    logp = jax.nn.log_softmax(seg_logits.astype(jnp.float32), axis=-1)
+    valid = (depth > 0) & (target != ignore_index)
+    safe_t = jnp.where(valid, target, 0).astype(jnp.int32)
+    onehot = safe_t[..., None] == jnp.arange(c, dtype=jnp.int32)
+    nll = -jnp.sum(jnp.where(onehot, logp, 0.0), axis=-1)
+    per_sample = _safe_div(
+        jnp.sum(jnp.where(valid, nll, 0.0), axis=(1, 2)), jnp.sum(valid, axis=(1, 2)).astype(jnp.float32)
+    )
+    return jnp.mean(per_sample)
+
+
+DEPTH_PRETRAIN_TERMS = ("loss_depth", "loss_voxel_ce")
+"""The released loss-dict keys of ``CGFormerSegDepth.forward_train``."""
+
+
+def depth_pretrain_loss(
+    outputs: Mapping[str, jax.Array],
+    gt_depths: jax.Array,
+    gt_semantics: jax.Array,
+    *,
+    downsample: int = 8,
+    dbound: tuple[float, float, float] = (2.0, 58.0, 0.5),
+    depth_weight: float = 1.0,
+    seg_weight: float = 1.0,
+    depth_target: Fidelity = "official",
+    ignore_index: int = IGNORE_INDEX,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The depth-pretraining loss: ``(total, {"loss_depth", "loss_voxel_ce"})`` (weighted terms; total = sum).
+
+    torch counterpart: ``CGFormerSegDepth.forward_train`` (``loss_depth = depth_net.get_depth_loss(gt_depths,
+    depth)`` with ``loss_depth_weight``; ``plugin_head.loss(segmentation, gt_semantics[:, 0:1], gt_depths[:, 0:1])``),
+    summed by the Lightning module (spec §7).
+
+    Args:
+      outputs: ``depth (B, h, w, D)`` (the aggregated depth distribution) and ``seg_logits (B, H, W, C)``.
+      gt_depths: ``(B, H, W)`` float LiDAR depth (metres, 0 = none) at the input resolution.
+      gt_semantics: ``(B, H, W)`` integer projected labels (255 = none).
+      downsample, dbound, depth_target: of :func:`depth_kld_loss`; depth_weight, seg_weight: the term weights.
+    """
+    missing = [k for k in ("depth", "seg_logits") if k not in outputs]
+    if missing:
+        raise ValueError(f"outputs: missing {missing} (CGFormerSegDepth outputs), got keys {sorted(outputs)}")
+    dbound = tuple(float(v) for v in dbound)
+    kld = depth_kld_loss(outputs["depth"], gt_depths, downsample=downsample, dbound=dbound, fidelity=depth_target)
+    ce = masked_segmentation_loss(outputs["seg_logits"], gt_semantics, gt_depths, ignore_index=ignore_index)
+    terms = {"loss_depth": depth_weight * kld, "loss_voxel_ce": seg_weight * ce}
+    return terms["loss_depth"] + terms["loss_voxel_ce"], terms

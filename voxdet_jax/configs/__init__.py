@@ -1,7 +1,7 @@
 """Configurations: frozen dataclasses, JAX-free (importable before any heavy import, e.g. to validate a CLI call).
 
 * :mod:`.model` -- one config class per model, tagged by ``kind`` (``"voxdet_l"``: VoxDet-L,
-  ``"voxdet_c"``: camera VoxDet), and the registry
+  ``"voxdet_c"``: camera VoxDet, ``"cgformer_seg_depth"``: its depth pretraining), and the registry
   :data:`MODEL_CONFIGS` that ``config.json`` files and :func:`voxdet_jax.models.build_model` dispatch on;
 * :mod:`.experiment` -- :class:`ExperimentConfig` = model + :class:`DataConfig` + :class:`TrainConfig`, JSON
   round trips (``config.json`` of every work directory, older files included) and ``--set`` overrides;
@@ -12,6 +12,8 @@ from voxdet_jax.configs.experiment import DataConfig, ExperimentConfig, TrainCon
 from voxdet_jax.configs.model import (
     ABLATION_ROWS,
     MODEL_CONFIGS,
+    CameraFrontEndConfig,
+    DepthPretrainConfig,
     OccupancyConfig,
     VoxDetCameraConfig,
     VoxDetLiDARConfig,
@@ -23,7 +25,9 @@ __all__ = [
     "ABLATION_ROWS",
     "MODEL_CONFIGS",
     "PRESETS",
+    "CameraFrontEndConfig",
     "DataConfig",
+    "DepthPretrainConfig",
     "ExperimentConfig",
     "OccupancyConfig",
     "TrainConfig",

@@ -14,7 +14,11 @@ the row mapping is our reading of the table, spec §4.8 / open question 6):
 :class:`VoxDetCameraConfig` (``kind = "voxdet_c"``): the camera VoxDet (official ``VoxDet`` with
 ``configs/voxdet-semantickitti-cam.py`` / ``voxdet-kitt360-cam.py``), spec §2, §4.8. Both extend
 :class:`OccupancyConfig`, the one home of the fields of the shared 3-D half (occupancy encoder, SD-FPN, heads),
-and both take the ablation switches above.
+and both take the ablation switches above. The camera model's image / depth front end has its own home,
+:class:`CameraFrontEndConfig`, shared with
+
+:class:`DepthPretrainConfig` (``kind = "cgformer_seg_depth"``): the camera model's depth pretraining (official
+``CGFormerSegDepth`` with ``configs/depth_pretrain.py``), spec §7: the front end plus a 2-D segmentation head.
 
 :data:`MODEL_CONFIGS` maps each ``kind`` to its class; :func:`model_config_from_dict` reads a ``config.json``
 model section (files written before the tag existed have no ``kind`` and are VoxDet-L).
@@ -32,7 +36,10 @@ from voxdet_jax.configs._fields import from_fields, int_tuple
 
 __all__ = [
     "ABLATION_ROWS",
+    "FRONT_END_FIELDS",
     "MODEL_CONFIGS",
+    "CameraFrontEndConfig",
+    "DepthPretrainConfig",
     "OccupancyConfig",
     "VoxDetCameraConfig",
     "VoxDetLiDARConfig",
@@ -82,7 +89,24 @@ def _check_occupancy(cfg) -> None:
 
 
 @dataclass(frozen=True)
-class OccupancyConfig:
+class _ModelConfigBase:
+    """What every model config shares: :meth:`replace` and the end of the cooperative ``__post_init__`` chain
+    (a config class may combine :class:`OccupancyConfig` and :class:`CameraFrontEndConfig`)."""
+
+    def __post_init__(self):
+        pass
+
+    def replace(self, **overrides):
+        """A copy with ``overrides`` applied (validated again); unknown names raise ``ValueError``."""
+        names = {f.name for f in dataclasses.fields(self)}
+        bad = sorted(set(overrides) - names)
+        if bad:
+            raise ValueError(f"unknown {type(self).__name__} field(s) {bad}; valid: {sorted(names)}")
+        return dataclasses.replace(self, **overrides)
+
+
+@dataclass(frozen=True)
+class OccupancyConfig(_ModelConfigBase):
     """The fields of the 3-D half every detector shares (:mod:`voxdet_jax.models.occupancy`), one home.
 
     Not a model config by itself (no ``kind``): :class:`VoxDetLiDARConfig` and :class:`VoxDetCameraConfig` extend
@@ -131,6 +155,7 @@ class OccupancyConfig:
 
     def __post_init__(self):
         _check_occupancy(self)
+        super().__post_init__()
 
     # derived shapes ------------------------------------------------------------------------------------------
     @property
@@ -153,14 +178,6 @@ class OccupancyConfig:
         """Label voxel size in metres per axis (released 0.2 m)."""
         r = self.point_cloud_range
         return tuple((r[i + 3] - r[i]) / self.label_shape[i] for i in range(3))  # type: ignore[return-value]
-
-    def replace(self, **overrides):
-        """A copy with ``overrides`` applied (validated again); unknown names raise ``ValueError``."""
-        names = {f.name for f in dataclasses.fields(self)}
-        bad = sorted(set(overrides) - names)
-        if bad:
-            raise ValueError(f"unknown {type(self).__name__} field(s) {bad}; valid: {sorted(names)}")
-        return dataclasses.replace(self, **overrides)
 
 
 @dataclass(frozen=True)
@@ -198,13 +215,12 @@ IMG_DOWNSAMPLE = 8
 
 
 @dataclass(frozen=True)
-class VoxDetCameraConfig(OccupancyConfig):
-    """Hyper-parameters of :class:`voxdet_jax.models.voxdet_camera.VoxDetCamera` (official ``VoxDet`` with
-    ``configs/voxdet-semantickitti-cam.py``; released values as defaults, spec §2, §4.8).
+class CameraFrontEndConfig(_ModelConfigBase):
+    """The fields of the image / depth front end (CGFormer's ``img_backbone``, ``img_neck``, ``depth_net``), one
+    home for the camera VoxDet (:class:`VoxDetCameraConfig`) and its depth pretraining
+    (:class:`DepthPretrainConfig`), so a pretraining run and the camera model it initialises agree by construction.
 
-    ``kind = "voxdet_c"``. The shared 3-D-half fields are those of :class:`OccupancyConfig` (occupancy encoder
-    ``(2, 2, 2)`` here; ``channels`` is also the depth net's context width ``numC_Trans`` and the VoxFormer
-    ``embed_dims``). The camera front end (CGFormer's lifting) adds:
+    Not a model config by itself (no ``kind``). Defaults are the released values (spec §2.1-2.3, §4.8):
 
       input_size: network input ``(H, W)`` (384, 1280) (KITTI-360: (384, 1408)); multiples of 32 whose feature
         map ``(H / 8, W / 8)`` is a multiple of 4 (the stereo and 3-D U-Nets halve it twice).
@@ -213,27 +229,16 @@ class VoxDetCameraConfig(OccupancyConfig):
       img_stem_width: ResNet-50d deep-stem width (timm ``stem_width``, 32).
       img_widths: bottleneck widths per stage (timm ``channels``, (64, 128, 256, 512)); the stage outputs are 4x.
       img_layers: bottlenecks per stage ((3, 4, 6, 3): ResNet-50).
-      img_drop_path_rate: timm ``drop_path_rate`` of the image backbone (0.5, the ``CustomResNet`` default).
+      img_drop_path_rate: timm ``drop_path_rate`` of the image backbone (0.5, the ``CustomResNet`` default; the
+        depth pretraining sets 0.0).
       neck_channels: ``SECONDFPN`` output width per level (128; concatenated 4 x 128 = ``numC_input`` 512).
       depth_agg_channels: ``DepthAggregation`` embed width (32).
-      voxformer_layers, voxformer_heads, voxformer_points: VoxFormer encoder layers (3), DFA3D heads (8) and
-        sampling points (8) (one level, one camera).
-      aspp_dropout: the depth net's ASPP ``Dropout`` rate (0.5); voxformer_dropout: the VoxFormer layers'
-        attention-output and FFN dropout (0.1). Train mode only; 0 makes training deterministic (the official
-        fixtures' setting).
-      voxformer_max_queries: the VoxFormer head's static query capacity per sample (``max_queries`` of
-        :class:`voxdet_jax.nn.voxformer.VoxFormerHeadCrossAttention`: less memory, the all-voxel path as the
-        fallback when a sample has more proposal voxels), or ``None`` (every voxel is a query slot).
-      visibility_mask: the VoxFormer encoder's visibility mask, ``"official"`` (the released view bug: the depth
-        test on the normalised depth, spec §2.6) or ``"paper"`` (depth > 1e-5 m).
+      aspp_dropout: the depth net's ASPP ``Dropout`` rate (0.5), train mode only; 0 makes it deterministic.
 
-    Derived: :attr:`feature_map_shape` (48, 160), :attr:`depth_bins`, :attr:`grid_config` (the LSS grid at the
-    feature resolution ``label_shape // 2``).
+    The context width ``numC_Trans`` is the model config's ``channels``. Derived: :attr:`feature_map_shape`
+    (48, 160), :attr:`depth_bins`, :attr:`img_neck_in_channels`.
     """
 
-    kind: ClassVar[str] = "voxdet_c"
-
-    occ_encoder_layers: tuple[int, ...] = (2, 2, 2)
     input_size: tuple[int, int] = (384, 1280)
     dbound: tuple[float, float, float] = (2.0, 58.0, 0.5)
     img_stem_width: int = 32
@@ -242,13 +247,7 @@ class VoxDetCameraConfig(OccupancyConfig):
     img_drop_path_rate: float = 0.5
     neck_channels: int = 128
     depth_agg_channels: int = 32
-    voxformer_layers: int = 3
-    voxformer_heads: int = 8
-    voxformer_points: int = 8
     aspp_dropout: float = 0.5
-    voxformer_dropout: float = 0.1
-    voxformer_max_queries: int | None = None
-    visibility_mask: str = "official"
 
     def __post_init__(self):
         set_ = object.__setattr__
@@ -265,26 +264,18 @@ class VoxDetCameraConfig(OccupancyConfig):
             raise ValueError(
                 f"input_size must be (H, W) multiples of 32 with H/8 and W/8 multiples of 4, got {self.input_size}"
             )
-        for name in ("img_stem_width", "neck_channels", "depth_agg_channels", "voxformer_layers", "voxformer_points"):
+        for name in ("img_stem_width", "neck_channels", "depth_agg_channels"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if min(self.img_widths) < 1 or min(self.img_layers) < 1:
             raise ValueError(f"img_widths / img_layers must be >= 1, got {self.img_widths} / {self.img_layers}")
-        if not 0.0 <= self.img_drop_path_rate < 1.0:
-            raise ValueError(f"img_drop_path_rate must be in [0, 1), got {self.img_drop_path_rate}")
-        if self.voxformer_heads < 1 or self.channels % self.voxformer_heads:
-            raise ValueError(
-                f"channels ({self.channels}) must be a multiple of voxformer_heads ({self.voxformer_heads})"
-            )
-        for name in ("aspp_dropout", "voxformer_dropout"):
+        for name in ("img_drop_path_rate", "aspp_dropout"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
-        check_choice("visibility_mask", self.visibility_mask, FIDELITIES)
-        if self.voxformer_max_queries is not None and self.voxformer_max_queries < 1:
-            raise ValueError(f"voxformer_max_queries must be None or >= 1, got {self.voxformer_max_queries}")
-        if self.depth_agg_channels % 2:
+        if self.depth_agg_channels % 2 or self.depth_agg_channels < 8:
             raise ValueError(
-                f"depth_agg_channels must be even (GroupNorm(2) in its U-Net), got {self.depth_agg_channels}"
+                f"depth_agg_channels must be even (GroupNorm(2) in its U-Net) and >= 8 (its channel gate squeezes to "
+                f"depth_agg_channels // 8), got {self.depth_agg_channels}"
             )
         super().__post_init__()
 
@@ -304,6 +295,60 @@ class VoxDetCameraConfig(OccupancyConfig):
         """The backbone stage outputs ``4 * img_widths`` (released 256, 512, 1024, 2048)."""
         return tuple(4 * w for w in self.img_widths)
 
+
+FRONT_END_FIELDS = tuple(f.name for f in dataclasses.fields(CameraFrontEndConfig))
+"""The names of the :class:`CameraFrontEndConfig` fields (what a pretraining and its camera model share)."""
+
+
+@dataclass(frozen=True)
+class VoxDetCameraConfig(CameraFrontEndConfig, OccupancyConfig):
+    """Hyper-parameters of :class:`voxdet_jax.models.voxdet_camera.VoxDetCamera` (official ``VoxDet`` with
+    ``configs/voxdet-semantickitti-cam.py``; released values as defaults, spec §2, §4.8).
+
+    ``kind = "voxdet_c"``. The shared 3-D-half fields are those of :class:`OccupancyConfig` (occupancy encoder
+    ``(2, 2, 2)`` here; ``channels`` is also the depth net's context width ``numC_Trans`` and the VoxFormer
+    ``embed_dims``); the image / depth front end's are those of :class:`CameraFrontEndConfig`. The camera model
+    adds:
+
+      voxformer_layers, voxformer_heads, voxformer_points: VoxFormer encoder layers (3), DFA3D heads (8) and
+        sampling points (8) (one level, one camera).
+      voxformer_dropout: the VoxFormer layers' attention-output and FFN dropout (0.1). Train mode only; 0 makes
+        training deterministic (the official fixtures' setting, with ``aspp_dropout=0``).
+      voxformer_max_queries: the VoxFormer head's static query capacity per sample (``max_queries`` of
+        :class:`voxdet_jax.nn.voxformer.VoxFormerHeadCrossAttention`: less memory, the all-voxel path as the
+        fallback when a sample has more proposal voxels), or ``None`` (every voxel is a query slot).
+      visibility_mask: the VoxFormer encoder's visibility mask, ``"official"`` (the released view bug: the depth
+        test on the normalised depth, spec §2.6) or ``"paper"`` (depth > 1e-5 m).
+
+    Derived: :attr:`feature_map_shape` (48, 160), :attr:`depth_bins`, :attr:`grid_config` (the LSS grid at the
+    feature resolution ``label_shape // 2``).
+    """
+
+    kind: ClassVar[str] = "voxdet_c"
+
+    occ_encoder_layers: tuple[int, ...] = (2, 2, 2)
+    voxformer_layers: int = 3
+    voxformer_heads: int = 8
+    voxformer_points: int = 8
+    voxformer_dropout: float = 0.1
+    voxformer_max_queries: int | None = None
+    visibility_mask: str = "official"
+
+    def __post_init__(self):
+        for name in ("voxformer_layers", "voxformer_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.voxformer_heads < 1 or self.channels % self.voxformer_heads:
+            raise ValueError(
+                f"channels ({self.channels}) must be a multiple of voxformer_heads ({self.voxformer_heads})"
+            )
+        if not 0.0 <= self.voxformer_dropout < 1.0:
+            raise ValueError(f"voxformer_dropout must be in [0, 1), got {self.voxformer_dropout}")
+        check_choice("visibility_mask", self.visibility_mask, FIDELITIES)
+        if self.voxformer_max_queries is not None and self.voxformer_max_queries < 1:
+            raise ValueError(f"voxformer_max_queries must be None or >= 1, got {self.voxformer_max_queries}")
+        super().__post_init__()  # CameraFrontEndConfig, then OccupancyConfig
+
     @property
     def grid_config(self) -> dict[str, tuple[float, float, float]]:
         """The official ``grid_config``: ``xbound/ybound/zbound`` = (min, max, 2 x label voxel) per axis, ``dbound``."""
@@ -311,6 +356,85 @@ class VoxDetCameraConfig(OccupancyConfig):
         out = {f"{a}bound": (r[i], r[i + 3], 2 * vs[i]) for i, a in enumerate("xyz")}
         out["dbound"] = self.dbound
         return out
+
+
+# The depth pretraining's segmentation head: three stride-2 deconvolutions from the 1/8 feature map back to the
+# input resolution (the official plugin_segmentation_head with out_channel_list of length 3).
+SEG_HEAD_UPSAMPLINGS = 3
+
+
+@dataclass(frozen=True)
+class DepthPretrainConfig(CameraFrontEndConfig):
+    """Hyper-parameters of :class:`voxdet_jax.models.cgformer_seg_depth.CGFormerSegDepth`, the camera model's depth
+    pretraining (official ``CGFormerSegDepth`` with ``configs/depth_pretrain.py``; released values as defaults,
+    spec §7 "Initialisation and pretraining").
+
+    ``kind = "cgformer_seg_depth"``. The image / depth front end's fields are those of
+    :class:`CameraFrontEndConfig` (``img_drop_path_rate`` 0.0 here, as released); :meth:`from_camera` takes them
+    from a :class:`VoxDetCameraConfig`, so the pretrained ``img_backbone`` / ``img_neck`` / ``depth_net`` load into
+    that camera model (:func:`voxdet_jax.train.init_from.init_from`). The pretraining adds:
+
+      num_classes: classes of the 2-D segmentation head (20; KITTI-360 19).
+      channels: the depth net's context width ``numC_Trans`` (128), the segmentation head's input.
+      seg_channels: the segmentation head's ``out_channel_list`` ((128, 64, 32)): one stride-2 deconvolution
+        each, 3 of them (1/8 -> the input resolution, where the LiDAR-projected labels are).
+      depth_loss_weight: ``GeometryDepth_Net(loss_depth_weight=...)`` (1.0, the default the config keeps).
+      seg_loss_weight: weight of the head's ``loss_voxel_ce`` (1.0: the Lightning module sums the loss dict).
+      depth_target: the KLD depth target, ``"official"`` (the released ``generate_guassian_depth_target``: the
+        Gaussian's mean and std are divided by the bin width but the bin edges are not, so for the released 0.5 m
+        bins the target peaks at twice the LiDAR depth) or ``"paper"`` (edges and mean in the same unit: the
+        target peaks at the LiDAR depth); see :func:`voxdet_jax.losses.depth_kld_loss`.
+      conv_impl, dtype, remat: build options of the front end, as in :class:`OccupancyConfig`.
+    """
+
+    kind: ClassVar[str] = "cgformer_seg_depth"
+
+    num_classes: int = 20
+    channels: int = 128
+    img_drop_path_rate: float = 0.0
+    seg_channels: tuple[int, ...] = (128, 64, 32)
+    depth_loss_weight: float = 1.0
+    seg_loss_weight: float = 1.0
+    depth_target: str = "official"
+    conv_impl: str = "xla"
+    dtype: str = "float32"
+    remat: bool = False
+
+    def __post_init__(self):
+        object.__setattr__(self, "seg_channels", int_tuple(self.seg_channels, SEG_HEAD_UPSAMPLINGS, "seg_channels"))
+        if min(self.seg_channels) < 1:
+            raise ValueError(f"seg_channels must be >= 1, got {self.seg_channels}")
+        if self.num_classes < 2:
+            raise ValueError(f"num_classes must be >= 2, got {self.num_classes}")
+        if self.channels < 1:
+            raise ValueError(f"channels must be >= 1, got {self.channels}")
+        for name in ("depth_loss_weight", "seg_loss_weight"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name, value, allowed in (
+            ("depth_target", self.depth_target, FIDELITIES),
+            ("conv_impl", self.conv_impl, CONV_IMPLS),
+            ("dtype", self.dtype, DTYPES),
+        ):
+            check_choice(name, value, allowed)
+        super().__post_init__()
+
+    @classmethod
+    def from_camera(cls, camera: VoxDetCameraConfig, **overrides) -> DepthPretrainConfig:
+        """The pretraining of ``camera``: its front-end fields, ``num_classes``, ``channels`` and build options,
+        ``img_drop_path_rate=0.0`` (released), then ``overrides`` (e.g. ``seg_channels``)."""
+        if not isinstance(camera, VoxDetCameraConfig):
+            raise ValueError(f"camera must be a VoxDetCameraConfig, got {type(camera).__name__}")
+        shared = {name: getattr(camera, name) for name in FRONT_END_FIELDS}
+        shared.update(
+            num_classes=camera.num_classes,
+            channels=camera.channels,
+            conv_impl=camera.conv_impl,
+            dtype=camera.dtype,
+            remat=camera.remat,
+            img_drop_path_rate=0.0,
+        )
+        return cls(**{**shared, **overrides})
 
 
 # Ablation rows of the paper's table, as overrides of a base config (our reading; see the module docstring).
@@ -328,6 +452,7 @@ ABLATION_ROWS: dict[str, dict[str, Any]] = {
 MODEL_CONFIGS: dict[str, type] = {
     VoxDetLiDARConfig.kind: VoxDetLiDARConfig,
     VoxDetCameraConfig.kind: VoxDetCameraConfig,
+    DepthPretrainConfig.kind: DepthPretrainConfig,
 }
 
 

@@ -15,6 +15,10 @@ Named after the paper setting they reproduce or the CPU job they serve:
   fixture (96x320 images, 32x32x8 labels) for CPU work. Their data and training sections are the released
   settings; the camera input pipeline and training loop are not part of voxdet-jax yet (model, conversion and
   parity are).
+* ``depth_pretrain`` -- the camera model's depth pretraining (``configs/depth_pretrain.py``, ``CGFormerSegDepth``,
+  spec §7): 40,653,794 parameters, 50k steps of batch 8; its checkpoint initialises ``voxdet_c_semantickitti``
+  non-strictly (:func:`voxdet_jax.train.init_from.init_from`); ``tiny_depth_pretrain_synthetic`` -- the same on
+  the front end of ``tiny_camera_synthetic``, a few hundred steps on a CPU.
 
 :func:`get_experiment` returns a preset, :func:`get_model_config` just its model (``voxdet-jax convert
 --preset``), and a name's default work directory is ``runs/<name>``.
@@ -25,7 +29,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from voxdet_jax.configs.experiment import DataConfig, ExperimentConfig, TrainConfig
-from voxdet_jax.configs.model import ABLATION_ROWS, VoxDetCameraConfig, VoxDetLiDARConfig
+from voxdet_jax.configs.model import ABLATION_ROWS, DepthPretrainConfig, VoxDetCameraConfig, VoxDetLiDARConfig
 
 __all__ = ["PRESETS", "get_experiment", "get_model_config", "preset_names"]
 
@@ -113,6 +117,39 @@ def _tiny_camera_synthetic(model: VoxDetCameraConfig = _TINY_CAMERA_MODEL, name:
     )  # fmt: skip
 
 
+# The depth pretraining (spec §7; configs/depth_pretrain.py): the released camera front end with drop path 0.0 and
+# the seg head (128, 64, 32) -> 20 classes; 40,653,794 parameters (img_backbone 23,527,264 + img_neck 4,916,224 +
+# depth_net 12,102,702 + plugin_head 107,604). Its tiny variant is the front end of tiny_camera_synthetic, so its
+# checkpoint initialises that preset (voxdet_jax.train.init_from).
+_DEPTH_PRETRAIN_MODEL = DepthPretrainConfig.from_camera(_CAMERA_MODEL)
+_TINY_DEPTH_PRETRAIN_MODEL = DepthPretrainConfig.from_camera(_TINY_CAMERA_MODEL, seg_channels=(16, 16, 8))
+
+
+def _depth_pretrain(model: DepthPretrainConfig = _DEPTH_PRETRAIN_MODEL, name: str = "depth_pretrain"):
+    # batch 8, 50k steps, AdamW lr 3e-4 wd 0.01, OneCycleLR (total_steps = steps + 10, pct_start 0.05, cos); no
+    # gradient clipping (the config sets none); the released seed
+    return ExperimentConfig(
+        name=name,
+        model=model,
+        data=DataConfig(batch_size=8, worker_count=8),
+        train=TrainConfig(steps=50_000, max_lr=3e-4, eval_every=5_000, checkpoint_every=5_000, seed=42),
+    )
+
+
+def _tiny_depth_pretrain_synthetic(
+    model: DepthPretrainConfig = _TINY_DEPTH_PRETRAIN_MODEL, name: str = "tiny_depth_pretrain_synthetic"
+):
+    # the synthetic camera scenes of tiny_camera_synthetic, a few hundred batch-2 steps on a CPU
+    return ExperimentConfig(
+        name=name,
+        model=model,
+        data=DataConfig(num_train_scenes=16, num_val_scenes=4, batch_size=2),
+        train=TrainConfig(
+            steps=300, max_lr=1e-3, pct_start=0.1, eval_every=100, checkpoint_every=100, log_every=10, seed=0
+        ),
+    )
+
+
 def _voxdet_l_semantickitti(model: VoxDetLiDARConfig = _RELEASED_MODEL, name: str = "voxdet_l_semantickitti"):
     return ExperimentConfig(
         name=name,
@@ -163,6 +200,8 @@ PRESETS: dict[str, Callable[[], ExperimentConfig]] = {
     "voxdet_c_semantickitti": _voxdet_c_semantickitti,
     "voxdet_c_kitti360": _voxdet_c_kitti360,
     "tiny_camera_synthetic": _tiny_camera_synthetic,
+    "depth_pretrain": _depth_pretrain,
+    "tiny_depth_pretrain_synthetic": _tiny_depth_pretrain_synthetic,
 }
 
 
@@ -178,6 +217,6 @@ def get_experiment(name: str) -> ExperimentConfig:
     return PRESETS[name]()
 
 
-def get_model_config(name: str) -> VoxDetLiDARConfig | VoxDetCameraConfig:
+def get_model_config(name: str) -> VoxDetLiDARConfig | VoxDetCameraConfig | DepthPretrainConfig:
     """The model config of the named preset (``get_experiment(name).model``)."""
     return get_experiment(name).model
