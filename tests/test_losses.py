@@ -487,3 +487,182 @@ def test_errors_name_the_argument():
         L.voxdet_loss({"logits": lg, "offsets": jnp.zeros((1, 2, 2, 1, 6))}, tg, None, w)
     with pytest.raises(ValueError, match="logits"):
         L.voxdet_loss({"offsets": jnp.zeros((1, 2, 2, 1, 6))}, tg, gt, w)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# depth pretraining (CGFormerSegDepth, spec §7): KLD depth loss and the seg head's loss
+# ------------------------------------------------------------------------------------------------------------
+
+SMALL_DBOUND = (2.0, 6.0, 0.5)  # 8 bins, edges 1.75 ... 5.75
+
+
+def np_depth_kld(probs, gt, ds, dbound, fidelity, std=0.5):
+    """GeometryDepth_Net.get_klv_depth_loss with generate_guassian_depth_target(constant_std) as loops, float64."""
+    from math import erf, log, sqrt
+
+    start, stop, step = dbound
+    b, h, w, d = probs.shape
+    edges = np.arange(start - step / 2, stop, step)
+    total, n = 0.0, 0
+    for bi in range(b):
+        for i in range(h):
+            for j in range(w):
+                patch = gt[bi, i * ds : (i + 1) * ds, j * ds : (j + 1) * ds].ravel()
+                m = float(patch[patch != 0].min()) if np.any(patch != 0) else 0.0
+                if not start <= m <= stop - step:
+                    continue
+                n += 1
+                loc, sc = (m / step, std / step) if fidelity == "official" else (m, std)
+                cdf = [0.5 * (1 + erf((e - loc) / sc / sqrt(2))) for e in edges]
+                for k in range(d):
+                    t = cdf[k + 1] - cdf[k]
+                    if t > 0:
+                        total += t * (log(t) - log(float(probs[bi, i, j, k]) + 1e-4))
+    return total / max(n, 1)
+
+
+def _kld_case():
+    """Hand-made 2-pixel patches: a plain hit, an empty patch, a min below start (1.5), the last fg depth
+    (stop - step = 5.5), one beyond it (5.6), a patch whose min is not its first value."""
+    gt = np.zeros((2, 4, 6), np.float32)
+    gt[0, 0, 0] = 2.3  # patch (0, 0): 2.3
+    gt[0, 0, 3], gt[0, 1, 2] = 1.5, 4.0  # patch (0, 1): min 1.5 -> background
+    gt[0, 2, 4], gt[0, 3, 5] = 5.5, 5.9  # patch (1, 2): min 5.5 -> foreground (inclusive)
+    gt[1, 0, 0] = 5.6  # patch (0, 0): 5.6 -> background
+    gt[1, 2, 2], gt[1, 2, 3], gt[1, 3, 2] = 4.4, 3.1, 3.7  # patch (1, 1): min 3.1
+    logits = np.random.default_rng(3).normal(size=(2, 2, 3, 8)).astype(np.float32)
+    probs = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    return probs.astype(np.float32), gt
+
+
+@pytest.mark.parametrize("fidelity", ["official", "paper"])
+def test_depth_kld_loss_matches_numpy(fidelity):
+    probs, gt = _kld_case()
+    got = L.depth_kld_loss(jnp.asarray(probs), jnp.asarray(gt), downsample=2, dbound=SMALL_DBOUND, fidelity=fidelity)
+    np.testing.assert_allclose(float(got), np_depth_kld(probs, gt, 2, SMALL_DBOUND, fidelity), rtol=1e-5)
+    # the released bins and stride on random LiDAR depth (a third of the patches out of [2, 57.5] or empty)
+    rng = np.random.default_rng(4)
+    gt = np.where(rng.uniform(size=(2, 16, 24)) < 0.05, rng.uniform(0.5, 70, (2, 16, 24)), 0).astype(np.float32)
+    z = rng.normal(size=(2, 2, 3, 112)).astype(np.float32)
+    probs = (np.exp(z) / np.exp(z).sum(-1, keepdims=True)).astype(np.float32)
+    got = L.depth_kld_loss(jnp.asarray(probs), jnp.asarray(gt), fidelity=fidelity)
+    np.testing.assert_allclose(float(got), np_depth_kld(probs, gt, 8, (2.0, 58.0, 0.5), fidelity), rtol=1e-5)
+
+
+def test_official_gaussian_target_peaks_at_twice_the_depth():
+    """The released unit slip (mean in bins, edges in metres): with 0.5 m bins the target peaks at 2 x depth."""
+    gt = np.zeros((1, 8, 8), np.float32)
+    gt[0, 3, 3] = 10.0
+    t_off, m = L.gaussian_depth_target(jnp.asarray(gt))
+    t_pap, _ = L.gaussian_depth_target(jnp.asarray(gt), fidelity="paper")
+    centres = 2.0 + 0.5 * np.arange(112)
+    assert float(m[0, 0, 0]) == 10.0
+    assert centres[int(np.argmax(t_off[0, 0, 0]))] == 20.0 and centres[int(np.argmax(t_pap[0, 0, 0]))] == 10.0
+
+
+def np_masked_seg(logits, target, depth, ignore=255):
+    """plugin_segmentation_head.loss as loops, float64 (a sample without a counted pixel adds 0 here)."""
+    p = _softmax64(logits)
+    total = 0.0
+    for b in range(logits.shape[0]):
+        num, den = 0.0, 0
+        for i, j in zip(*np.nonzero((depth[b] > 0) & (target[b] != ignore)), strict=True):
+            num += -np.log(p[b, i, j, target[b, i, j]])
+            den += 1
+        total += num / den if den else 0.0
+    return total / logits.shape[0]
+
+
+def _seg_case(seed=5, b=3, h=4, w=5, c=4):
+    rng = np.random.default_rng(seed)
+    logits = (2 * rng.normal(size=(b, h, w, c))).astype(np.float32)
+    depth = np.where(rng.uniform(size=(b, h, w)) < 0.5, rng.uniform(1, 50, (b, h, w)), 0).astype(np.float32)
+    target = rng.integers(0, c, (b, h, w)).astype(np.uint8)
+    target[rng.uniform(size=(b, h, w)) < 0.2] = 255  # some LiDAR pixels without a label
+    return logits, target, depth
+
+
+def test_masked_segmentation_loss_matches_numpy():
+    logits, target, depth = _seg_case()
+    got = L.masked_segmentation_loss(jnp.asarray(logits), jnp.asarray(target), jnp.asarray(depth))
+    np.testing.assert_allclose(float(got), np_masked_seg(logits, target, depth), rtol=1e-5)
+    depth[1] = 0.0  # a sample without LiDAR pixels: torch NaN (0/0), here 0, still counted in the mean over B
+    got = L.masked_segmentation_loss(jnp.asarray(logits), jnp.asarray(target), jnp.asarray(depth))
+    np.testing.assert_allclose(float(got), np_masked_seg(logits, target, depth), rtol=1e-5)
+    g = jax.grad(lambda z: L.masked_segmentation_loss(z, jnp.asarray(target), jnp.asarray(depth)))(jnp.asarray(logits))
+    assert np.all(np.isfinite(g)) and not np.any(g[1])
+
+
+def test_depth_pretraining_losses_match_torch():
+    """The official code, transcribed with torch ops, against the JAX losses: values and gradients."""
+    torch = torch_or_skip()
+    from torch.distributions import Normal
+
+    probs, gt = _kld_case()
+    start, stop, step = SMALL_DBOUND
+    # generate_guassian_depth_target(depth (B, N, H, W), stride 2, dbound, constant_std=0.5) + get_klv_depth_loss
+    depth = torch.from_numpy(gt)[:, None].flatten(0, 1)
+    bt, th, tw = depth.shape
+    unfold = torch.nn.functional.unfold(depth.unsqueeze(1), 2, dilation=1, padding=0, stride=2)
+    unfold = unfold.view(bt, -1, th // 2, tw // 2).permute(0, 2, 3, 1).contiguous()
+    valid = unfold != 0
+    std = torch.ones((bt, th // 2, tw // 2)).float() * 0.5
+    unfold[~valid] = 1e10
+    min_depth = torch.min(unfold, dim=-1)[0]
+    min_depth[min_depth == 1e10] = 0
+    x = torch.arange(start - step / 2, stop, step)
+    dist = Normal(min_depth / step, std / step)
+    cdfs = torch.stack([dist.cdf(i) for i in x], dim=-1)
+    target = cdfs[..., 1:] - cdfs[..., :-1]
+    values = min_depth.view(-1)
+    fg = (values >= start) & (values <= stop - step)
+    preds = torch.from_numpy(np.moveaxis(probs, -1, 1).copy()).requires_grad_(True)  # official (B, D, h, w)
+    flat = preds.permute(0, 2, 3, 1).contiguous().view(-1, 8)[fg]
+    want = torch.nn.functional.kl_div(torch.log(flat + 1e-4), target.view(-1, 8)[fg], reduction="batchmean")
+    want.backward()
+    got, grad = jax.value_and_grad(lambda p: L.depth_kld_loss(p, jnp.asarray(gt), downsample=2, dbound=SMALL_DBOUND))(
+        jnp.asarray(probs)
+    )
+    np.testing.assert_allclose(float(got), float(want), rtol=1e-5)
+    # the target's CDF differences agree to ~1e-7 (torch's vs XLA's float32 erf): absolute tolerance
+    np.testing.assert_allclose(np.asarray(grad), np.moveaxis(preds.grad.numpy(), 1, -1), rtol=1e-4, atol=1e-5)
+
+    # plugin_segmentation_head.loss(pred (B, C, H, W), target (B, 1, H, W), depth (B, 1, H, W))
+    logits, tgt, dep = _seg_case()
+    pred = torch.from_numpy(np.moveaxis(logits, -1, 1).copy()).requires_grad_(True)
+    criterion = torch.nn.CrossEntropyLoss(weight=None, ignore_index=255, reduction="mean")
+    loss_value = 0
+    for i in range(pred.shape[0]):
+        mask = torch.from_numpy(dep[i] > 0)
+        points = pred[i].permute(1, 2, 0)[mask].permute(1, 0)
+        loss_value += criterion(points.unsqueeze(0), torch.from_numpy(tgt[i])[mask].unsqueeze(0).long())
+    want = loss_value / pred.shape[0]
+    want.backward()
+    got, grad = jax.value_and_grad(lambda z: L.masked_segmentation_loss(z, jnp.asarray(tgt), jnp.asarray(dep)))(
+        jnp.asarray(logits)
+    )
+    np.testing.assert_allclose(float(got), float(want.detach()), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(grad), np.moveaxis(pred.grad.numpy(), 1, -1), rtol=1e-4, atol=1e-7)
+
+
+def test_depth_pretrain_loss_terms_and_errors():
+    probs, gt = _kld_case()
+    logits = np.random.default_rng(6).normal(size=(2, 4, 6, 5)).astype(np.float32)
+    sem = np.random.default_rng(7).integers(0, 5, (2, 4, 6)).astype(np.uint8)
+    outputs = {"depth": jnp.asarray(probs), "seg_logits": jnp.asarray(logits)}
+    total, terms = L.depth_pretrain_loss(
+        outputs, jnp.asarray(gt), jnp.asarray(sem), downsample=2, dbound=SMALL_DBOUND, depth_weight=2.0, seg_weight=0.5
+    )
+    assert list(terms) == list(L.DEPTH_PRETRAIN_TERMS)
+    np.testing.assert_allclose(float(terms["loss_depth"]), 2 * np_depth_kld(probs, gt, 2, SMALL_DBOUND, "official"),
+                               rtol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(float(terms["loss_voxel_ce"]), 0.5 * np_masked_seg(logits, sem, gt), rtol=1e-5)
+    np.testing.assert_allclose(float(total), float(terms["loss_depth"] + terms["loss_voxel_ce"]), rtol=1e-6)
+    with pytest.raises(ValueError, match="gt_depths"):
+        L.depth_kld_loss(jnp.asarray(probs), jnp.asarray(gt[:, :2]), downsample=2, dbound=SMALL_DBOUND)
+    with pytest.raises(ValueError, match="depth bins"):
+        L.depth_kld_loss(jnp.asarray(probs), jnp.asarray(gt), downsample=2)
+    with pytest.raises(ValueError, match="target"):
+        L.masked_segmentation_loss(jnp.asarray(logits), jnp.asarray(sem, jnp.float32), jnp.asarray(gt))
+    with pytest.raises(ValueError, match="seg_logits"):
+        L.depth_pretrain_loss({"depth": outputs["depth"]}, jnp.asarray(gt), jnp.asarray(sem))
