@@ -623,7 +623,7 @@ def test_depth_pretraining_losses_match_torch():
     got, grad = jax.value_and_grad(lambda p: L.depth_kld_loss(p, jnp.asarray(gt), downsample=2, dbound=SMALL_DBOUND))(
         jnp.asarray(probs)
     )
-    np.testing.assert_allclose(float(got), float(want), rtol=1e-5)
+    np.testing.assert_allclose(float(got), float(want.detach()), rtol=1e-5)
     # the target's CDF differences agree to ~1e-7 (torch's vs XLA's float32 erf): absolute tolerance
     np.testing.assert_allclose(np.asarray(grad), np.moveaxis(preds.grad.numpy(), 1, -1), rtol=1e-4, atol=1e-5)
 
