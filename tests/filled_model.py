@@ -7,6 +7,8 @@ Gaussian weights scaled by 1/sqrt(fan-in), unit / zero BatchNorm affine and stat
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -54,8 +56,12 @@ def _fill(path, v, rng: np.random.Generator):
     return np.zeros(value.shape, value.dtype)
 
 
+@functools.lru_cache(maxsize=8)
 def filled_model(config, seed: int = 0) -> nnx.Module:
-    """``build_model(config)``'s structure (training mode) with every variable filled from NumPy (see module doc)."""
+    """``build_model(config)``'s structure (training mode) with every variable filled from NumPy (see module doc).
+
+    Cached per ``(config, seed)`` for the test session: read it (``nnx.state`` / ``nnx.split``), never mutate it.
+    """
     with _cheap_tracer_errors():
         model = nnx.eval_shape(lambda: build_model(config))
     rng = np.random.default_rng(seed)

@@ -160,10 +160,7 @@ def _torch_to_paths(config, state_dict: dict) -> tuple[dict[str, np.ndarray], li
     model = abstract_model(config)
     report, updates = check_torch_state_dict(model, state_dict, strict=False)
     if report.mismatched:
-        raise ValueError(
-            f"init_from: {len(report.mismatched)} keys are in both with different shapes (the two models are "
-            "configured differently): " + "; ".join(report.mismatched[:20])
-        )
+        raise _mismatch_error(list(report.mismatched))
     table = torch_key_table(model)
     unexpected = sorted(set(state_dict) - set(table))
     for key, value in updates.items():
@@ -174,6 +171,21 @@ def _torch_to_paths(config, state_dict: dict) -> tuple[dict[str, np.ndarray], li
         if not _is_abstract(value):
             loaded[_path_str(path)] = value
     return loaded, unexpected
+
+
+def _mismatch_error(lines: list[str], limit: int = 20) -> ValueError:
+    """One error for every key in both with different shapes (``"key: ..."`` lines): counts per module, then the
+    first ``limit`` keys."""
+    per_module: dict[str, int] = {}
+    for line in lines:
+        top = line.split(".", 1)[0]
+        per_module[top] = per_module.get(top, 0) + 1
+    modules = ", ".join(f"{m} ({n})" for m, n in sorted(per_module.items()))
+    more = f"; ... and {len(lines) - limit} more" if len(lines) > limit else ""
+    return ValueError(
+        f"init_from: {len(lines)} keys are in both with different shapes (the two models are configured "
+        f"differently), in {modules}: " + "; ".join(lines[:limit]) + more
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -240,10 +252,7 @@ def init_from(target, source, *, config=None, which: str = "latest", verbose: bo
     mismatched: list[str] = []
     merged = [_merge_one(s, entries, loaded, missing, mismatched) for s in states]
     if mismatched:
-        raise ValueError(
-            f"init_from: {len(mismatched)} keys are in both with different shapes (the two models are configured "
-            "differently): " + "; ".join(mismatched[:20]) + (" ..." if len(mismatched) > 20 else "")
-        )
+        raise _mismatch_error(mismatched)
     seen = set(loaded) | set(missing)
     unexpected = sorted(k for k in entries if k not in seen) + (sorted(torch_only) if kind == "torch" else [])
     report = InitReport(str(source) if not isinstance(source, Mapping) else "state_dict", tuple(loaded),
