@@ -12,7 +12,8 @@ def test_presets_build_and_roundtrip_json():
         cfg = get_experiment(name)
         assert cfg.name == name
         d = json.loads(cfg.to_json())
-        assert d["model"]["kind"] == ("voxdet_c" if "camera" in name or name.startswith("voxdet_c_") else "voxdet_l")
+        kind = "voxdet_c" if "camera" in name or name.startswith("voxdet_c_") else "voxdet_l"
+        assert d["model"]["kind"] == ("cgformer_seg_depth" if "depth_pretrain" in name else kind)
         assert ExperimentConfig.from_dict(d) == cfg
 
 

@@ -372,7 +372,7 @@ class DepthPretrainConfig(CameraFrontEndConfig):
     ``kind = "cgformer_seg_depth"``. The image / depth front end's fields are those of
     :class:`CameraFrontEndConfig` (``img_drop_path_rate`` 0.0 here, as released); :meth:`from_camera` takes them
     from a :class:`VoxDetCameraConfig`, so the pretrained ``img_backbone`` / ``img_neck`` / ``depth_net`` load into
-    that camera model (:func:`voxdet_jax.train.init_from.init_from`). The pretraining adds:
+    that camera model (:func:`voxdet_jax.porting.init_from.init_from`). The pretraining adds:
 
       num_classes: classes of the 2-D segmentation head (20; KITTI-360 19).
       channels: the depth net's context width ``numC_Trans`` (128), the segmentation head's input.

@@ -17,7 +17,7 @@ Named after the paper setting they reproduce or the CPU job they serve:
   parity are).
 * ``depth_pretrain`` -- the camera model's depth pretraining (``configs/depth_pretrain.py``, ``CGFormerSegDepth``,
   spec §7): 40,653,794 parameters, 50k steps of batch 8; its checkpoint initialises ``voxdet_c_semantickitti``
-  non-strictly (:func:`voxdet_jax.train.init_from.init_from`); ``tiny_depth_pretrain_synthetic`` -- the same on
+  non-strictly (:func:`voxdet_jax.porting.init_from.init_from`); ``tiny_depth_pretrain_synthetic`` -- the same on
   the front end of ``tiny_camera_synthetic``, a few hundred steps on a CPU.
 
 :func:`get_experiment` returns a preset, :func:`get_model_config` just its model (``voxdet-jax convert
@@ -120,7 +120,7 @@ def _tiny_camera_synthetic(model: VoxDetCameraConfig = _TINY_CAMERA_MODEL, name:
 # The depth pretraining (spec §7; configs/depth_pretrain.py): the released camera front end with drop path 0.0 and
 # the seg head (128, 64, 32) -> 20 classes; 40,653,794 parameters (img_backbone 23,527,264 + img_neck 4,916,224 +
 # depth_net 12,102,702 + plugin_head 107,604). Its tiny variant is the front end of tiny_camera_synthetic, so its
-# checkpoint initialises that preset (voxdet_jax.train.init_from).
+# checkpoint initialises that preset (voxdet_jax.porting.init_from).
 _DEPTH_PRETRAIN_MODEL = DepthPretrainConfig.from_camera(_CAMERA_MODEL)
 _TINY_DEPTH_PRETRAIN_MODEL = DepthPretrainConfig.from_camera(_TINY_CAMERA_MODEL, seg_channels=(16, 16, 8))
 

@@ -3,7 +3,7 @@
 Spec ``official_voxdet.md`` §7 ("Initialisation and pretraining"); the official detector
 ``mmdet3d_plugin/models/detectors/CGFormerSegDepth.py`` with ``configs/depth_pretrain.py`` (50k steps, lr 3e-4,
 batch 8; preset ``depth_pretrain``). The released camera VoxDet starts from this checkpoint, loaded non-strictly
-(:func:`voxdet_jax.train.init_from.init_from`): it covers ``img_backbone``, ``img_neck`` and ``depth_net``, which
+(:func:`voxdet_jax.porting.init_from.init_from`): it covers ``img_backbone``, ``img_neck`` and ``depth_net``, which
 are built here by the same code as in :class:`~voxdet_jax.models.voxdet_camera.VoxDetCamera`
 (:class:`~voxdet_jax.models.camera_front_end.CameraFrontEnd`). Module tree (torch attribute names)::
 

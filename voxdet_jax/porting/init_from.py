@@ -15,6 +15,9 @@ ignored. :func:`init_from` does that for a state of any voxdet-jax model from
   the target model's own torch key table (:func:`voxdet_jax.porting.torch_state.check_torch_state_dict`), so the
   layouts are transposed as in :func:`voxdet_jax.porting.convert.from_torch`.
 
+It lives in ``porting/`` (it converts torch state dicts and reads work directories, so it sits above ``train/``):
+a training entry point applies it to a fresh train state with :func:`init_train_state` before the first step.
+
 Difference from mmcv, deliberate: a key present in both with a different shape is an error naming it (mmcv warns
 and skips it), since it means the two models' front ends were configured differently.
 """
@@ -37,7 +40,7 @@ from voxdet_jax.porting.torch_state import check_torch_state_dict, torch_key_tab
 from voxdet_jax.train import checkpoint as ckpt_lib
 from voxdet_jax.train.workdir import CONFIG_FILE
 
-__all__ = ["InitReport", "init_from", "read_source"]
+__all__ = ["InitReport", "init_from", "init_train_state", "read_source"]
 
 
 @dataclass(frozen=True)
@@ -261,3 +264,13 @@ def init_from(target, source, *, config=None, which: str = "latest", verbose: bo
         print(report.summary())
     new = type(target)(merged) if many else merged[0]
     return new, report
+
+
+def init_train_state(state, source, *, config, which: str = "latest", verbose: bool = True):
+    """:func:`init_from` on a :class:`~voxdet_jax.train.state.TrainState`: ``(state with params and batch_stats
+    initialised from source, report)``; the step, the optimiser state (fresh moments, as the released recipe's new
+    optimiser) and the other state are kept. ``config``: the state's model config (``cfg.model``)."""
+    (params, batch_stats), report = init_from(
+        (state.params, state.batch_stats), source, config=config, which=which, verbose=verbose
+    )
+    return state.replace(params=params, batch_stats=batch_stats), report

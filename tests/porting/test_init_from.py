@@ -11,9 +11,9 @@ from flax import nnx
 
 from voxdet_jax.configs import DepthPretrainConfig, ExperimentConfig, TrainConfig
 from voxdet_jax.porting.checkpoints import write_state_dict
+from voxdet_jax.porting.init_from import init_from, init_train_state
 from voxdet_jax.porting.torch_state import export_torch_state_dict
 from voxdet_jax.train import checkpoint as ckpt_lib
-from voxdet_jax.train.init_from import init_from
 from voxdet_jax.train.loop import make_tx
 from voxdet_jax.train.state import TrainState, create_train_state
 
@@ -92,9 +92,11 @@ def test_from_a_work_directory(models, tmp_path):
         ck.save(7, state, {}, {"step": 7})
     finally:
         ck.close()
-    target = (nnx.state(camera, nnx.Param), nnx.state(camera, nnx.BatchStat))
-    new, report = init_from(target, tmp_path, verbose=False)
-    _check(camera, pretrain, new, report)
+    _, params, stats, other = nnx.split(camera, nnx.Param, nnx.BatchStat, ...)
+    fresh = TrainState(step=np.int32(0), params=params, opt_state=(), batch_stats=stats, other=other)
+    loaded, report = init_train_state(fresh, tmp_path, config=MINI_CAMERA, verbose=False)
+    _check(camera, pretrain, (loaded.params, loaded.batch_stats), report)
+    assert loaded.other is other and int(loaded.step) == 0
 
 
 def test_shape_mismatch_and_bad_sources_are_errors(models, tmp_path):
