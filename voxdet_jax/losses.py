@@ -713,7 +713,6 @@ def gaussian_depth_target(
     return jax.lax.stop_gradient(target), min_depth
 
 
-@functools.partial(jax.jit, static_argnames=("downsample", "dbound", "fidelity"))
 def depth_kld_loss(
     depth_probs: jax.Array,
     gt_depths: jax.Array,
@@ -734,12 +733,18 @@ def depth_kld_loss(
       depth_probs: ``(B, h, w, D)`` float depth distribution (the depth net's softmax ``depth``; official ``(B, D,
         h, w)``), upcast to float32.
       gt_depths: ``(B, h * downsample, w * downsample)`` float LiDAR depth in metres, 0 = none.
-      downsample, dbound, fidelity: as :func:`gaussian_depth_target` (``dbound`` a tuple: a static argument).
+      downsample, dbound, fidelity: as :func:`gaussian_depth_target` (static arguments of the jitted core).
 
     Returns:
       Scalar float32. Without any foreground pixel torch returns NaN (0 / 0); this returns 0 with a zero
       gradient. A bin whose target rounds below 0 (two float32 CDFs in the wrong order; torch: NaN) counts 0.
     """
+    dbound = tuple(float(v) for v in dbound)  # hashable, for the static argument
+    return _depth_kld_loss(depth_probs, gt_depths, downsample=int(downsample), dbound=dbound, fidelity=fidelity)
+
+
+@functools.partial(jax.jit, static_argnames=("downsample", "dbound", "fidelity"))
+def _depth_kld_loss(depth_probs, gt_depths, *, downsample, dbound, fidelity):
     _check_depth_map(depth_probs, "depth_probs", 4)
     _check_depth_map(gt_depths, "gt_depths")
     b, h, w, d = depth_probs.shape
@@ -839,7 +844,6 @@ def depth_pretrain_loss(
     missing = [k for k in ("depth", "seg_logits") if k not in outputs]
     if missing:
         raise ValueError(f"outputs: missing {missing} (CGFormerSegDepth outputs), got keys {sorted(outputs)}")
-    dbound = tuple(float(v) for v in dbound)
     kld = depth_kld_loss(outputs["depth"], gt_depths, downsample=downsample, dbound=dbound, fidelity=depth_target)
     ce = masked_segmentation_loss(outputs["seg_logits"], gt_semantics, gt_depths, ignore_index=ignore_index)
     terms = {"loss_depth": depth_weight * kld, "loss_voxel_ce": seg_weight * ce}
