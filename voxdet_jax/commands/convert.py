@@ -149,7 +149,8 @@ def _key_hint(path: str, model_cfg) -> str:
     w = sd.get("pts_bbox_head.cls_convs.0.3.weight")  # the classifier: (num_classes, head_channels, 1, 1, 1)
     if w is not None and w.ndim == 5:
         classes, width = int(w.shape[0]), int(w.shape[1])
-        heads = {n: (get_model_config(n).num_classes, get_model_config(n).head_channels) for n in preset_names()}
+        models = {n: get_model_config(n) for n in preset_names()}
+        heads = {n: (m.num_classes, m.head_channels) for n, m in models.items() if hasattr(m, "head_channels")}
         like = [n for n, head in heads.items() if head == (classes, width)]
         where = f"like preset {', '.join(like)}" if like else "like no preset: --official-config FILE or --set"
         parts.append(f"its head has {classes} classes x {width} channels (model.head_channels={width}), {where}")
