@@ -25,8 +25,9 @@ Differences from the official code, none of them numerical:
   asserts ``bs == 1``), so different numbers of visible queries / proposals per sample never recompile;
 * the official ``forward_train`` computes the losses; here the model returns the outputs and
   :func:`voxdet_jax.losses.voxdet_loss` (the same losses as VoxDet-L, spec §5, with the camera loss weights)
-  computes them, as for VoxDet-L. The depth loss is off in the released model (``depth_loss=False``) and not
-  provided.
+  computes them, as for VoxDet-L. The depth loss is off in the released model (``depth_loss=False``); it is
+  used by the depth pretraining (:func:`voxdet_jax.losses.depth_kld_loss`,
+  :mod:`voxdet_jax.models.cgformer_seg_depth`), whose checkpoint initialises this model.
 """
 
 from __future__ import annotations

@@ -23,8 +23,8 @@ __all__ = ["GeometryDepth_Net"]
 
 
 class GeometryDepth_Net(nnx.Module):  # noqa: N801 - the official class name, so the converter stays a table
-    """The official ``GeometryDepth_Net`` (depth loss not included: the released ``VoxDet`` runs with
-    ``depth_loss=False``), channel-last, one camera per sample.
+    """The official ``GeometryDepth_Net`` (its ``get_depth_loss`` with ``loss_depth_type='kld'``, used by the
+    depth pretraining, is :func:`voxdet_jax.losses.depth_kld_loss`), channel-last, one camera per sample.
 
     Args:
       downsample: image pixels per feature-map pixel (8): the stereo depth is ``downsample`` times the feature
