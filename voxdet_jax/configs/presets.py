@@ -18,7 +18,7 @@ Named after the paper setting they reproduce or the CPU job they serve:
 * ``depth_pretrain`` -- the camera model's depth pretraining (``configs/depth_pretrain.py``, ``CGFormerSegDepth``,
   spec §7): 40,653,794 parameters, 50k steps of batch 8; its checkpoint initialises ``voxdet_c_semantickitti``
   non-strictly (:func:`voxdet_jax.porting.init_from.init_from`); ``tiny_depth_pretrain_synthetic`` -- the same on
-  the front end of ``tiny_camera_synthetic``, a few hundred steps on a CPU.
+  the front end of ``tiny_camera_synthetic``, 120 steps on a CPU.
 
 :func:`get_experiment` returns a preset, :func:`get_model_config` just its model (``voxdet-jax convert
 --preset``), and a name's default work directory is ``runs/<name>``.
@@ -139,13 +139,14 @@ def _depth_pretrain(model: DepthPretrainConfig = _DEPTH_PRETRAIN_MODEL, name: st
 def _tiny_depth_pretrain_synthetic(
     model: DepthPretrainConfig = _TINY_DEPTH_PRETRAIN_MODEL, name: str = "tiny_depth_pretrain_synthetic"
 ):
-    # the synthetic camera scenes of tiny_camera_synthetic, a few hundred batch-2 steps on a CPU
+    # the synthetic camera scenes of tiny_camera_synthetic, batch 2. One train step of this model costs 5.4 s on the
+    # shared 2-core CPU (3.0 s with depth_agg_channels=8; compile ~40 s), so 120 steps are ~11 minutes there
     return ExperimentConfig(
         name=name,
         model=model,
         data=DataConfig(num_train_scenes=16, num_val_scenes=4, batch_size=2),
         train=TrainConfig(
-            steps=300, max_lr=1e-3, pct_start=0.1, eval_every=100, checkpoint_every=100, log_every=10, seed=0
+            steps=120, max_lr=1e-3, pct_start=0.1, eval_every=60, checkpoint_every=60, log_every=10, seed=0
         ),
     )
 
