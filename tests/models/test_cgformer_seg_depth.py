@@ -117,6 +117,7 @@ def test_config_shares_the_camera_front_end():
     }
     assert pre.img_drop_path_rate == 0.0 and cam.img_drop_path_rate == 0.5  # spec §7
     assert (pre.channels, pre.num_classes) == (cam.channels, cam.num_classes)
+    assert (pre.label_shape, pre.point_cloud_range) == (cam.label_shape, cam.point_cloud_range)  # the data grid
     released = get_experiment("depth_pretrain")
     assert (released.train.steps, released.train.max_lr, released.data.batch_size) == (50_000, 3e-4, 8)
     assert (released.train.weight_decay, released.train.clip_norm, released.train.total_steps) == (0.01, None, 50_010)

@@ -40,6 +40,7 @@ __all__ = [
     "MODEL_CONFIGS",
     "CameraFrontEndConfig",
     "DepthPretrainConfig",
+    "LabelGridConfig",
     "OccupancyConfig",
     "VoxDetCameraConfig",
     "VoxDetLiDARConfig",
@@ -51,12 +52,7 @@ __all__ = [
 def _check_occupancy(cfg) -> None:
     """Validate and normalise (in place: the dataclass is frozen) the shared 3-D-half fields of ``cfg``."""
     set_ = object.__setattr__
-    set_(cfg, "label_shape", int_tuple(cfg.label_shape, 3, "label_shape"))
     set_(cfg, "occ_encoder_layers", int_tuple(cfg.occ_encoder_layers, 3, "occ_encoder_layers"))
-    pcr = tuple(float(v) for v in cfg.point_cloud_range)
-    if len(pcr) != 6 or any(pcr[i] >= pcr[i + 3] for i in range(3)):
-        raise ValueError(f"point_cloud_range must be (xmin, ymin, zmin, xmax, ymax, zmax), got {pcr}")
-    set_(cfg, "point_cloud_range", pcr)
     if cfg.num_classes < 2:
         raise ValueError(f"num_classes must be >= 2, got {cfg.num_classes}")
     if any(s <= 0 or s % 8 for s in cfg.label_shape):
@@ -106,7 +102,38 @@ class _ModelConfigBase:
 
 
 @dataclass(frozen=True)
-class OccupancyConfig(_ModelConfigBase):
+class LabelGridConfig(_ModelConfigBase):
+    """The label grid, one home: the 3-D half's output grid (:class:`OccupancyConfig`) and the scene grid a model's
+    data is read at (the depth pretraining's, :class:`DepthPretrainConfig`: its data pipeline reads the same scenes
+    as the camera model's, as the official ``depth_pretrain.py`` keeps ``occ_size`` / ``point_cloud_range``).
+
+      label_shape: label grid ``(X, Y, Z)`` (256, 256, 32).
+      point_cloud_range: ``(xmin, ymin, zmin, xmax, ymax, zmax)`` metres of the label grid.
+    """
+
+    label_shape: tuple[int, int, int] = (256, 256, 32)
+    point_cloud_range: tuple[float, float, float, float, float, float] = (0.0, -25.6, -2.0, 51.2, 25.6, 4.4)
+
+    def __post_init__(self):
+        set_ = object.__setattr__
+        set_(self, "label_shape", int_tuple(self.label_shape, 3, "label_shape"))
+        if min(self.label_shape) < 1:
+            raise ValueError(f"label_shape entries must be positive, got {self.label_shape}")
+        pcr = tuple(float(v) for v in self.point_cloud_range)
+        if len(pcr) != 6 or any(pcr[i] >= pcr[i + 3] for i in range(3)):
+            raise ValueError(f"point_cloud_range must be (xmin, ymin, zmin, xmax, ymax, zmax), got {pcr}")
+        set_(self, "point_cloud_range", pcr)
+        super().__post_init__()
+
+    @property
+    def voxel_size(self) -> tuple[float, float, float]:
+        """Label voxel size in metres per axis (released 0.2 m)."""
+        r = self.point_cloud_range
+        return tuple((r[i + 3] - r[i]) / self.label_shape[i] for i in range(3))  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class OccupancyConfig(LabelGridConfig):
     """The fields of the 3-D half every detector shares (:mod:`voxdet_jax.models.occupancy`), one home.
 
     Not a model config by itself (no ``kind``): :class:`VoxDetLiDARConfig` and :class:`VoxDetCameraConfig` extend
@@ -115,9 +142,8 @@ class OccupancyConfig(_ModelConfigBase):
     Fields:
       num_classes: semantic classes incl. empty (20 for SemanticKITTI, 19 for KITTI-360).
       channels: feature width of every 3-D stage (128); the camera model's context / VoxFormer width too.
-      label_shape: label grid ``(X, Y, Z)`` (256, 256, 32); the feature grid is ``label_shape // 2``, the offsets
-        live at ``label_shape // 4``. Must be divisible by 8.
-      point_cloud_range: ``(xmin, ymin, zmin, xmax, ymax, zmax)`` metres of the label grid.
+      label_shape, point_cloud_range: of :class:`LabelGridConfig`; the feature grid is ``label_shape // 2``, the
+        offsets live at ``label_shape // 4``; here ``label_shape`` must be divisible by 8.
       occ_encoder_layers: blocks per stage of ``local_encoder_backbone`` (ResNet3D, GN downsample): LiDAR
         (3, 3, 3), camera (2, 2, 2).
       drop_path_rate: max drop-path rate of the ResNet3Ds (0.3).
@@ -137,8 +163,6 @@ class OccupancyConfig(_ModelConfigBase):
 
     num_classes: int = 20
     channels: int = 128
-    label_shape: tuple[int, int, int] = (256, 256, 32)
-    point_cloud_range: tuple[float, float, float, float, float, float] = (0.0, -25.6, -2.0, 51.2, 25.6, 4.4)
     occ_encoder_layers: tuple[int, ...] = (3, 3, 3)
     drop_path_rate: float = 0.3
     num_groups: int = 32
@@ -154,8 +178,8 @@ class OccupancyConfig(_ModelConfigBase):
     remat: bool = False
 
     def __post_init__(self):
+        super().__post_init__()  # LabelGridConfig normalises the grid first
         _check_occupancy(self)
-        super().__post_init__()
 
     # derived shapes ------------------------------------------------------------------------------------------
     @property
@@ -172,12 +196,6 @@ class OccupancyConfig(_ModelConfigBase):
     def head_width(self) -> int:
         """``head_channels`` or ``channels // 2``."""
         return int(self.head_channels) if self.head_channels is not None else self.channels // 2
-
-    @property
-    def voxel_size(self) -> tuple[float, float, float]:
-        """Label voxel size in metres per axis (released 0.2 m)."""
-        r = self.point_cloud_range
-        return tuple((r[i + 3] - r[i]) / self.label_shape[i] for i in range(3))  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -364,7 +382,7 @@ SEG_HEAD_UPSAMPLINGS = 3
 
 
 @dataclass(frozen=True)
-class DepthPretrainConfig(CameraFrontEndConfig):
+class DepthPretrainConfig(CameraFrontEndConfig, LabelGridConfig):
     """Hyper-parameters of :class:`voxdet_jax.models.cgformer_seg_depth.CGFormerSegDepth`, the camera model's depth
     pretraining (official ``CGFormerSegDepth`` with ``configs/depth_pretrain.py``; released values as defaults,
     spec §7 "Initialisation and pretraining").
@@ -385,6 +403,9 @@ class DepthPretrainConfig(CameraFrontEndConfig):
         bins the target peaks at twice the LiDAR depth) or ``"paper"`` (edges and mean in the same unit: the
         target peaks at the LiDAR depth); see :func:`voxdet_jax.losses.depth_kld_loss`.
       conv_impl, dtype, remat: build options of the front end, as in :class:`OccupancyConfig`.
+
+    ``label_shape`` / ``point_cloud_range`` (:class:`LabelGridConfig`) are not used by the model: they say which
+    grid the data pipeline reads the scenes at (the camera model's, by :meth:`from_camera`).
     """
 
     kind: ClassVar[str] = "cgformer_seg_depth"
@@ -421,12 +442,14 @@ class DepthPretrainConfig(CameraFrontEndConfig):
 
     @classmethod
     def from_camera(cls, camera: VoxDetCameraConfig, **overrides) -> DepthPretrainConfig:
-        """The pretraining of ``camera``: its front-end fields, ``num_classes``, ``channels`` and build options,
-        ``img_drop_path_rate=0.0`` (released), then ``overrides`` (e.g. ``seg_channels``)."""
+        """The pretraining of ``camera``: its front-end fields, label grid, ``num_classes``, ``channels`` and build
+        options, ``img_drop_path_rate=0.0`` (released), then ``overrides`` (e.g. ``seg_channels``)."""
         if not isinstance(camera, VoxDetCameraConfig):
             raise ValueError(f"camera must be a VoxDetCameraConfig, got {type(camera).__name__}")
         shared = {name: getattr(camera, name) for name in FRONT_END_FIELDS}
         shared.update(
+            label_shape=camera.label_shape,
+            point_cloud_range=camera.point_cloud_range,
             num_classes=camera.num_classes,
             channels=camera.channels,
             conv_impl=camera.conv_impl,
