@@ -182,3 +182,13 @@ def test_build_model_dispatches_and_rejects_bad_batches():
     with pytest.raises(ValueError, match="img must be 64x64"):
         model(np.zeros((2, 32, 64, 3), np.float32), tuple(batch[k] for k in seg_depth.BATCH_KEYS[1:7]),
               batch["stereo_depth"])  # fmt: skip
+
+
+def test_seg_confusion_counts_the_pixels_the_loss_counts(mini_grad):
+    batch, _, _, outputs, _ = mini_grad
+    cm = np.asarray(seg_depth.seg_confusion(outputs, batch, 5))
+    pred = np.argmax(np.asarray(outputs["seg_logits"]), -1)
+    valid = (batch["gt_depths"] > 0) & (batch["gt_semantics"] != 255)
+    want = np.zeros((5, 5), np.int64)
+    np.add.at(want, (batch["gt_semantics"][valid].astype(int), pred[valid]), 1)
+    np.testing.assert_array_equal(cm, want)
