@@ -141,6 +141,19 @@ def _truncated(path_of: Callable[[sk.SemanticKittiLayout], Path], keep: int = 10
     return make
 
 
+def _pretrain_workdir(tmp: Path) -> Path:
+    """A depth-pretraining work directory (its config and a placeholder checkpoint folder: predict refuses the run
+    from its config alone, before any restore)."""
+    from voxdet_jax.configs import get_experiment
+    from voxdet_jax.train.checkpoint import write_config
+
+    work = tmp / "pretrain"
+    (work / "checkpoints" / "latest" / "2").mkdir(parents=True)
+    (work / "checkpoints" / "latest" / "2" / "placeholder").write_text("")
+    write_config(work, get_experiment("tiny_depth_pretrain_synthetic").to_json())
+    return work
+
+
 def _float64_scan(tmp: Path) -> Path:
     p = tmp / "scan.bin"
     np.array([[5.0, 1.0, 0.5, 0.3], [12.5, -3.0, 1.0, 0.9]], np.float64).tofile(p)
@@ -470,6 +483,12 @@ CASES: list[Case] = [
          argv=lambda bad, tmp: _train_args(tmp / "tree", tmp), after=_nothing_written("w")),
     Case("cli-train-unwritable-workdir", _unwritable, "is not writable", never_reached=("train",),
          argv=lambda bad, tmp: ["train", "--workdir", str(bad)]),
+    Case("cli-train-init-from-missing", lambda t: t / "no_pretraining_run", "no such work directory or checkpoint",
+         never_reached=("train",),
+         argv=lambda bad, tmp: ["train", "--preset", "tiny_camera_synthetic", "--set", f"train.init_from={bad}",
+                                "--workdir", str(tmp / "w")], after=_nothing_written("w")),
+    Case("cli-predict-depth-pretraining-run", _pretrain_workdir, "predicts no occupancy",
+         argv=lambda bad, tmp: ["predict", "--ckpt", str(bad), "--out", str(tmp / "p")]),
     Case("cli-train-empty-scan-warns", lambda t: _sparse_scan(t, 0), "1 empty velodyne scan(s)", warning=True,
          call=lambda bad, tmp: _train_validate(_train_args(tmp / "tree", tmp))),
     Case("semantickitti-nonfinite-remission-refused", _nan_remission, "non-finite x, y, z or remission",

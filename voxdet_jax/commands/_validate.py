@@ -118,6 +118,6 @@ def check_run_data(exp, data: str | None, splits: dict[str, str], command: str, 
     if root is None or exp.data.dataset != "semantickitti":
         return
     grid = tuple(s * exp.data.label_downsample for s in exp.model.label_shape)
-    camera = getattr(type(exp.model), "kind", None) == "voxdet_c"
+    camera = getattr(type(exp.model), "kind", None) in ("voxdet_c", "cgformer_seg_depth")
     check_dataset(root, splits, grid, command, "--data" if data is not None else "data.root", labels=labels,
                   camera=camera, stereo_depth_root=exp.data.stereo_depth_root)  # fmt: skip

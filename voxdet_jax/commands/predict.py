@@ -71,6 +71,12 @@ def run(args: argparse.Namespace) -> int:
     from voxdet_jax.commands._validate import check_output_dir, check_run_data
 
     exp = validate_workdir_args(args)
+    if getattr(type(exp.model), "kind", None) == "cgformer_seg_depth":
+        raise ValueError(
+            f"--ckpt {args.ckpt!r}: a depth-pretraining run (model.kind 'cgformer_seg_depth') predicts no occupancy; "
+            "start a camera run from it (voxdet-jax train --preset tiny_camera_synthetic --set "
+            f"train.init_from={args.ckpt}) and predict with that"
+        )
     check_output_dir(args.out, "--out")
     split = args.split if args.split is not None else exp.data.val_split
     check_run_data(exp, args.data, {"--split": split}, NAME, labels=False)

@@ -8,6 +8,7 @@ only (see :func:`voxdet_jax.commands._validate.check_dataset`).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from voxdet_jax.commands._common import add_distributed_arguments, init_distributed
 
@@ -68,6 +69,10 @@ def validate(args: argparse.Namespace):
     workdir = args.workdir if args.workdir is not None else f"runs/{args.preset}"
     check_output_dir(workdir, "--workdir")
     check_run_data(cfg, args.data, {"train": cfg.data.train_split, "val": cfg.data.val_split}, NAME)
+    if cfg.train.init_from is not None and not Path(cfg.train.init_from).exists():
+        raise FileNotFoundError(
+            f"--set train.init_from={cfg.train.init_from!r}: no such work directory or checkpoint file"
+        )
     return cfg, workdir
 
 
@@ -78,10 +83,21 @@ def run(args: argparse.Namespace) -> int:
     init_distributed(args)
     from voxdet_jax.train.loop import train
 
-    report = train(cfg, workdir, resume=not args.no_resume, progress=not args.no_progress)
+    init_state = None
+    if cfg.train.init_from is not None:
+        import functools
+
+        from voxdet_jax.porting.init_from import init_train_state
+
+        init_state = functools.partial(init_train_state, source=cfg.train.init_from, config=cfg.model)
+    report = train(cfg, workdir, resume=not args.no_resume, progress=not args.no_progress, init_state=init_state)
     summary = {
         k: report[k] for k in ("start", "baseline_lidar_majority", "baseline_stereo_majority", "end") if k in report
     }
-    print(json.dumps({k: {**{m: round(v[m], 4) for m in ("completion_iou", "miou")}, "grid": v["grid"]}
-                      for k, v in summary.items()}))  # fmt: skip
+
+    def brief(v):  # the depth pretraining's scores are 2-D (grid (H, W)): its segmentation mIoU only
+        keys = ("miou",) if len(v["grid"]) == 2 else ("completion_iou", "miou")
+        return {**{m: round(v[m], 4) for m in keys}, "grid": v["grid"]}
+
+    print(json.dumps({k: brief(v) for k, v in summary.items()}))
     return 0

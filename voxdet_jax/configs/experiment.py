@@ -98,6 +98,10 @@ class TrainConfig:
     Defaults follow the released code (spec §7): AdamW b1 0.9, b2 0.999 (the paper says 0.99), weight decay 0.01
     on every parameter, OneCycleLR with ``total_steps = steps + 10``, pct_start 0.05, no gradient clipping.
     ``gt_refine`` applies the released car filter to the training target inside the train step (spec §6.2);
+    ``init_from``: a fresh run's parameters and BatchNorm statistics start, non-strictly, from this work directory
+    or checkpoint file (the camera recipe's depth-pretraining checkpoint, spec §7: a ``depth_pretrain`` /
+    ``tiny_depth_pretrain_synthetic`` work directory or an official torch ``.pth``; what it lacks keeps its init;
+    :func:`voxdet_jax.porting.init_from.init_from`);
     ``loss_fidelity`` is one of :data:`voxdet_jax.choices.FIDELITIES`, ``loss_weights`` one of
     :data:`voxdet_jax.choices.LOSS_WEIGHT_PRESETS` (spec §5).
     """
@@ -121,6 +125,7 @@ class TrainConfig:
     mesh_data: int = -1
     mesh_spatial: int = 1
     max_eval_batches: int | None = None
+    init_from: str | None = None
 
     def __post_init__(self):
         check(self.steps > 0, "train.steps", "> 0", self.steps)

@@ -19,7 +19,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from voxdet_jax.configs.model import VoxDetCameraConfig
+from voxdet_jax.configs.model import CameraFrontEndConfig, DepthPretrainConfig
 from voxdet_jax.data import labels as label_tables
 from voxdet_jax.data import pipeline as pl
 from voxdet_jax.data import scene_bank
@@ -30,8 +30,14 @@ VAL_SEED_OFFSET = 100_000
 
 
 def is_camera(cfg) -> bool:
-    """Whether ``cfg``'s model takes camera batches (image, camera parameters, stereo depth) instead of points."""
-    return isinstance(cfg.model, VoxDetCameraConfig)
+    """Whether ``cfg``'s model takes camera batches (image, camera parameters, stereo depth) instead of points:
+    the camera detector and its depth pretraining."""
+    return isinstance(cfg.model, CameraFrontEndConfig)
+
+
+def is_depth_pretrain(cfg) -> bool:
+    """Whether ``cfg`` is a depth-pretraining run (``CGFormerSegDepth``: batches with the LiDAR depth targets)."""
+    return isinstance(cfg.model, DepthPretrainConfig)
 
 
 def labelset_name(cfg) -> str:
@@ -44,6 +50,8 @@ def labelset_name(cfg) -> str:
 
 
 def _coarse_ratio(cfg) -> int:
+    if is_depth_pretrain(cfg):
+        return 2  # no voxel features (the pipeline's LiDAR cell grid is unused: camera batches hold no points)
     label, feat = cfg.model.label_shape, cfg.model.feature_shape
     ratios = {a // b for a, b in zip(label, feat, strict=True)}
     if len(ratios) != 1:
@@ -74,6 +82,7 @@ def pipeline_config(cfg, *, train: bool) -> pl.PipelineConfig:
         shard_by_jax_process=nproc > 1 and train,
         camera_input_size=tuple(cfg.model.input_size) if is_camera(cfg) else None,
         color_jitter=cfg.data.color_jitter and train and is_camera(cfg),
+        depth_targets=is_depth_pretrain(cfg),
     )
 
 
@@ -105,13 +114,13 @@ def _source(cfg, *, train: bool, with_labels: bool = True):
     split = _split(cfg.data.train_split if train else cfg.data.val_split)
     d = cfg.data
     common = dict(grid_shape=file_grid(cfg), with_labels=with_labels, nonfinite_points=d.nonfinite_points)
+    camera = dict(stereo_depth_root=d.stereo_depth_root, with_points=is_depth_pretrain(cfg))
     if d.dataset == "kitti360":
         if is_camera(cfg):
-            return pl.Kitti360CameraSource(d.root, split, stereo_depth_root=d.stereo_depth_root,
-                                           label_root=d.label_root, **common)  # fmt: skip
+            return pl.Kitti360CameraSource(d.root, split, label_root=d.label_root, **camera, **common)
         return pl.Kitti360Source(d.root, split, label_root=d.label_root, with_points=True, **common)
     if is_camera(cfg):
-        return pl.SemanticKittiCameraSource(d.root, split, stereo_depth_root=d.stereo_depth_root, **common)
+        return pl.SemanticKittiCameraSource(d.root, split, **camera, **common)
     return pl.SemanticKittiSource(d.root, split, **common)
 
 

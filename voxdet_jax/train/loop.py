@@ -32,6 +32,7 @@ from voxdet_jax.train.optim import make_optimizer
 from voxdet_jax.train.state import TrainState, create_train_state
 from voxdet_jax.train.step import (
     CAMERA_BATCH_KEYS,
+    DEPTH_PRETRAIN_BATCH_KEYS,
     LIDAR_BATCH_KEYS,
     StepConfig,
     jit_eval_step,
@@ -66,12 +67,15 @@ def make_tx(cfg: ExperimentConfig):
 def step_config(cfg: ExperimentConfig) -> StepConfig:
     """The static settings of the train / eval steps of ``cfg``."""
     labelset = label_tables.get_labelset(data_lib.labelset_name(cfg))
+    pretrain = data_lib.is_depth_pretrain(cfg)
     return StepConfig(
         num_classes=cfg.model.num_classes,
         class_weights=tuple(float(w) for w in label_tables.class_weights(labelset)),
         loss_weights=losses.LossWeights.preset(cfg.train.loss_weights),
         loss_fidelity=cfg.train.loss_fidelity,
         gt_refine=cfg.train.gt_refine,
+        task="depth_pretrain" if pretrain else "occupancy",
+        model_config=cfg.model if pretrain else None,
     )
 
 
@@ -106,7 +110,10 @@ def build_run(cfg: ExperimentConfig, devices=None, *, abstract: bool = False) ->
 
 
 def batch_keys_of(cfg: ExperimentConfig) -> tuple[str, ...]:
-    """The batch keys ``cfg``'s model trains on (:data:`~voxdet_jax.train.step.CAMERA_BATCH_KEYS` or the LiDAR ones)."""
+    """The batch keys ``cfg``'s model trains on (:data:`~voxdet_jax.train.step.CAMERA_BATCH_KEYS`, the LiDAR ones
+    or, for the depth pretraining, :data:`~voxdet_jax.train.step.DEPTH_PRETRAIN_BATCH_KEYS`)."""
+    if data_lib.is_depth_pretrain(cfg):
+        return DEPTH_PRETRAIN_BATCH_KEYS
     return CAMERA_BATCH_KEYS if data_lib.is_camera(cfg) else LIDAR_BATCH_KEYS
 
 
@@ -277,12 +284,17 @@ def _py(v):
 
 
 def _scores(cm: np.ndarray, class_names, cfg: ExperimentConfig) -> dict:
-    """The official scores of ``cm`` plus ``grid``: the label grid they were taken on (the dataset's)."""
-    return {**metrics.summarize(cm, "official", class_names), "grid": list(data_lib.file_grid(cfg))}
+    """The official scores of ``cm`` plus ``grid``: the label grid they were taken on (the dataset's); for the
+    depth pretraining the image size ``(H, W)`` (its matrix counts the pixels holding a LiDAR point)."""
+    grid = cfg.model.input_size if data_lib.is_depth_pretrain(cfg) else data_lib.file_grid(cfg)
+    return {**metrics.summarize(cm, "official", class_names), "grid": list(grid)}
 
 
 def _print_scores(title: str, s: dict) -> None:
     grid = "x".join(map(str, s["grid"]))
+    if len(s["grid"]) == 2:  # the depth pretraining's 2-D segmentation
+        print(f"{title}: segmentation mIoU {100 * s['miou']:.2f}  (LiDAR pixels of {grid} images)")
+        return
     print(f"{title}: completion IoU {100 * s['completion_iou']:.2f}  mIoU {100 * s['miou']:.2f}  (at {grid})")
 
 
@@ -373,6 +385,8 @@ def _start_report(run: Run, val_batches, class_names, logger: _Logger) -> dict:
     s0 = _scores(run_evaluation(run, val_batches)[0], class_names, run.cfg)
     _print_scores("start (step 0)", s0)
     logger.log(0, "val", s0)
+    if data_lib.is_depth_pretrain(cfg):  # no occupancy, no occupancy baseline
+        return {"start": s0}
     counts = data_lib.train_class_counts(cfg)
     base = _scores(majority_baseline(val_batches, counts, cfg), class_names, cfg)
     seen = "stereo-depth-seen" if data_lib.is_camera(cfg) else "LiDAR-seen"
@@ -446,9 +460,8 @@ def _train_steps(run, train_fn, first_batch, train_data, val_batches, ckpt, logg
             pending = None
             if validate:
                 scores, val_step = _validate(run, done, val_batches, class_names, logger), done
-                bar.write(
-                    f"step {done}: val completion IoU {100 * scores['completion_iou']:.2f} mIoU {100 * scores['miou']:.2f}"
-                )
+                what = "seg" if len(scores["grid"]) == 2 else f"completion IoU {100 * scores['completion_iou']:.2f}"
+                bar.write(f"step {done}: val {what} mIoU {100 * scores['miou']:.2f}")
                 bar.set_postfix_str(progress_postfix(meter, loss, scores, val_step))
             if checkpoint:
                 _save(ckpt, run, done, train_data, scores if validate else None, start_report)
@@ -465,7 +478,7 @@ def _final_report(run: Run, val_batches, class_names, ckpt, workdir: Path, *, is
     final = _scores(cm, class_names, cfg)
     _print_scores(f"end (step {cfg.train.steps})", final)
     out = {"end": final, "best_step": ckpt.best_step(), "latest_step": ckpt.latest_step()}
-    if is_main and render and kept:
+    if is_main and render and kept and not data_lib.is_depth_pretrain(cfg):
         try:
             from voxdet_jax.data import render as render_lib
 
@@ -485,6 +498,7 @@ def train(
     progress: bool = True,
     render: bool = True,
     stop_at: int | None = None,
+    init_state=None,
 ) -> dict:
     """Train ``cfg`` in ``workdir`` (resuming from its latest checkpoint), validate, report.
 
@@ -496,11 +510,23 @@ def train(
     compiled ahead of time, each announced with its compile time; the progress line shows steps/s and ETA of
     completed steps and the last validation scores.
 
+    ``init_state(state) -> state`` initialises a fresh run's state (never a resumed one): what
+    ``train.init_from`` asks for, the camera recipe's non-strict load of a depth-pretraining checkpoint. The CLI
+    passes :func:`voxdet_jax.porting.init_from.init_train_state` on ``train.init_from``; a Python caller with
+    ``train.init_from`` set passes it too (``functools.partial(init_train_state, source=cfg.train.init_from,
+    config=cfg.model)``, returning ``(state, report)`` or a state), else ``ValueError``.
+
     The built-in synthetic scenes are generated in spawned worker processes: call ``train`` from a script under
     ``if __name__ == "__main__":`` (notebooks and the CLI need nothing).
     """
     workdir = Path(workdir)
     is_main = jax.process_index() == 0
+    if cfg.train.init_from is not None and init_state is None:
+        raise ValueError(
+            f"train.init_from={cfg.train.init_from!r} needs init_state (e.g. functools.partial("
+            "voxdet_jax.porting.init_from.init_train_state, source=cfg.train.init_from, config=cfg.model)); "
+            "`voxdet-jax train` passes it"
+        )
     check_writable_dir(workdir, "workdir")
     _check_workdir(workdir, cfg)
     # Data first: a missing or truncated file fails here (every frame checked by stat), before anything is written.
@@ -515,6 +541,9 @@ def train(
     logger = None
     try:
         start_step, meta = _resume(run, ckpt, train_data, workdir) if resume else (0, {})
+        if start_step == 0 and init_state is not None:
+            got = init_state(run.state)
+            run.state = got[0] if isinstance(got, tuple) else got
         logger = _Logger(workdir, is_main, start_step)
         end_step = cfg.train.steps if stop_at is None else min(stop_at, cfg.train.steps)
         report: dict = {"config": cfg.name, "steps": cfg.train.steps}

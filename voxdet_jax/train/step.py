@@ -14,6 +14,10 @@ with ``img``): ``img (B, H, W, 3) float32``, the camera parameters ``rots (B, 1,
 ``stereo_depth (B, H, W) float32``; both: ``labels (B, X, Y, Z) uint8`` (255 = ignore), and for evaluation
 optionally ``labels_full (B, fX, fY, fZ) uint8``: the dataset's labels before the ``data.label_downsample`` by
 ``f``, which ``eval_step`` scores against instead. The two detectors share everything after their forward.
+The depth pretraining (``StepConfig.task = "depth_pretrain"``, :mod:`voxdet_jax.models.cgformer_seg_depth`) takes
+camera batches with ``gt_depths (B, H, W) float32`` and ``gt_semantics (B, H, W) uint8`` instead of ``labels``
+(:data:`DEPTH_PRETRAIN_BATCH_KEYS`): its loss is the KLD depth loss plus the 2-D segmentation loss, its
+``eval_step`` matrix the segmentation's on the LiDAR pixels.
 """
 
 from __future__ import annotations
@@ -30,30 +34,47 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from voxdet_jax import losses, metrics
+from voxdet_jax.models import cgformer_seg_depth
 from voxdet_jax.models.voxdet_camera import CAMERA_PARAM_NAMES
 from voxdet_jax.ops import voxnt
 from voxdet_jax.train.state import ModelDefs, TrainState, merge_model
 
 LIDAR_BATCH_KEYS = ("points", "grid_ind", "point_mask", "labels")
 CAMERA_BATCH_KEYS = ("img", *CAMERA_PARAM_NAMES, "stereo_depth", "labels")
+DEPTH_PRETRAIN_BATCH_KEYS = cgformer_seg_depth.BATCH_KEYS
 BATCH_KEYS = LIDAR_BATCH_KEYS  # the keys of a LiDAR batch (earlier releases' name)
 OPTIONAL_BATCH_KEYS = ("labels_full",)
+TASKS = ("occupancy", "depth_pretrain")
 
 
 def batch_keys(batch) -> tuple[str, ...]:
-    """The required keys of ``batch``: :data:`CAMERA_BATCH_KEYS` when it holds ``img``, else the LiDAR ones."""
+    """The required keys of ``batch``: :data:`DEPTH_PRETRAIN_BATCH_KEYS` when it holds ``gt_depths``,
+    :data:`CAMERA_BATCH_KEYS` when it holds ``img``, else the LiDAR ones."""
+    if "gt_depths" in batch:
+        return DEPTH_PRETRAIN_BATCH_KEYS
     return CAMERA_BATCH_KEYS if "img" in batch else LIDAR_BATCH_KEYS
 
 
 @dataclass(frozen=True)
 class StepConfig:
-    """Static settings of the steps (hashable, closed over by ``jit``)."""
+    """Static settings of the steps (hashable, closed over by ``jit``).
+
+    ``task``: ``"occupancy"`` (the detectors: VoxDet losses, voxel confusion matrix) or ``"depth_pretrain"``
+    (:mod:`voxdet_jax.models.cgformer_seg_depth`, whose loss reads ``model_config``, the run's frozen
+    :class:`~voxdet_jax.configs.model.DepthPretrainConfig`).
+    """
 
     num_classes: int
     class_weights: tuple[float, ...]
     loss_weights: losses.LossWeights
     loss_fidelity: str = "official"
     gt_refine: bool = True
+    task: str = "occupancy"
+    model_config: object = None
+
+    def __post_init__(self):
+        if self.task not in TASKS:
+            raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
 
 
 def make_mesh(data: int = -1, spatial: int = 1, devices=None) -> Mesh:
@@ -72,7 +93,7 @@ def make_mesh(data: int = -1, spatial: int = 1, devices=None) -> Mesh:
 def batch_shardings(mesh: Mesh, keys: tuple[str, ...] = BATCH_KEYS) -> dict[str, NamedSharding]:
     """Shardings of the batch entries ``keys``: batch over ``data``; label X (both grids) over ``spatial``."""
     per_sample = NamedSharding(mesh, P("data"))
-    known = {k: per_sample for k in (*LIDAR_BATCH_KEYS, *CAMERA_BATCH_KEYS)}
+    known = {k: per_sample for k in (*LIDAR_BATCH_KEYS, *CAMERA_BATCH_KEYS, *DEPTH_PRETRAIN_BATCH_KEYS)}
     known["labels"] = known["labels_full"] = NamedSharding(mesh, P("data", "spatial"))
     unknown = sorted(set(keys) - set(known))
     if unknown:
@@ -99,6 +120,22 @@ def _forward(model, batch, key: jax.Array | None = None):
     return model(batch["points"], batch["grid_ind"], batch["point_mask"])
 
 
+def _loss(cfg: StepConfig, model, batch, step: jax.Array, logits_sharding: NamedSharding | None):
+    """``(total, weighted terms)`` of one forward in training mode (the task's losses)."""
+    if cfg.task == "depth_pretrain":
+        outputs = cgformer_seg_depth.forward(model, batch)
+        outputs = {k: v.astype(jnp.float32) for k, v in outputs.items()}
+        return cgformer_seg_depth.loss(outputs, batch, cfg.model_config)
+    target, gt_offsets = _targets(batch["labels"], cfg.gt_refine)
+    outputs = _forward(model, batch, jax.random.fold_in(jax.random.key(0), step))
+    if logits_sharding is not None:
+        outputs = dict(outputs)
+        outputs["logits"] = jax.lax.with_sharding_constraint(outputs["logits"], logits_sharding)
+    outputs = {k: v.astype(jnp.float32) for k, v in outputs.items()}
+    class_weights = jnp.asarray(cfg.class_weights, jnp.float32)
+    return losses.voxdet_loss(outputs, target, gt_offsets, class_weights, cfg.loss_weights, cfg.loss_fidelity)
+
+
 def loss_and_grads(
     defs: ModelDefs,
     cfg: StepConfig,
@@ -111,21 +148,12 @@ def loss_and_grads(
     ``grads`` has the tree of ``state.params``. The VoxNT targets and the GT refinement are computed here from
     ``batch["labels"]`` (regression targets from the unrefined labels, as released).
     """
-    target, gt_offsets = _targets(batch["labels"], cfg.gt_refine)
-    class_weights = jnp.asarray(cfg.class_weights, jnp.float32)
 
     def loss_fn(params):
         # Fresh copies of the mutable state, created at this trace level so BatchNorm / RNG updates are allowed.
         batch_stats, other = jax.tree.map(lambda x: x, (state.batch_stats, state.other))
         model = nnx.merge(defs.train, params, batch_stats, other)
-        outputs = _forward(model, batch, jax.random.fold_in(jax.random.key(0), state.step))
-        if logits_sharding is not None:
-            outputs = dict(outputs)
-            outputs["logits"] = jax.lax.with_sharding_constraint(outputs["logits"], logits_sharding)
-        outputs = {k: v.astype(jnp.float32) for k, v in outputs.items()}
-        total, terms = losses.voxdet_loss(
-            outputs, target, gt_offsets, class_weights, cfg.loss_weights, cfg.loss_fidelity
-        )
+        total, terms = _loss(cfg, model, batch, state.step, logits_sharding)
         _, _, new_bs, new_other = nnx.split(model, nnx.Param, nnx.BatchStat, ...)
         return total, (terms, new_bs, new_other)
 
@@ -193,9 +221,14 @@ def eval_step(
     Evaluated against the raw labels (no refinement), as the released validation. With ``batch["labels_full"]``
     (the dataset's grid, ``f`` times the model's label grid) the matrix is taken there, on the prediction
     upsampled as ``predict`` writes it (:func:`upsample_prediction`): the benchmark's number. Without it, against
-    ``batch["labels"]`` (the model's grid). The predictions stay at the model's grid.
+    ``batch["labels"]`` (the model's grid). The predictions stay at the model's grid. The depth pretraining
+    returns its segmentation's matrix on the LiDAR pixels and the ``(B, H, W)`` segmentation.
     """
     model = merge_model(defs, state, train=False)
+    if cfg.task == "depth_pretrain":  # the segmentation head on the LiDAR pixels (B, H, W)
+        outputs = cgformer_seg_depth.forward(model, batch)
+        pred = jnp.argmax(outputs["seg_logits"], axis=-1).astype(jnp.uint8)
+        return cgformer_seg_depth.seg_confusion(outputs, batch, cfg.num_classes), pred
     outputs = _forward(model, batch)
     pred = jnp.argmax(outputs["logits"], axis=-1).astype(jnp.uint8)
     target = batch.get("labels_full", batch["labels"])
