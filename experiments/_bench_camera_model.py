@@ -13,14 +13,14 @@ Measured per case, in this process (``bench_camera.py`` runs each part in its ow
 * ``peak_rss_mib``: the process's peak resident set (``resource.getrusage(...).ru_maxrss``) after the case: an
   upper bound of what the case needed (it includes the earlier cases of the same process and the parameters).
 
-Cases: ``quick=True``: ``tiny_camera_synthetic`` (96x320 images, 7.6M parameters) eval forward at batch 1 (a
+Cases: ``quick=True``: ``tiny_camera_synthetic`` (96x320 images, 6.5M parameters) eval forward at batch 1 (a
 smoke test; its compile alone is ~30 s on the 2-core CPU). ``quick=False`` adds the tiny train step at batch 2 (the
 depth net's BatchNorm1d on the camera vector needs two samples in training, as in torch), the
 ``voxdet_c_semantickitti`` eval forward at batch 1 (384x1280, 52.8M parameters), and its train step at batch 2
 only when ``VOXDET_BENCH_FULL_TRAIN=1``. A case whose XLA buffers (``memory_analysis``) exceed 90 % of the
 available memory is compiled but not run; its record says ``not_run`` with the figures.
 
-Measured 2026-12-18 on the shared 2-core CPU (load ~4, so upper bounds): tiny eval compile 30.5 s, step 1.0 s,
+Measured 2026-12-18 on the shared 2-core CPU (load ~4, so upper bounds), issue 19's 7.6M-parameter tiny preset: tiny eval compile 30.5 s, step 1.0 s,
 XLA temp 29 MiB, peak RSS 1.3 GiB; tiny train (batch 2) compile 122 s, step 12.8 s, XLA temp 475 MiB, peak RSS
 3.0 GiB. The released size was not run here (other jobs shared the machine).
 
