@@ -133,7 +133,7 @@ print("BEV: forward up, left on the left, the camera at the bottom centre; white
 # orbax checkpoints, `log.jsonl` and `metrics.json`. It validates at step 0 and at the end, and scores a trivial
 # baseline on the same held-out scenes: every voxel the stereo depth hits gets the most frequent class of the
 # training labels, everything else is empty. This is the slow cell: the train step's compilation alone takes 1-2
-# minutes on this 2-core CPU, then each batch-2 step a few seconds.
+# minutes on this 2-core CPU, then each batch-2 step 1-2 s.
 
 # %%
 workdir = Path(tempfile.mkdtemp(prefix="voxdet_nb04_"))
@@ -156,9 +156,13 @@ ax.set_title("training losses")
 ax.legend(fontsize=7, ncol=2)
 plt.tight_layout()
 plt.show()
-print(f"{'held-out scenes':<28}{'completion IoU':>15}{'mIoU':>8}")
+print(f"{'held-out scenes (%)':<28}{'completion IoU':>15}{'precision':>10}{'recall':>8}{'mIoU':>7}")
 for key, title in (("start", "start (random init)"), (BASE, "trivial baseline (stereo)"), ("end", f"step {STEPS}")):
-    print(f"{title:<28}{100 * metrics[key]['completion_iou']:>15.2f}{100 * metrics[key]['miou']:>8.2f}")
+    s = metrics[key]
+    print(
+        f"{title:<28}{100 * s['completion_iou']:>15.2f}{100 * s['completion_precision']:>10.1f}"
+        f"{100 * s['completion_recall']:>8.1f}{100 * s['miou']:>7.2f}"
+    )
 print(
     "per-class IoU at the end (%):",
     {n: round(100 * metrics["end"][f"iou_{n}"], 1) for n in NAMES[1:] if metrics["end"][f"iou_{n}"] >= 5e-4}
@@ -397,7 +401,7 @@ print(
 
 # %%
 pred = np.asarray(jnp.argmax(out["logits"][0], -1)).astype(np.uint8)
-fig, axes = plt.subplots(1, 4, figsize=(17, 4.6))
+fig, axes = plt.subplots(1, 4, figsize=(17, 4.6), gridspec_kw={"width_ratios": [3.3, 1, 1, 1]})
 for ax, image, title in (
     (axes[0], img_show, "input"),
     (axes[1], render.render_bev(lab), "ground truth (BEV)"),
@@ -424,13 +428,19 @@ print("predicted classes:", {NAMES[c]: int((pred == c).sum()) for c in np.unique
 #   points and the proposals follow from the calibration and the stereo map. What training has to learn is the
 #   rest: a depth distribution that puts its mass where the surface is, sampling offsets that look at the right
 #   image evidence, and the 3-D half's completion and classes.
-# * **30 steps (the CI run) learn none of that yet.** In the run we measured, the argmax depth was nearly the same
-#   (12-15 m) at every pixel, whatever the stereo map said, so the LSS volume is a band at that distance across
-#   the frustum; the sampling offsets were still the initial star; and the prediction was occupied almost
-#   everywhere with one or two classes. That over-completion gives a completion IoU above the stereo baseline's
-#   (mostly recall; compare the precision in `metrics.json`), and an mIoU of about 0, below the baseline's.
-#   Treat the numbers printed above as a check that the pipeline runs, not as a result.
-# * Longer runs (`--set train.steps=...`; the full preset, `voxdet-jax train --config tiny_camera_synthetic`,
+# * **Short runs learn none of that yet**, and their scores swing between two failure modes. In the runs we
+#   measured, after 30 steps (the CI run) the prediction was occupied almost everywhere with one or two classes:
+#   completion IoU 35 % against the stereo baseline's 12 %, all of it recall (precision 40 %), mIoU 0. After 150
+#   steps (this notebook outside CI) it predicted almost everything empty: completion IoU 0.6 %. A 600-step run of
+#   the full preset on this machine passed through the same empty phase (step 200) and recovered by step 400
+#   (completion IoU 33 %, mIoU 2.5 % at step 600, the baseline 12.6 % / 0.35 %). The precision and recall printed
+#   above say which mode this run is in.
+# * **The depth is not supervised here.** The argmax depth stays far from the stereo depth (a median error of
+#   5-6 m in both runs): the camera training, as released, has no depth loss (`depth_loss=False`), so the depth
+#   net only learns what the 3-D losses push back through the LSS volume. That is why the released recipe first
+#   pretrains the front end with LiDAR depth and 2-D semantics (`depth_pretrain`). The LSS volume here puts the
+#   features wherever that unsupervised distribution does, and the sampling offsets stay near their initial star.
+# * Longer runs (`--set train.steps=...`; the full preset, `voxdet-jax train --preset tiny_camera_synthetic`,
 #   600 steps on 32 scenes, is the README's camera quickstart) are what to compare against the baseline. Even
 #   those learn coarse geometry and the large classes at best: the released model trains 25k steps at 384x1280,
 #   128 channels, from a depth-pretrained front end (`depth_pretrain`, loaded non-strictly with
