@@ -31,9 +31,11 @@
 # The 3-D half that follows (ResNet3D + SD-FPN + VoxDet head with its VoxNT offsets) is VoxDet-L's (notebook 02).
 #
 # The model is the `tiny_camera_synthetic` preset (the camera model at the widths of the official e2e fixture:
-# 96x320 input images, 16 channels, 32x32x8 labels of 0.8 m), trained here briefly in a temporary folder. **Under
-# CI** (`CI=true`, as the test suite sets it) it trains 30 steps on 4 scenes, otherwise 150 steps on 16 (the
-# preset: 600 on 32). Both are far too short to learn semantics, so read the pictures as "what each stage
+# 96x320 input images, 16 channels, 32x32x8 labels of 0.8 m), trained here briefly in a temporary folder: 150
+# steps on 16 scenes (the preset: 600 on 32). **Under CI** (`CI=true`, as the test suite sets it) the notebook
+# trains the `tiny_camera_smoke` preset instead (the camera model at its smallest: 64x96 images, 8 channels,
+# 16x16x8 labels; its train step compiles in a fraction of the time) 30 steps on 4 scenes, to check that every
+# cell runs. Both are far too short to learn semantics, so read the pictures as "what each stage
 # computes", not as what a trained model predicts.
 
 # %%
@@ -67,7 +69,7 @@ NAMES = SEMANTIC_KITTI.class_names
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 STEPS, N_TRAIN, N_VAL = (30, 4, 2) if IN_CI else (150, 16, 4)
 cfg = apply_overrides(
-    get_experiment("tiny_camera_synthetic"),
+    get_experiment("tiny_camera_smoke" if IN_CI else "tiny_camera_synthetic"),
     [
         f"train.steps={STEPS}",
         f"train.eval_every={STEPS}",

@@ -47,18 +47,6 @@ COMMON = textwrap.dedent(
     """
 )
 
-# A small camera model (from tiny_camera_synthetic): 64x96 images, 8 channels, one layer or block wherever the
-# config allows, 16x16x8 labels over 12.8 x 12.8 m; dropout and drop path off (deterministic). Tests that train
-# the camera detector use it (test_sharding.py, test_camera_train.py).
-MINI_CAMERA_OVERRIDES = [
-    "model.input_size=(64, 96)", "model.label_shape=(16, 16, 8)",
-    "model.point_cloud_range=(0, -6.4, -2, 12.8, 6.4, 4.4)", "model.channels=8", "model.num_groups=2",
-    "model.head_channels=8", "model.voxformer_heads=2", "model.voxformer_layers=1",
-    "model.img_layers=(1, 1, 1, 1)", "model.occ_encoder_layers=(1, 1, 1)", "model.num_inst_layer=1",
-    "model.drop_path_rate=0.0", "model.img_drop_path_rate=0.0", "model.aspp_dropout=0.0",
-    "model.voxformer_dropout=0.0",
-]  # fmt: skip
-
 FOUR_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
 
 

@@ -3,7 +3,7 @@ official layout (``voxdet-jax synth --camera``: images, stereo depth, calibratio
 --submission`` of the test sequences (the project's validator accepts the zip), the data checks before JAX, and
 the depth pretraining's steps (traced, with its LiDAR depth and segmentation targets from the same tree).
 
-One small camera model (``multidevice.MINI_CAMERA_OVERRIDES``), 2 train steps: what is checked here is the
+The smallest camera model (preset ``tiny_camera_smoke``), 2 train steps: what is checked here is the
 plumbing (batches, shardings, checkpoints, files); that the preset learns is ``tiny_camera_synthetic``'s job
 (README, ``experiments/results``), and the numbers against torch are in ``tests/porting/test_parity_cli.py``.
 """
@@ -14,7 +14,6 @@ import json
 
 import numpy as np
 import pytest
-from multidevice import MINI_CAMERA_OVERRIDES
 
 from voxdet_jax.cli import main
 from voxdet_jax.data.submission import TEST_SEQUENCES
@@ -24,7 +23,7 @@ IMAGE_SIZE = (320, 97)  # rendered small (the transform resizes every image to t
 
 
 def _overrides(root) -> list[str]:
-    sets = MINI_CAMERA_OVERRIDES + [
+    sets = [
         "model.point_cloud_range=(0, -3.2, -2, 6.4, 3.2, 1.2)",  # the synthetic world of a 32x32x16 grid
         "data.label_downsample=2", "data.batch_size=2", "data.val_split=08", "train.steps=2",
         "train.eval_every=2", "train.checkpoint_every=2",
@@ -45,7 +44,7 @@ def camera_tree(tmp_path_factory):
 @pytest.fixture(scope="module")
 def camera_run(camera_tree, tmp_path_factory):
     work = tmp_path_factory.mktemp("camera_run") / "wd"
-    argv = ["train", "--preset", "tiny_camera_synthetic", *_overrides(camera_tree), "--workdir", str(work)]
+    argv = ["train", "--preset", "tiny_camera_smoke", *_overrides(camera_tree), "--workdir", str(work)]
     assert main([*argv, "--no-progress"]) == 0
     return work
 
@@ -82,7 +81,7 @@ def test_missing_camera_files_are_named_before_anything_runs(camera_tree, tmp_pa
         moved = path.with_suffix(".moved")
         path.rename(moved)
         try:
-            argv = ["train", "--preset", "tiny_camera_synthetic", *_overrides(camera_tree)]
+            argv = ["train", "--preset", "tiny_camera_smoke", *_overrides(camera_tree)]
             assert main([*argv, "--workdir", str(tmp_path / "wd")]) == 2
             err = capsys.readouterr().err
             assert f"frame 08/000000: {what}" in err and str(path) in err, err
@@ -100,8 +99,8 @@ def test_depth_pretraining_steps_trace_on_the_camera_tree(camera_tree):
     from voxdet_jax.train.loop import build_run
     from voxdet_jax.train.step import DEPTH_PRETRAIN_BATCH_KEYS, put_batch
 
-    front = [o for o in MINI_CAMERA_OVERRIDES if o.split("=")[0].split(".")[1] in
-             ("input_size", "img_layers", "img_drop_path_rate", "aspp_dropout", "channels")]  # fmt: skip
+    smoke = get_experiment("tiny_camera_smoke").model
+    front = [f"model.{k}={getattr(smoke, k)!r}" for k in ("input_size", "img_layers", "aspp_dropout", "channels")]
     cfg = apply_overrides(get_experiment("tiny_depth_pretrain_synthetic"), front + [
         "model.label_shape=(16, 16, 8)", "model.point_cloud_range=(0, -3.2, -2, 6.4, 3.2, 1.2)",
         "data.label_downsample=2", "data.batch_size=2", "data.val_split=08", f"data.root={camera_tree}",

@@ -8,11 +8,9 @@ on the spatial mesh. The two jax.distributed processes are in ``test_distributed
 
 from __future__ import annotations
 
-import textwrap
-
 import numpy as np
 import pytest
-from multidevice import FOUR_DEVICES, MINI_CAMERA_OVERRIDES, run
+from multidevice import FOUR_DEVICES, run
 
 SCRIPT = """
     import time
@@ -106,8 +104,8 @@ def test_spatial_sharding_gives_the_same_outputs(four_devices):
 
 # The camera detector: 2 train steps (loss_and_grads + the AdamW update, as train_step composes them) on 1 device
 # and on a data=4 mesh, from the same state, on one batch of 4 camera samples (two cameras, so the depth net's
-# BatchNorm1d over the camera vector has something to normalise). The small camera model of
-# multidevice.MINI_CAMERA_OVERRIDES; 1000 steps planned, so both updates run at the schedule's start lr0 = max_lr / 25.
+# BatchNorm1d over the camera vector has something to normalise). The smallest camera model (preset
+# tiny_camera_smoke); 1000 steps planned, so both updates run at the schedule's start lr0 = max_lr / 25.
 #
 # Gradients are compared from the same state (each step's 1-device state, fed to both meshes): the whole gradient
 # to 1e-4 of its norm (measured: 3e-6 and 3e-7), and every leaf whose gradient is >= 1e-3 of the largest leaf's to
@@ -123,8 +121,8 @@ CAMERA_SCRIPT = """
     from voxdet_jax.train.state import TrainState
     from voxdet_jax.train.step import CAMERA_BATCH_KEYS, jit_loss_and_grads, state_shardings
     assert jax.device_count() == 4
-    cfg = apply_overrides(get_experiment("tiny_camera_synthetic"),
-                          MINI_CAMERA_OVERRIDES + ["data.batch_size=4", "data.label_downsample=1", "train.steps=1000"])
+    cfg = apply_overrides(get_experiment("tiny_camera_smoke"),
+                          ["data.batch_size=4", "data.label_downsample=1", "train.steps=1000"])
     rng = np.random.default_rng(0)
     samples = []
     for i, (w, h) in enumerate([(1241, 376), (1226, 370)] * 2):
@@ -186,8 +184,7 @@ CAMERA_SCRIPT = """
 
 
 def test_camera_train_steps_on_four_devices_equal_one_device():
-    res = run(f"MINI_CAMERA_OVERRIDES = {MINI_CAMERA_OVERRIDES!r}\n" + textwrap.dedent(CAMERA_SCRIPT), FOUR_DEVICES,
-              timeout=1800)  # fmt: skip
+    res = run(CAMERA_SCRIPT, FOUR_DEVICES, timeout=1800)
     np.testing.assert_allclose(res["losses"][1], res["losses"][0], rtol=1e-6)
     assert max(res["g_norm_err"]) < 1e-4, res  # all leaves together, from the same state
     assert max(res["g_err"]) < 1e-3, res  # leaf by leaf (those >= 1e-3 of the largest), from the same state

@@ -13,8 +13,9 @@ Named after the paper setting they reproduce or the CPU job they serve:
   (``configs/voxdet-kitt360-cam.py``, spec §2.8): 19 classes, 1408x376 images padded to 384 rows, 48x176 feature
   maps, 52,757,030 parameters, ``data.dataset = "kitti360"``; ``tiny_camera_synthetic`` -- the README's camera
   job on the built-in synthetic camera benchmark (the camera model at the widths of the official e2e fixture,
-  96x320 images, 32x32x8 labels of 0.8 m; 6,500,907 parameters; CPU, minutes). The released presets' data and
-  training sections are the released settings.
+  96x320 images, 32x32x8 labels of 0.8 m; 6,500,907 parameters; CPU, minutes); ``tiny_camera_smoke`` -- the
+  camera model at its smallest (64x96 images, 16x16x8 labels) for tests and CI smoke runs. The released presets'
+  data and training sections are the released settings.
 * ``depth_pretrain`` -- the camera model's depth pretraining (``configs/depth_pretrain.py``, ``CGFormerSegDepth``,
   spec §7): 40,653,794 parameters, 50k steps of batch 8; its checkpoint initialises ``voxdet_c_semantickitti``
   non-strictly (:func:`voxdet_jax.porting.init_from.init_from`); ``tiny_depth_pretrain_synthetic`` -- the same on
@@ -90,6 +91,41 @@ _TINY_CAMERA_MODEL = VoxDetCameraConfig(
 CAMERA_CLIP_NORM = 20.0
 
 
+# The camera model at its smallest, for tests and CI smoke runs (a train step compiles in a fraction of the tiny
+# preset's time): 64x96 images, 8 channels, one layer or block wherever the config allows, 16x16x8 labels of 0.8 m
+# over 12.8 x 12.8 m (the synthetic 64x64x32 scenes downsampled 4x); dropout and drop path off (deterministic).
+_SMOKE_CAMERA_MODEL = _TINY_CAMERA_MODEL.replace(
+    input_size=(64, 96),
+    label_shape=(16, 16, 8),
+    point_cloud_range=(0.0, -6.4, -2.0, 12.8, 6.4, 4.4),
+    channels=8,
+    num_groups=2,
+    head_channels=8,
+    voxformer_heads=2,
+    voxformer_layers=1,
+    img_layers=(1, 1, 1, 1),
+    occ_encoder_layers=(1, 1, 1),
+    num_inst_layer=1,
+    drop_path_rate=0.0,
+    img_drop_path_rate=0.0,
+    aspp_dropout=0.0,
+    voxformer_dropout=0.0,
+)
+
+
+def _tiny_camera_smoke(model: VoxDetCameraConfig = _SMOKE_CAMERA_MODEL, name: str = "tiny_camera_smoke"):
+    # a plumbing check of the whole camera pipeline (tests, notebook 04 under CI), not a model that learns much
+    return ExperimentConfig(
+        name=name,
+        model=model,
+        data=DataConfig(num_train_scenes=4, num_val_scenes=2, label_downsample=4, batch_size=2),
+        train=TrainConfig(
+            steps=30, max_lr=5e-3, pct_start=0.1, loss_weights="camera_semantickitti", eval_every=30,
+            checkpoint_every=30, log_every=5, seed=0, clip_norm=CAMERA_CLIP_NORM,
+        ),
+    )  # fmt: skip
+
+
 def _voxdet_c_semantickitti(model: VoxDetCameraConfig = _CAMERA_MODEL, name: str = "voxdet_c_semantickitti"):
     # 2 GPUs x 2 samples, 25k steps, lr 3e-4 (spec §7); the released loss weights and car filter
     return ExperimentConfig(
@@ -122,7 +158,7 @@ def _tiny_camera_synthetic(model: VoxDetCameraConfig = _TINY_CAMERA_MODEL, name:
         model=model,
         data=DataConfig(num_train_scenes=32, num_val_scenes=6, label_downsample=4, batch_size=2),
         train=TrainConfig(
-            steps=600, max_lr=2e-3, pct_start=0.1, loss_weights="camera_semantickitti", eval_every=200,
+            steps=600, max_lr=5e-3, pct_start=0.1, loss_weights="camera_semantickitti", eval_every=200,
             checkpoint_every=300, log_every=10, seed=0, clip_norm=CAMERA_CLIP_NORM,
         ),
     )  # fmt: skip
@@ -212,6 +248,7 @@ PRESETS: dict[str, Callable[[], ExperimentConfig]] = {
     "voxdet_c_semantickitti": _voxdet_c_semantickitti,
     "voxdet_c_kitti360": _voxdet_c_kitti360,
     "tiny_camera_synthetic": _tiny_camera_synthetic,
+    "tiny_camera_smoke": _tiny_camera_smoke,
     "depth_pretrain": _depth_pretrain,
     "tiny_depth_pretrain_synthetic": _tiny_depth_pretrain_synthetic,
 }
