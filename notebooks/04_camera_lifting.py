@@ -32,7 +32,7 @@
 #
 # The model is the `tiny_camera_synthetic` preset (the camera model at the widths of the official e2e fixture:
 # 96x320 input images, 16 channels, 32x32x8 labels of 0.8 m), trained here briefly in a temporary folder: 150
-# steps on 16 scenes (the preset: 600 on 32). **Under CI** (`CI=true`, as the test suite sets it) the notebook
+# steps on 16 scenes (the preset: 500 on 32). **Under CI** (`CI=true`, as the test suite sets it) the notebook
 # trains the `tiny_camera_smoke` preset instead (the camera model at its smallest: 64x96 images, 8 channels,
 # 16x16x8 labels; its train step compiles in a fraction of the time) 30 steps on 4 scenes, to check that every
 # cell runs. Both are far too short to learn semantics, so read the pictures as "what each stage
@@ -430,20 +430,19 @@ print("predicted classes:", {NAMES[c]: int((pred == c).sum()) for c in np.unique
 #   points and the proposals follow from the calibration and the stereo map. What training has to learn is the
 #   rest: a depth distribution that puts its mass where the surface is, sampling offsets that look at the right
 #   image evidence, and the 3-D half's completion and classes.
-# * **Short runs learn none of that yet**, and their scores swing between two failure modes. In the runs we
-#   measured, after 30 steps (the CI run) the prediction was occupied almost everywhere with one or two classes:
-#   completion IoU 35 % against the stereo baseline's 12 %, all of it recall (precision 40 %), mIoU 0. After 150
-#   steps (this notebook outside CI) it predicted almost everything empty: completion IoU 0.6 %. A 600-step run of
-#   the full preset on this machine passed through the same empty phase (step 200) and recovered by step 400
-#   (completion IoU 33 %, mIoU 2.5 % at step 600, the baseline 12.6 % / 0.35 %). The precision and recall printed
-#   above say which mode this run is in.
+# * **Short runs learn none of that yet**, and their scores swing between two failure modes: a prediction
+#   occupied almost everywhere with one or two classes (completion IoU above the stereo baseline, all of it recall,
+#   mIoU ~0) or almost everything empty. Which one this run is in, the precision and recall printed above say.
+#   Measured while writing this notebook (at the preset's earlier lr of 2e-3): 30 steps ended occupied everywhere
+#   (IoU 35 %, precision 40 %, mIoU 0), 150 steps almost empty (IoU 0.6 %). The full preset (500 steps, lr 5e-3:
+#   the README's camera quickstart) ends well above the baseline in both scores; its numbers are in the README.
 # * **The depth is not supervised here.** The argmax depth stays far from the stereo depth (a median error of
 #   5-6 m in both runs): the camera training, as released, has no depth loss (`depth_loss=False`), so the depth
 #   net only learns what the 3-D losses push back through the LSS volume. That is why the released recipe first
 #   pretrains the front end with LiDAR depth and 2-D semantics (`depth_pretrain`). The LSS volume here puts the
 #   features wherever that unsupervised distribution does, and the sampling offsets stay near their initial star.
 # * Longer runs (`--set train.steps=...`; the full preset, `voxdet-jax train --preset tiny_camera_synthetic`,
-#   600 steps on 32 scenes, is the README's camera quickstart) are what to compare against the baseline. Even
+#   500 steps on 32 scenes, is the README's camera quickstart) are what to compare against the baseline. Even
 #   those learn coarse geometry and the large classes at best: the released model trains 25k steps at 384x1280,
 #   128 channels, from a depth-pretrained front end (`depth_pretrain`, loaded non-strictly with
 #   `voxdet_jax.porting.init_from`), which no CPU run reproduces.

@@ -153,13 +153,15 @@ def _voxdet_c_kitti360(model: VoxDetCameraConfig = _CAMERA_KITTI360_MODEL, name:
 
 
 def _tiny_camera_synthetic(model: VoxDetCameraConfig = _TINY_CAMERA_MODEL, name: str = "tiny_camera_synthetic"):
+    # the README's camera job: fits 10 minutes on a 2-core CPU including scene rendering and compilation (quiet:
+    # 9 min 19 s; ~3.5 min of generation, compiles and the start report, then 1.58 steps/s; 600 steps: 10 min 17 s)
     return ExperimentConfig(
         name=name,
         model=model,
         data=DataConfig(num_train_scenes=32, num_val_scenes=6, label_downsample=4, batch_size=2),
         train=TrainConfig(
-            steps=600, max_lr=5e-3, pct_start=0.1, loss_weights="camera_semantickitti", eval_every=200,
-            checkpoint_every=300, log_every=10, seed=0, clip_norm=CAMERA_CLIP_NORM,
+            steps=500, max_lr=5e-3, pct_start=0.1, loss_weights="camera_semantickitti", eval_every=250,
+            checkpoint_every=250, log_every=10, seed=0, clip_norm=CAMERA_CLIP_NORM,
         ),
     )  # fmt: skip
 
