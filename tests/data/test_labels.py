@@ -188,3 +188,18 @@ def test_tables_are_read_only():
         L.SEMANTIC_KITTI.remap_lut[3] = 1
     with pytest.raises(ValueError, match="unknown dataset"):
         L.get_labelset("nuscenes")
+
+
+def test_thing_and_stuff_ids_partition_the_classes():
+    from voxdet_jax.data.labels import KITTI360, SEMANTIC_KITTI
+
+    names = SEMANTIC_KITTI.class_names
+    assert [names[i] for i in SEMANTIC_KITTI.thing_ids()] == [
+        "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist",
+    ]  # fmt: skip
+    assert [names[i] for i in SEMANTIC_KITTI.thing_ids(optional=True)][8:] == ["trunk", "pole", "traffic-sign"]
+    for ls in (SEMANTIC_KITTI, KITTI360):
+        for opt in (False, True):
+            both = sorted(ls.thing_ids(opt) + ls.stuff_ids(opt))
+            assert both == list(range(1, ls.num_classes))
+    assert [KITTI360.class_names[i] for i in KITTI360.thing_ids(True)][-2:] == ["pole", "traffic-sign"]

@@ -35,6 +35,14 @@ import numpy as np
 IGNORE: int = 255
 """The ignore label used by every target, loss and metric (``ignore_index=255`` in the official code)."""
 
+THING_NAMES: tuple[str, ...] = (
+    "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist",
+)  # fmt: skip
+"""The countable classes of the panoptic benchmarks (SemanticKITTI panoptic, PaSCo): instances and boxes are
+made for these; every other non-empty class is "stuff" (one segment per frame)."""
+OPTIONAL_THING_NAMES: tuple[str, ...] = ("pole", "traffic-sign", "trunk")
+"""Classes of thin, countable objects that count as things only on request (``LabelSet.thing_ids(optional=True)``)."""
+
 # semantic-kitti.yaml ``labels`` (raw id -> raw name), shared by SemanticKITTI and SSCBench-KITTI-360.
 RAW_NAMES: Mapping[int, str] = {
     0: "unlabeled",
@@ -238,6 +246,17 @@ class LabelSet:
     remap_lut: np.ndarray
     inverse_lut: np.ndarray
     ignore: int = IGNORE
+
+    def thing_ids(self, optional: bool = False) -> tuple[int, ...]:
+        """Learning ids of the "thing" classes present in this table (:data:`THING_NAMES`, plus
+        :data:`OPTIONAL_THING_NAMES` with ``optional``), ascending."""
+        names = THING_NAMES + (OPTIONAL_THING_NAMES if optional else ())
+        return tuple(i for i, n in enumerate(self.class_names) if n in names)
+
+    def stuff_ids(self, optional: bool = False) -> tuple[int, ...]:
+        """Learning ids of the non-empty classes that are not :meth:`thing_ids` (same ``optional``), ascending."""
+        things = set(self.thing_ids(optional))
+        return tuple(i for i in range(1, self.num_classes) if i not in things)
 
     @property
     def num_classes(self) -> int:
