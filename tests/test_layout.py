@@ -98,7 +98,7 @@ def test_each_part_imports_only_what_its_row_allows(units, allowed):
             )
 
 
-@pytest.mark.parametrize("unit", ["choices", "io_utils", "configs", "data"])
+@pytest.mark.parametrize("unit", ["choices", "io_utils", "configs", "data", "instance_metrics"])
 def test_jax_free_parts_import_no_jax(unit):
     for path in _modules_of(unit):
         _, heavy = _imports(path)
