@@ -339,3 +339,69 @@ def test_refinement_errors():
         voxnt.refine_labels(lab, np.zeros((1, 4, 4, 4), np.int32))
     with pytest.raises(ValueError, match="mask"):
         voxnt.refine_labels(lab, np.zeros((1, 4, 4), bool))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# instance-aware run lengths (issue 21)
+
+
+def _pair_reference(labels, instances) -> np.ndarray:
+    """The released loop on the (label, instance) pair: one int64 key per voxel, equal iff both are equal."""
+    key = np.asarray(labels).astype(np.int64) * (1 << 32) + np.asarray(instances).astype(np.int64)
+    return sequential_run_lengths(key)
+
+
+def _blocky_instances(labels: np.ndarray, seed: int) -> np.ndarray:
+    """Random instance ids on random boxes, kept only on voxels of class 1 or 9 (ids shared across classes too)."""
+    rng = np.random.default_rng(seed)
+    inst = np.zeros(labels.shape, np.int32)
+    _, x, y, z = labels.shape
+    for i in range(labels.shape[0]):
+        for k in range(1, 8):
+            x0, y0, z0 = rng.integers(0, x), rng.integers(0, y), rng.integers(0, z)
+            inst[
+                i, x0 : x0 + rng.integers(1, x + 1), y0 : y0 + rng.integers(1, y + 1), z0 : z0 + rng.integers(1, z + 1)
+            ] = k
+    return np.where(np.isin(labels, (1, 9)), inst, 0)
+
+
+@pytest.mark.parametrize(("shape", "seed"), [((2, 9, 7, 5), 0), ((1, 12, 3, 8), 1), ((1, 1, 6, 1), 2)])
+def test_instance_run_lengths_match_the_pair_reference(shape, seed):
+    lab = blocky(shape, seed)
+    inst = _blocky_instances(lab, seed)
+    got = np.asarray(voxnt.instance_run_lengths(lab, inst))
+    assert got.dtype == np.int32 and got.shape == shape + (6,)
+    np.testing.assert_array_equal(got, _pair_reference(lab, inst))
+    np.testing.assert_array_equal(np.asarray(jax.jit(voxnt.instance_run_lengths)(lab, inst)), got)
+
+
+def test_instance_run_lengths_equal_run_lengths_without_instances():
+    lab = blocky((2, 8, 6, 5), 3)
+    want = np.asarray(voxnt.run_lengths(lab))
+    np.testing.assert_array_equal(np.asarray(voxnt.instance_run_lengths(lab, np.zeros(lab.shape, np.int32))), want)
+    # an id constant along every class run (here: a function of the class) changes nothing either
+    np.testing.assert_array_equal(np.asarray(voxnt.instance_run_lengths(lab, lab.astype(np.int32) * 3 + 1)), want)
+
+
+def test_touching_same_class_boxes_are_two_runs():
+    # two cars side by side along x (voxels 2..5 and 6..9): one run of 8 for the released targets, two of 4 here
+    lab = np.zeros((1, 12, 3, 3), np.uint8)
+    lab[0, 2:10, 1, 1] = 1
+    inst = np.zeros(lab.shape, np.int32)
+    inst[0, 2:6, 1, 1], inst[0, 6:10, 1, 1] = 1, 2
+    released = np.asarray(voxnt.run_lengths(lab))[0, 2:10, 1, 1]
+    split = np.asarray(voxnt.instance_run_lengths(lab, inst))[0, 2:10, 1, 1]
+    np.testing.assert_array_equal(released[:, 0], np.arange(8, 0, -1))  # x+
+    np.testing.assert_array_equal(split[:, 0], [4, 3, 2, 1, 4, 3, 2, 1])
+    np.testing.assert_array_equal(split[:, 1], [1, 2, 3, 4, 1, 2, 3, 4])  # x-
+    np.testing.assert_array_equal(split[:, 2:], released[:, 2:])  # y and z unchanged
+
+
+def test_instance_run_lengths_errors():
+    lab = np.zeros((1, 4, 4, 4), np.uint8)
+    with pytest.raises(ValueError, match="instances: expected the labels' shape"):
+        voxnt.instance_run_lengths(lab, np.zeros((1, 4, 4, 3), np.int32))
+    with pytest.raises(ValueError, match="instances: expected integer"):
+        voxnt.instance_run_lengths(lab, np.zeros((1, 4, 4, 4), np.float32))
+    with pytest.raises(ValueError, match="labels"):
+        voxnt.instance_run_lengths(lab[0], np.zeros((4, 4, 4), np.int32))

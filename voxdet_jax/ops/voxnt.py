@@ -33,6 +33,7 @@ __all__ = [
     "CAR_FILTER",
     "ScaleFilter",
     "boundary_distance",
+    "instance_run_lengths",
     "instance_scales",
     "official_offsets",
     "refine_labels",
@@ -141,9 +142,15 @@ def _both_directions(start: jax.Array, end: jax.Array, axis: int) -> tuple[jax.A
     return plus, minus
 
 
-def _start_end_flags(labels: jax.Array, axis: int) -> tuple[jax.Array, jax.Array]:
+def _start_end_flags(labels: jax.Array, axis: int, instances: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """Bool "voxel starts a run" / "voxel ends a run" along ``axis``: where the label (or, with ``instances``, the
+    label or the instance id) differs from the neighbour's, and at the border."""
     n = labels.shape[axis]
-    change = lax.slice_in_dim(labels, 1, n, axis=axis) != lax.slice_in_dim(labels, 0, n - 1, axis=axis)
+
+    def changes(a):
+        return lax.slice_in_dim(a, 1, n, axis=axis) != lax.slice_in_dim(a, 0, n - 1, axis=axis)
+
+    change = changes(labels) if instances is None else changes(labels) | changes(instances)
     border = jnp.ones(labels.shape[:axis] + (1,) + labels.shape[axis + 1 :], bool)
     return jnp.concatenate([border, change], axis=axis), jnp.concatenate([change, border], axis=axis)
 
@@ -202,12 +209,16 @@ _LAYOUTS = {
 DEFAULT_LAYOUT, DEFAULT_METHOD = "transposed", "start_max"
 
 
-def _scan_axes(labels: jax.Array, layout: str = DEFAULT_LAYOUT, method: str = DEFAULT_METHOD) -> tuple:
+def _scan_axes(
+    labels: jax.Array, layout: str = DEFAULT_LAYOUT, method: str = DEFAULT_METHOD, instances: jax.Array | None = None
+) -> tuple:
     """Stage 1 of :func:`run_lengths`: the six ``R - 1`` fields ``(x+, x-, y+, y-, z+, z-)``, each ``(B, X, Y, Z)``
     in the narrow dtype of its scan (uint8 for axes up to 256 voxels), in the labels' own layout.
 
     ``layout`` picks where each axis is scanned (:data:`_LAYOUTS`), ``method`` the scan (``"start_max"``: running
     maxima of segment-boundary positions, the default; ``"count_monoid"``: the packed segmented-count monoid).
+    With ``instances`` (same shape as ``labels``) a run also ends where the instance id changes
+    (:func:`instance_run_lengths`).
     """
     chex.assert_rank(labels, 4)
     both_directions = _METHODS[method]
@@ -216,7 +227,8 @@ def _scan_axes(labels: jax.Array, layout: str = DEFAULT_LAYOUT, method: str = DE
         perm, scan_axis = _LAYOUTS[layout][axis]
         # transpose the uint8 labels (once), not the two bool flag arrays (measured 2-3x cheaper)
         lab = labels if perm == (0, 1, 2, 3) else jnp.transpose(labels, perm)
-        start, end = _start_end_flags(lab, scan_axis)
+        inst = None if instances is None or perm == (0, 1, 2, 3) else jnp.transpose(instances, perm)
+        start, end = _start_end_flags(lab, scan_axis, instances if inst is None else inst)
         shape = start.shape
         if layout != "native":
             # scan a 3-D view (outer, L, inner): XLA:CPU emits much tighter loops than for the 4-D array whose
@@ -313,6 +325,47 @@ def run_lengths(labels) -> jax.Array:
 
 
 _run_lengths_fn = run_lengths  # for functions whose ``run_lengths`` argument shadows the name
+
+
+@jax.jit
+def _instance_run_lengths_jit(labels: jax.Array, instances: jax.Array) -> jax.Array:
+    return _channel_last(_scan_axes(labels, instances=instances))
+
+
+def instance_run_lengths(labels, instances) -> jax.Array:
+    """Instance-aware VoxNT run lengths: a run ends where the label **or** the instance id changes.
+
+    The released targets (:func:`run_lengths`) end a run only where the class changes, so two same-class objects
+    that touch (parked cars in a row) share one run and their regression targets span both. Where instance ids
+    are known this variant separates them. Instance id 0 ("no instance": stuff, unannotated voxels) is an id like
+    any other, so on a volume whose ids are all 0 -- or constant along every class run -- the result equals
+    :func:`run_lengths` exactly; a class run that holds voxels with and without an id is split where the id
+    changes.
+
+    Args:
+      labels: ``(B, X, Y, Z)`` integer labels, as :func:`run_lengths` (values in ``[0, 255]``, 255 = ignore).
+      instances: ``(B, X, Y, Z)`` integer instance ids (int32 from the pipeline's ``"instances"``; any integer
+        dtype), 0 = none.
+
+    Returns:
+      ``(B, X, Y, Z, 6)`` int32, channels ``(x+, x-, y+, y-, z+, z-)``, the conventions of :func:`run_lengths`
+      (the voxel itself counted, the border ends a run). Jit- and vmap-safe (one XLA program; value checks on
+      concrete inputs only, as :func:`run_lengths`).
+
+    No official counterpart (issue 21, beyond the paper): ``compute_all_direction_distances`` with the
+    comparison ``label[i] == label[i+1]`` replaced by ``(label, instance)[i] == (label, instance)[i+1]``.
+    """
+    labels = _check_labels(labels)
+    if not (hasattr(instances, "shape") and hasattr(instances, "dtype")):
+        instances = np.asarray(instances)
+    dtype = np.dtype(instances.dtype)
+    if dtype == np.bool_ or not np.issubdtype(dtype, np.integer):
+        raise ValueError(f"instances: expected integer instance ids (int32) of shape (B, X, Y, Z), got dtype {dtype}")
+    if tuple(instances.shape) != tuple(labels.shape):
+        raise ValueError(f"instances: expected the labels' shape {tuple(labels.shape)}, got {tuple(instances.shape)}")
+    if isinstance(labels, np.ndarray):
+        labels = labels.astype(np.uint8)
+    return _instance_run_lengths_jit(jnp.asarray(labels), jnp.asarray(instances))
 
 
 # ---------------------------------------------------------------------------------------------------------------
