@@ -18,6 +18,7 @@ __all__ = [
     "NONFINITE_POINTS",
     "SAMPLERS",
     "SVE_MODES",
+    "VOXNT_TARGETS",
     "check_choice",
 ]
 
@@ -42,6 +43,10 @@ LABEL_DOWNSAMPLES = (1, 2, 4)
 NONFINITE_POINTS = ("drop", "error")
 # the datasets a training run reads (data.dataset): class table, layout and evaluation
 DATASETS = ("semantickitti", "kitti360")
+# the train step's VoxNT regression targets (train.voxnt_target): the released run lengths (a run ends where the
+# class changes) or the instance-aware ones of issue 21 (it also ends where the instance id changes; needs the
+# data's instance ids, voxdet_jax.ops.voxnt.instance_run_lengths)
+VOXNT_TARGETS = ("released", "instance")
 # which checkpoint of a work directory to restore
 CHECKPOINT_WHICH = ("best", "latest")
 

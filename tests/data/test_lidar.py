@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import torch_or_skip
 
-from voxdet_jax.data.lidar import downsample_labels, grid_geometry, mirror_y, preprocess_points
+from voxdet_jax.data.lidar import downsample_instances, downsample_labels, grid_geometry, mirror_y, preprocess_points
 
 PCR = (0.0, -25.6, -2.0, 51.2, 25.6, 4.4)
 
@@ -188,3 +188,44 @@ def test_mirror_about_an_off_centre_range():
     assert mirror_y(labels, None, pcr)[1] is None
     with pytest.raises(ValueError, match="labels"):
         mirror_y(labels[0], pts, pcr)
+
+
+def _downsample_instances_loop(labels, inst, f, down):
+    """Block by block: the most frequent id among the voxels of the block's label (ties -> smallest id)."""
+    out = np.zeros(down.shape, np.int32)
+    for i, j, k in np.ndindex(*down.shape):
+        c = down[i, j, k]
+        lab = labels[i * f : (i + 1) * f, j * f : (j + 1) * f, k * f : (k + 1) * f].ravel()
+        ids = inst[i * f : (i + 1) * f, j * f : (j + 1) * f, k * f : (k + 1) * f].ravel()
+        if c in (0, 255) or not ids.any():
+            continue
+        vals, counts = np.unique(ids[lab == c], return_counts=True)
+        out[i, j, k] = vals[np.argmax(counts)]  # unique sorts: the first maximum is the smallest id
+    return out
+
+
+@pytest.mark.parametrize(("f", "seed"), [(2, 0), (4, 1), (1, 2)])
+def test_downsample_instances_matches_a_loop(f, seed):
+    rng = np.random.default_rng(seed)
+    shape = (8, 8, 8)
+    labels = rng.choice(np.array([0, 0, 1, 1, 7, 9, 255], np.uint8), size=shape)
+    inst = np.where(np.isin(labels, (1, 7)), rng.integers(0, 5, size=shape), 0).astype(np.int32)
+    inst[labels == 255] = rng.integers(0, 5, size=int((labels == 255).sum()))  # ids on ignored voxels are dropped
+    down = downsample_labels(labels, f)
+    got = downsample_instances(labels, inst, f, down)
+    assert got.dtype == np.int32 and got.shape == down.shape
+    np.testing.assert_array_equal(got, _downsample_instances_loop(labels, inst, f, down))
+    np.testing.assert_array_equal(downsample_instances(labels, inst, f), got)  # labels_down computed
+    assert got.any() and not got[np.isin(down, (0, 9, 255))].any()
+
+
+def test_downsample_instances_keeps_two_touching_cars_apart():
+    labels = np.zeros((8, 2, 2), np.uint8)
+    labels[:, :, :] = 1
+    inst = np.repeat(np.array([1, 1, 1, 2, 2, 2, 2, 2], np.int32), 4).reshape(8, 2, 2)
+    inst[2, 0, 0] = 2  # the block of x = 2, 3 now holds 3 voxels of car 1 and 5 of car 2
+    np.testing.assert_array_equal(downsample_instances(labels, inst, 2)[:, 0, 0], [1, 2, 2, 2])
+    with pytest.raises(ValueError, match="instances"):
+        downsample_instances(labels, inst[:4], 2)
+    with pytest.raises(ValueError, match="labels_down"):
+        downsample_instances(labels, inst, 2, labels[:2])

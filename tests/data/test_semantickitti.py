@@ -173,3 +173,27 @@ def test_splits():
     assert sk.SPLITS["val"] == ("08",)
     assert len(sk.SPLITS["train"]) == 10 and "08" not in sk.SPLITS["train"]
     assert sk.SPLITS["test"] == tuple(f"{i}" for i in range(11, 22))
+
+
+def test_instances_round_trip_and_errors(tmp_path):
+    grid = (4, 6, 8)
+    inst = np.zeros(grid, np.int32)
+    inst[1, 2, 3], inst[3, 5, 7], inst[0, 0, 0] = 7, 65535, 1
+    layout = sk.SemanticKittiLayout(tmp_path, grid_shape=grid)
+    layout.write_frame("08", 5, instances=inst)
+    path = layout.voxel_path("08", 5, "inst")
+    data = path.read_bytes()
+    assert len(data) == 2 * inst.size and data[:2] == b"\x01\x00"  # uint16 little-endian, .label's voxel order
+    n = (1 * 6 + 2) * 8 + 3
+    assert data[2 * n : 2 * n + 2] == (7).to_bytes(2, "little")
+    got = layout.load_instances("08", 5)
+    assert got.dtype == np.int32
+    np.testing.assert_array_equal(got, inst)
+    with pytest.raises(ValueError, match="fit uint16"):
+        sk.write_instances(tmp_path / "x.inst", inst + 65535)
+    with pytest.raises(ValueError, match="integer"):
+        sk.write_instances(tmp_path / "x.inst", inst.astype(np.float32))
+    with pytest.raises(ValueError, match=r"000005\.inst.*expected 768 bytes"):
+        sk.read_instances(path, (4, 6, 16))
+    with pytest.raises(FileNotFoundError, match="nope.inst"):
+        sk.read_instances(tmp_path / "nope.inst", grid)

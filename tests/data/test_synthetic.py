@@ -255,6 +255,7 @@ def test_write_sequences_tree(tmp_path):
     assert lay.load_poses("00").shape == (6, 4, 4)
     calib = lay.load_calib("08")
     assert calib["P2"].shape == (4, 4)
+    np.testing.assert_array_equal(lay.load_instances("00", 5), syn.frame_instances(sc))
     masks = syn.load_fault_masks(lay.voxel_path("00", 5, "faults.npz"))
     for k in syn.FAULT_NAMES:
         np.testing.assert_array_equal(masks[k], sc.fault_masks[k])
@@ -262,6 +263,33 @@ def test_write_sequences_tree(tmp_path):
     with pytest.raises(FileExistsError):
         syn.write_sequences(out, "00:1", progress=False, grid_shape=SMALL)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tree"]
+
+
+def test_frame_instances_are_one_class_each_on_things_only(scenes):
+    things = SEMANTIC_KITTI.thing_ids(optional=True)
+    for sc in scenes:
+        inst = syn.frame_instances(sc)
+        lab = sc.labels_annotated
+        ids = np.unique(inst[inst > 0])
+        assert inst.dtype == np.int32 and ids.tolist() == list(range(1, len(ids) + 1))
+        assert np.isin(lab[inst > 0], things).all()
+        assert not inst[sc.fault_masks["smear"] | sc.fault_masks["isolated"]].any()
+        # every id is one class and one object of the scene; every thing voxel of the truth has an id
+        pairs = np.unique(np.stack([inst[inst > 0], lab[inst > 0], sc.instances[inst > 0]]), axis=1)
+        assert pairs.shape[1] == len(ids)
+        truth = np.isin(lab, things) & (lab == sc.labels_clean) & (sc.instances > 0)
+        np.testing.assert_array_equal(inst > 0, truth)
+    # a rider and its bicycle share an object id in the scene but are two instances here
+    sc = next(s for s in scenes if (s.labels_clean == syn.BICYCLIST).any())
+    obj = int(np.bincount(sc.instances[sc.labels_clean == syn.BICYCLIST]).argmax())
+    split = syn.frame_instances(sc)[sc.instances == obj]
+    assert len(np.unique(split[split > 0])) == 2
+
+
+def test_save_frame_writes_no_instances_without_ground_truth(tmp_path, scenes):
+    lay = sk.SemanticKittiLayout(tmp_path, grid_shape=scenes[0].grid_shape)
+    syn.save_frame(lay, "11", "000000", scenes[0], False, ground_truth=False)
+    assert lay.voxel_path("11", 0, "bin").is_file() and not lay.voxel_path("11", 0, "inst").exists()
 
 
 def test_cli_synth(tmp_path, capsys):

@@ -18,7 +18,14 @@ import types
 import typing
 from dataclasses import dataclass, field
 
-from voxdet_jax.choices import DATASETS, FIDELITIES, LABEL_DOWNSAMPLES, LOSS_WEIGHT_PRESETS, NONFINITE_POINTS
+from voxdet_jax.choices import (
+    DATASETS,
+    FIDELITIES,
+    LABEL_DOWNSAMPLES,
+    LOSS_WEIGHT_PRESETS,
+    NONFINITE_POINTS,
+    VOXNT_TARGETS,
+)
 from voxdet_jax.configs._fields import check, from_fields
 from voxdet_jax.configs.model import OccupancyConfig, model_config_from_dict, model_config_to_dict
 
@@ -103,7 +110,13 @@ class TrainConfig:
     ``tiny_depth_pretrain_synthetic`` work directory or an official torch ``.pth``; what it lacks keeps its init;
     :func:`voxdet_jax.porting.init_from.init_from`);
     ``loss_fidelity`` is one of :data:`voxdet_jax.choices.FIDELITIES`, ``loss_weights`` one of
-    :data:`voxdet_jax.choices.LOSS_WEIGHT_PRESETS` (spec §5).
+    :data:`voxdet_jax.choices.LOSS_WEIGHT_PRESETS` (spec §5);
+    ``voxnt_target`` one of :data:`voxdet_jax.choices.VOXNT_TARGETS`: the regression targets from the released run
+    lengths (``"released"``, a run ends where the class changes, spec §6) or from the instance-aware ones
+    (``"instance"``: it also ends where the ground-truth instance id changes,
+    :func:`voxdet_jax.ops.voxnt.instance_run_lengths`; the training data must carry instance ids: the built-in
+    synthetic benchmark, or a tree with ``voxels/*.inst`` files). The official normalisation and the GT refinement
+    (released run lengths) are unchanged.
     """
 
     steps: int = 25_000
@@ -126,11 +139,13 @@ class TrainConfig:
     mesh_spatial: int = 1
     max_eval_batches: int | None = None
     init_from: str | None = None
+    voxnt_target: str = "released"
 
     def __post_init__(self):
         check(self.steps > 0, "train.steps", "> 0", self.steps)
         check(self.max_lr > 0, "train.max_lr", "> 0", self.max_lr)
         check(0 < self.pct_start < 1, "train.pct_start", "in (0, 1)", self.pct_start)
+        check(self.voxnt_target in VOXNT_TARGETS, "train.voxnt_target", f"one of {VOXNT_TARGETS}", self.voxnt_target)
         check(self.loss_fidelity in FIDELITIES, "train.loss_fidelity", f"one of {FIDELITIES}", self.loss_fidelity)
         check(
             self.loss_weights in LOSS_WEIGHT_PRESETS,

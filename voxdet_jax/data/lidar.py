@@ -218,3 +218,66 @@ def downsample_labels(labels: np.ndarray, factor: int = 2) -> np.ndarray:
         mode = counts.argmax(1).astype(np.uint8)
         out = np.where(empty, out, mode)
     return out.reshape(x, y, z)
+
+
+def downsample_instances(
+    labels_full: np.ndarray, instances: np.ndarray, factor: int = 2, labels_down: np.ndarray | None = None
+) -> np.ndarray:
+    """Instance ids on the grid of :func:`downsample_labels`, consistent with the downsampled labels (issue 21).
+
+    For each ``factor``^3 block whose downsampled label ``c = labels_down[block]`` is a class (not 0, not 255): the
+    most frequent instance id among the block's voxels whose full-resolution label is ``c`` (id 0 counts like any
+    other; ties -> the smallest id, as :func:`downsample_labels`). Blocks labelled 0 or 255 get 0, and so does a
+    block whose ``c`` voxels carry no id (stuff classes: ids exist only on things). With ``factor = 1`` this is
+    ``instances`` with 0 wherever ``labels_full`` is 0 or 255 (so ids never sit on ignored voxels).
+
+    Args:
+      labels_full: integer ``(X, Y, Z)`` labels the ids belong to (uint8 learning ids with 255), each dim
+        divisible by ``factor``.
+      instances: integer ``(X, Y, Z)`` ids, 0 = none (``voxels/*.inst``,
+        :func:`voxdet_jax.data.semantickitti.read_instances`).
+      factor: block edge.
+      labels_down: ``downsample_labels(labels_full, factor)``; computed when omitted.
+
+    Returns:
+      int32 ``(X/f, Y/f, Z/f)``. Vectorised (one ``np.unique`` over the voxels of blocks that hold an id);
+      no official counterpart (the released pipeline has no instances).
+    """
+    labels_full, instances = np.asarray(labels_full), np.asarray(instances)
+    if labels_full.ndim != 3:
+        raise ValueError(f"labels_full: expected shape (X, Y, Z), got {labels_full.shape}")
+    if instances.shape != labels_full.shape or not np.issubdtype(instances.dtype, np.integer):
+        raise ValueError(
+            f"instances: expected integer ids of the labels' shape {labels_full.shape}, got {instances.shape} "
+            f"{instances.dtype}"
+        )
+    if instances.size and int(instances.min()) < 0:
+        raise ValueError(f"instances: ids must be >= 0 (0 = none), got min {instances.min()}")
+    if labels_down is None:
+        labels_down = downsample_labels(labels_full, factor)
+    f = int(factor)
+    shape = tuple(s // f for s in labels_full.shape)
+    labels_down = np.asarray(labels_down)
+    if labels_down.shape != shape:
+        raise ValueError(
+            f"labels_down: expected shape {shape} (labels_full {labels_full.shape} / {f}), got {labels_down.shape}"
+        )
+    x, y, z = shape
+    lab_b = labels_full.reshape(x, f, y, f, z, f).transpose(0, 2, 4, 1, 3, 5).reshape(x * y * z, f**3)
+    inst_b = instances.reshape(x, f, y, f, z, f).transpose(0, 2, 4, 1, 3, 5).reshape(x * y * z, f**3)
+    down = labels_down.reshape(-1).astype(np.int64)
+    out = np.zeros(x * y * z, np.int32)
+    blocks = np.flatnonzero((down != 0) & (down != IGNORE) & (inst_b > 0).any(1))
+    if blocks.size:
+        member = lab_b[blocks] == down[blocks, None]
+        rows, cols = np.nonzero(member)
+        ids = inst_b[blocks][rows, cols].astype(np.int64)
+        span = int(ids.max()) + 1
+        keys, counts = np.unique(rows * span + ids, return_counts=True)
+        row, ident = keys // span, keys % span
+        order = np.lexsort((ident, -counts, row))  # per block: highest count first, then the smallest id
+        row, ident = row[order], ident[order]
+        first = np.ones(row.size, bool)
+        first[1:] = row[1:] != row[:-1]
+        out[blocks[row[first]]] = ident[first]
+    return out.reshape(shape)

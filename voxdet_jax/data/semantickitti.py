@@ -8,6 +8,7 @@ Layout (``shared/spec/semantickitti_format.md`` §1)::
     ROOT/sequences/SS/labels/NNNNNN.label          uint32 per point (semantic = & 0xFFFF, instance = >> 16)
     ROOT/sequences/SS/voxels/NNNNNN.bin|.invalid|.occluded   1 bit per voxel, 262,144 bytes
     ROOT/sequences/SS/voxels/NNNNNN.label          uint16 raw id per voxel, 4,194,304 bytes
+    ROOT/sequences/SS/voxels/NNNNNN.inst           uint16 instance id per voxel, 0 = none (synthetic trees only)
     DEPTH/sequences/SS/NNNNNN.npy                  stereo depth, float32 (H0, W0) metres (DEPTH = ROOT/depth)
 
 ``ROOT`` is the folder holding ``sequences/`` (the official ``dataset/`` folder). Every per-voxel file is C-order
@@ -171,6 +172,47 @@ def write_label(path: str | os.PathLike, raw: np.ndarray) -> Path:
     if raw.size and (int(raw.min()) < 0 or int(raw.max()) > 0xFFFF):
         raise ValueError(f"raw: values must fit uint16, got range [{raw.min()}, {raw.max()}]")
     return atomic_write_bytes(path, np.ascontiguousarray(raw, dtype="<u2").tobytes())
+
+
+MAX_INSTANCE_ID: int = 0xFFFF
+"""Largest instance id a ``.inst`` file holds (uint16)."""
+
+
+def read_instances(path: str | os.PathLike, grid_shape: Sequence[int] = GRID_SHAPE) -> np.ndarray:
+    """Read a voxel instance file ``voxels/NNNNNN.inst`` (issue 21; not part of the SemanticKITTI release).
+
+    Format: uint16 little-endian, one value per voxel in the order of ``.label`` (flat C order of ``(X, Y, Z)``,
+    z fastest), ``0`` = no instance; ids are unique within the frame across classes (an id is one object of one
+    class). Written by :func:`write_instances` (the synthetic benchmark, :func:`voxdet_jax.data.synthetic.save_frame`).
+
+    Returns:
+      int32 ``grid_shape`` (default ``(256, 256, 32)``).
+
+    Raises ``FileNotFoundError`` naming the file when it is missing, ``ValueError`` naming it unless it is exactly
+    ``2 * prod(grid_shape)`` bytes. No torch counterpart (the panoptic benchmarks store per-point instance ids in
+    ``labels/*.label``; voxel-level ids are new here).
+    """
+    shape = _check_shape(grid_shape, "grid_shape")
+    n = int(np.prod(shape))
+    data = _read_exact(path, 2 * n, f"uint16 voxel instance ({shape} grid)")
+    return np.frombuffer(data, "<u2").astype(np.int32).reshape(shape)
+
+
+def write_instances(path: str | os.PathLike, instances: np.ndarray) -> Path:
+    """Write instance ids ``(X, Y, Z)`` (integers in ``0 .. 65535``, 0 = none) as a uint16 ``.inst`` file (atomic).
+
+    ``ValueError`` for another rank, a non-integer dtype or ids that do not fit uint16 (negative or > 65535).
+    """
+    instances = np.asarray(instances)
+    if instances.ndim != 3:
+        raise ValueError(f"instances: expected shape (X, Y, Z), got {instances.shape}")
+    if not np.issubdtype(instances.dtype, np.integer):
+        raise ValueError(f"instances: expected an integer array, got dtype {instances.dtype}")
+    if instances.size and (int(instances.min()) < 0 or int(instances.max()) > MAX_INSTANCE_ID):
+        raise ValueError(
+            f"instances: ids must fit uint16 (0 .. {MAX_INSTANCE_ID}), got range [{instances.min()}, {instances.max()}]"
+        )
+    return atomic_write_bytes(path, np.ascontiguousarray(instances, dtype="<u2").tobytes())
 
 
 MAX_POINT_RANGE: float = 1.0e4
@@ -459,7 +501,7 @@ class SemanticKittiLayout:
         return self.root / "sequences" / sequence_name(seq)
 
     def voxel_path(self, seq: int | str, frame: str | int, ext: str) -> Path:
-        """``sequences/SS/voxels/NNNNNN.<ext>`` with ext in ``bin, label, invalid, occluded``."""
+        """``sequences/SS/voxels/NNNNNN.<ext>`` with ext in ``bin, label, invalid, occluded`` (and ``inst``)."""
         return self.sequence_dir(seq) / "voxels" / f"{frame_name(frame)}.{ext}"
 
     def velodyne_path(self, seq: int | str, frame: str | int) -> Path:
@@ -580,6 +622,10 @@ class SemanticKittiLayout:
         """``voxels/NNNNNN.occluded`` -> uint8 0/1 ``grid_shape``."""
         return read_bitfile(self.voxel_path(seq, frame, "occluded"), self.grid_shape)
 
+    def load_instances(self, seq: int | str, frame: str | int) -> np.ndarray:
+        """``voxels/NNNNNN.inst`` -> int32 instance ids ``grid_shape`` (:func:`read_instances`)."""
+        return read_instances(self.voxel_path(seq, frame, "inst"), self.grid_shape)
+
     def load_target(self, seq: int | str, frame: str | int) -> np.ndarray:
         """Remapped target with invalid -> 255: uint8 ``grid_shape`` (see :func:`make_target`)."""
         return make_target(self.load_raw_label(seq, frame), self.load_invalid(seq, frame), self.labelset,
@@ -620,10 +666,12 @@ class SemanticKittiLayout:
         occupancy: np.ndarray | None = None,
         occluded: np.ndarray | None = None,
         points: np.ndarray | None = None,
+        instances: np.ndarray | None = None,
     ) -> None:
-        """Write any of a frame's files in the official formats (each atomically)."""
+        """Write any of a frame's files in the official formats (each atomically); ``instances`` goes to
+        ``voxels/NNNNNN.inst`` (:func:`write_instances`)."""
         for arr, name in ((raw_label, "raw_label"), (invalid, "invalid"), (occupancy, "occupancy"),
-                          (occluded, "occluded")):  # fmt: skip
+                          (occluded, "occluded"), (instances, "instances")):  # fmt: skip
             if arr is not None and tuple(np.shape(arr)) != self.grid_shape:
                 raise ValueError(f"{name}: expected shape {self.grid_shape}, got {np.shape(arr)}")
         if raw_label is not None:
@@ -636,6 +684,8 @@ class SemanticKittiLayout:
             write_bitfile(self.voxel_path(seq, frame, "occluded"), occluded)
         if points is not None:
             write_points(self.velodyne_path(seq, frame), points)
+        if instances is not None:
+            write_instances(self.voxel_path(seq, frame, "inst"), instances)
 
 
 def frame_name(frame: str | int) -> str:

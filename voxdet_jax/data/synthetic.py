@@ -129,7 +129,10 @@ class SyntheticScene:
       fault_masks: ``{"smear", "isolated"}`` -> ``(X, Y, Z) bool`` voxels whose annotation is wrong (all False
         when ``faults=False``).
       instances: ``(X, Y, Z) int32`` object id per voxel of things (vehicles, people, poles, signs, trunks),
-        0 elsewhere; the truth, for tests and instance-level experiments.
+        0 elsewhere; the truth, for tests and instance-level experiments. One id per placed object, which may
+        span classes: a bicyclist / motorcyclist and its bicycle / motorcycle share one, a traffic sign's pole and
+        plate share one; a tree's id covers its trunk only (the crown is vegetation, without an id). What the
+        ``.inst`` files hold, one class per id, is :func:`frame_instances`.
       scan_positions: ``(P, 3) float64`` sensor positions (velodyne frame of the current scan) used for invalid.
       seed: the seed the scene was generated from.
     """
@@ -1057,12 +1060,39 @@ def nominal_poses(num_scans: int, step: float = 1.0) -> np.ndarray:
     return poses
 
 
+def frame_instances(scene: SyntheticScene, labelset=SEMANTIC_KITTI) -> np.ndarray:
+    """The ground-truth instance ids of a frame as ``voxels/NNNNNN.inst`` stores them: one id per object and class.
+
+    A voxel keeps an id when its annotation (``scene.labels_annotated``, what ``.label`` holds) is a thing class of
+    ``labelset.thing_ids(optional=True)`` (the eight panoptic things plus pole, traffic-sign, trunk), equals the
+    truth (``labels_clean``: a voxel a label fault changed, ``"isolated"``, and the smear of a moving car, which
+    no object owns, get 0) and belongs to an object of :attr:`SyntheticScene.instances`. Each ``(object, class)``
+    pair becomes its own id, so an id is one class: a bicyclist and its bicycle are two instances (bicyclist,
+    bicycle), a traffic sign's plate and pole two (traffic-sign, pole), a tree's trunk one (trunk; its crown is
+    stuff). Ids are ``1 .. N`` in the order of ``(scene object id, class)``; invalid voxels keep theirs (like
+    ``.label``; the target sets them to 255 and the pipeline drops their ids).
+
+    Returns:
+      int32 ``(X, Y, Z)``, 0 = no instance. ``ValueError`` if a frame had more than 65535 instances (uint16).
+    """
+    lab = np.asarray(scene.labels_annotated)
+    keep = (scene.instances > 0) & np.isin(lab, labelset.thing_ids(optional=True)) & (lab == scene.labels_clean)
+    key = scene.instances[keep].astype(np.int64) * 256 + lab[keep]
+    uniq, dense = np.unique(key, return_inverse=True)
+    if uniq.size > 0xFFFF:
+        raise ValueError(f"scene (seed {scene.seed}): {uniq.size} instances do not fit a uint16 .inst file")
+    out = np.zeros(lab.shape, np.int32)
+    out[keep] = dense.reshape(-1) + 1
+    return out
+
+
 def save_frame(layout, seq: str, frame: str, scene: SyntheticScene, faults: bool, *, ground_truth: bool = True) -> None:
     """Write one frame through the official writers (``semantickitti.SemanticKittiLayout.write_frame``):
-    ``voxels/FRAME.{bin,label,invalid,occluded}``, ``velodyne/FRAME.bin``, and with ``faults`` the side file
+    ``voxels/FRAME.{bin,label,invalid,occluded,inst}``, ``velodyne/FRAME.bin``, and with ``faults`` the side file
     ``voxels/FRAME.faults.npz`` (bool ``smear``, ``isolated`` of shape ``(X, Y, Z)``). ``.label`` holds raw ids
-    (learning_map_inv) of ``scene.labels_annotated``. Without ``ground_truth`` only ``voxels/FRAME.bin`` and
-    the velodyne scan are written (what a test sequence of the public dataset holds)."""
+    (learning_map_inv) of ``scene.labels_annotated``, ``.inst`` the instance ids of :func:`frame_instances`
+    (uint16, :func:`voxdet_jax.data.semantickitti.write_instances`). Without ``ground_truth`` only
+    ``voxels/FRAME.bin`` and the velodyne scan are written (what a test sequence of the public dataset holds)."""
     if not ground_truth:
         layout.write_frame(seq, frame, occupancy=scene.occupancy, points=scene.points)
         return
@@ -1074,6 +1104,7 @@ def save_frame(layout, seq: str, frame: str, scene: SyntheticScene, faults: bool
         occupancy=scene.occupancy,
         occluded=scene.occluded,
         points=scene.points,
+        instances=frame_instances(scene),
     )
     if faults:
         path = layout.voxel_path(seq, frame, "faults.npz")
@@ -1095,8 +1126,11 @@ def write_sequences(
 ) -> dict:
     """Write a complete SemanticKITTI-layout tree of synthetic frames, atomically.
 
-    Layout: ``OUT/sequences/SS/{calib.txt, poses.txt, voxels/NNNNNN.{bin,label,invalid,occluded},
-    velodyne/NNNNNN.bin}`` with labelled frames every 5th scan id (000000, 000005, ...); with ``faults``
+    Layout: ``OUT/sequences/SS/{calib.txt, poses.txt, voxels/NNNNNN.{bin,label,invalid,occluded,inst},
+    velodyne/NNNNNN.bin}`` with labelled frames every 5th scan id (000000, 000005, ...). ``.inst`` (not in the
+    SemanticKITTI release) is the frame's ground-truth instance ids, uint16 little-endian per voxel in ``.label``'s
+    order, 0 = none, one id per object and class (:func:`frame_instances`; read with
+    :func:`voxdet_jax.data.semantickitti.read_instances`). With ``faults``
     also ``voxels/NNNNNN.faults.npz`` holding bool arrays ``smear`` and ``isolated`` of shape ``(X, Y, Z)``
     (read them with :func:`load_fault_masks`). ``.label`` is uint16 raw ids (through the inverse learning map)
     of the annotation (truth + faults, invalid not applied, like the real files); ``.bin``/``.invalid``/
