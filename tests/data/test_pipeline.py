@@ -3,12 +3,14 @@ and that the data layer runs without JAX."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from voxdet_jax.data import pipeline as P
 from voxdet_jax.data import semantickitti as sk
-from voxdet_jax.data.lidar import downsample_labels, mirror_y, preprocess_points
+from voxdet_jax.data.lidar import downsample_instances, downsample_labels, mirror_y, preprocess_points
 
 SMALL = (16, 16, 8)
 # metric range of a 16x16x8 grid of 0.2 m voxels starting at the usual origin
@@ -24,6 +26,14 @@ def tiny_scene(index: int) -> dict:
     xyz = lo - 0.5 + rng.random((n, 3)) * (hi - lo + 1.0)  # some outside the range
     pts = np.concatenate([xyz, rng.random((n, 1))], axis=1).astype(np.float32)
     return {"labels": labels, "points": pts}
+
+
+def tiny_scene_with_instances(index: int) -> dict:
+    """:func:`tiny_scene` with instance ids on its class-1 voxels (one id per x half, so flips keep them)."""
+    rec = tiny_scene(index)
+    ids = np.where(np.arange(SMALL[1]) < SMALL[1] // 2, 1, 2 + index)[None, :, None]
+    rec["instances"] = np.where(rec["labels"] == 1, np.broadcast_to(ids, SMALL), 0).astype(np.int32)
+    return rec
 
 
 def small_config(**kw):
@@ -166,6 +176,28 @@ def test_flip_y_mirrors_about_half_the_records_the_same_way_every_run():
     assert all(np.array_equal(b["labels"][0], tiny_scene(i)["labels"]) for i, b in enumerate(unflipped))
 
 
+def test_instances_are_downsampled_and_flipped_with_the_labels_when_asked():
+    src = P.GeneratorSource(tiny_scene_with_instances, 8, name="tiny_inst")
+    small = (8, 8, 4)
+    plain = next(P.InputPipeline(src, small_config(occ_size=small, label_downsample=2, shuffle=False)))
+    assert set(plain) == set(P.BATCH_KEYS)  # not asked: dropped, the batches are unchanged
+    cfg = small_config(occ_size=small, label_downsample=2, shuffle=False, num_epochs=1, batch_size=1, flip_y=True,
+                       with_instances=True)  # fmt: skip
+    flipped = 0
+    for i, b in enumerate(P.InputPipeline(src, cfg)):
+        assert b["instances"].dtype == np.int32 and b["instances"].shape == (1, *small)
+        rec = tiny_scene_with_instances(i)
+        lab, inst = rec["labels"], rec["instances"]
+        if not np.array_equal(b["labels"][0], downsample_labels(lab, 2)):
+            lab, inst = mirror_y(lab, None)[0], mirror_y(inst, None)[0]
+            flipped += 1
+        np.testing.assert_array_equal(b["labels"][0], downsample_labels(lab, 2))
+        np.testing.assert_array_equal(b["instances"][0], downsample_instances(lab, inst, 2))
+    assert 0 < flipped < 8
+    with pytest.raises(ValueError, match=r"record \d+: with_instances needs the ground-truth instance ids"):
+        next(P.InputPipeline(P.GeneratorSource(tiny_scene, 2, name="tiny"), small_config(with_instances=True)))
+
+
 def test_state_of_an_earlier_release_restores():
     """States saved when the config still had the (unused) host-target fields restore; ones that used them fail."""
     src = P.GeneratorSource(tiny_scene, 7, name="tiny")
@@ -276,7 +308,7 @@ def test_nonfinite_points_are_dropped_and_counted_or_refused_naming_the_file(tmp
 def test_synthetic_tree_and_generator_agree(tmp_path):
     """A tree written by the synthetic writer reads back (through the official-format readers) to the same
     targets the in-memory generator yields."""
-    from voxdet_jax.data.synthetic import frame_seed, generate_scene, write_sequences
+    from voxdet_jax.data.synthetic import frame_instances, frame_seed, generate_scene, write_sequences
 
     grid = (64, 64, 16)
     write_sequences(tmp_path / "tree", "08:2", seed=0, progress=False, grid_shape=grid, num_scan_positions=2)
@@ -292,6 +324,19 @@ def test_synthetic_tree_and_generator_agree(tmp_path):
                            num_epochs=1, read_threads=1, prefetch_buffer_size=2)  # fmt: skip
     b = next(P.InputPipeline(src, cfg))
     assert b["point_mask"].all() and b["grid_ind"].max(axis=(0, 1)).tolist() <= [31, 31, 7]
+    # the instance files read back to the generator's instances, through the same pipeline
+    src_inst = P.SemanticKittiSource(tmp_path / "tree", "val", grid_shape=grid, with_instances=True)
+    gen_inst = P.synthetic_source(1, seed=frame_seed(0, "08", 1), grid_shape=grid, num_scan_positions=2,
+                                  with_instances=True)  # fmt: skip
+    np.testing.assert_array_equal(src_inst[1]["instances"], frame_instances(scene))
+    np.testing.assert_array_equal(gen_inst[0]["instances"], frame_instances(scene))
+    assert "instances=True" in repr(src_inst) and "instances" not in repr(src)
+    cfg_inst = P.PipelineConfig(**{**dataclasses.asdict(cfg), "with_instances": True, "batch_size": 1})
+    b = list(P.InputPipeline(src_inst, cfg_inst))[1]
+    np.testing.assert_array_equal(
+        b["instances"][0], np.where(np.isin(scene.labels, (0, 255)), 0, frame_instances(scene))
+    )
+    assert b["instances"].any()
 
 
 def test_kitti360_source(tmp_path):

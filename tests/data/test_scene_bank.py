@@ -67,3 +67,16 @@ def test_concurrent_callers_share_one_generation(generated):
 def test_bad_count():
     with pytest.raises(ValueError, match="count"):
         scene_bank.synthetic_scenes(0, 0, GRID)
+
+
+def test_generator_with_instances_keeps_the_lidar_repr():
+    from voxdet_jax.data.synthetic import frame_instances, generate_scene
+
+    grid = (32, 32, 16)
+    plain = scene_bank.SceneList(7, 1, grid, generator=scene_bank.generate)
+    inst = scene_bank.SceneList(7, 1, grid, generator=scene_bank.generate_with_instances)
+    assert repr(plain) == "synthetic_scenes(seed=7, count=1, grid=(32, 32, 16))"  # what saved states hold
+    assert repr(inst) == "synthetic_scenes(seed=7, count=1, grid=(32, 32, 16), generator=generate_with_instances)"
+    assert set(plain(0)) == {"labels", "points"} and set(inst(0)) == {"labels", "points", "instances"}
+    np.testing.assert_array_equal(inst(0)["labels"], plain(0)["labels"])
+    np.testing.assert_array_equal(inst(0)["instances"], frame_instances(generate_scene(7, grid_shape=grid)))

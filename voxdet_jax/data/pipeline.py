@@ -38,6 +38,13 @@ key               shape / dtype               meaning
 
 plus ``labels`` (and ``labels_full``), ``index``, ``sequence``, ``frame_id`` as above.
 
+With ``config.with_instances`` the batches also hold ``instances`` ``(B, X, Y, Z)`` int32: the ground-truth
+instance ids (0 = none) on the model's label grid, downsampled with the labels
+(:func:`voxdet_jax.data.lidar.downsample_instances`: per block the majority id of the voxels of the block's label;
+0 wherever ``labels`` is 0 or 255) and mirrored with them by ``flip_y``. They come from ``voxels/*.inst``
+(:class:`SemanticKittiSource` with ``with_instances``) or a generator's ``"instances"``
+(:func:`voxdet_jax.data.scene_bank.generate_with_instances`, :func:`synthetic_source` with ``with_instances``).
+
 With ``config.keep_full_labels`` and ``label_downsample = f > 1`` the batches also hold ``labels_full``
 ``(B, fX, fY, fZ)`` uint8: the source labels before downsampling (the dataset's grid, what benchmark scores are
 taken on).
@@ -93,7 +100,7 @@ import numpy as np
 from voxdet_jax.choices import NONFINITE_POINTS, check_choice
 from voxdet_jax.data import camera as _camera
 from voxdet_jax.data import labels as _labels
-from voxdet_jax.data.lidar import downsample_labels, grid_geometry, mirror_y, preprocess_points
+from voxdet_jax.data.lidar import downsample_instances, downsample_labels, grid_geometry, mirror_y, preprocess_points
 from voxdet_jax.data.semantickitti import (
     GRID_SHAPE,
     POINT_CLOUD_RANGE,
@@ -118,6 +125,8 @@ CAMERA_FRAME_KEYS: tuple[str, ...] = ("image", "stereo_depth_raw", "P2", "Tr")
 """The raw camera frame a camera record carries (COMMON interface; :func:`voxdet_jax.data.camera.camera_inputs`)."""
 CAMERA_RECORD_KEYS: tuple[str, ...] = (*CAMERA_FRAME_KEYS, "point_labels")
 """Record fields besides labels / points that sources keep for the camera transform."""
+INSTANCES_KEY: str = "instances"
+"""Record / batch field of the ground-truth instance ids (``PipelineConfig.with_instances``)."""
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -172,6 +181,9 @@ class SemanticKittiSource:
       nonfinite_points: ``"drop"`` (points with a NaN / infinite x, y, z or remission are removed, counted in a
         warning naming the file) or ``"error"`` (such a file raises ``ValueError``);
         :func:`voxdet_jax.data.semantickitti.finite_points`.
+      with_instances: also read the ground-truth instance ids ``voxels/*.inst`` (int32 ``instances``,
+        :func:`voxdet_jax.data.semantickitti.read_instances`; synthetic trees have them, the SemanticKITTI
+        release does not). Needs ``with_labels``.
 
     The files of every frame are checked by stat when the source is built
     (:meth:`~voxdet_jax.data.semantickitti.SemanticKittiLayout.check_frames`): a missing or wrong-size one raises
@@ -192,13 +204,19 @@ class SemanticKittiSource:
         with_points: bool = True,
         with_labels: bool = True,
         nonfinite_points: str = "drop",
+        with_instances: bool = False,
     ) -> None:
         check_choice("nonfinite_points", nonfinite_points, NONFINITE_POINTS)
+        if with_instances and not with_labels:
+            raise ValueError("with_instances: needs with_labels=True (the ids belong to the ground truth)")
         self.layout = SemanticKittiLayout(root, grid_shape=grid_shape, labelset=labelset)
         self.nonfinite_points = nonfinite_points
+        self.with_instances = bool(with_instances)
         _init_frames(self, root, split, cache_dir, with_points, with_labels)
         # every frame's files by stat now, so a missing or truncated one fails here, before a run writes anything
         self.layout.check_frames(self.frames, labels=with_labels and self.cache is None, points=with_points)
+        if self.with_instances:
+            _check_instance_files(self.layout, self.frames)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -206,7 +224,8 @@ class SemanticKittiSource:
     def __repr__(self) -> str:
         return (
             f"SemanticKittiSource(root={str(self.layout.root)!r}, split={self.split!r}, frames={len(self)}, "
-            f"grid_shape={self.layout.grid_shape}, cache={self.cache is not None})"
+            f"grid_shape={self.layout.grid_shape}, cache={self.cache is not None}"
+            + (", instances=True)" if self.with_instances else ")")
         )
 
     def __getitem__(self, index: int) -> dict:
@@ -221,7 +240,29 @@ class SemanticKittiSource:
         else:
             labels = self.layout.load_target(seq, frame)
         scan = self.layout.load_points(seq, frame, self.nonfinite_points) if points else None
-        return _record(labels, scan, index=int(index), sequence=int(seq), frame_id=int(frame))
+        rec = _record(labels, scan, index=int(index), sequence=int(seq), frame_id=int(frame))
+        if getattr(self, "with_instances", False):
+            rec[INSTANCES_KEY] = self.layout.load_instances(seq, frame)
+        return rec
+
+
+def _check_instance_files(layout: SemanticKittiLayout, frames) -> None:
+    """Every frame's ``voxels/NNNNNN.inst`` by stat: ``FileNotFoundError`` / ``ValueError`` naming the first
+    missing or wrong-size one."""
+    expected = 2 * int(np.prod(layout.grid_shape))
+    for seq, frame in frames:
+        path = layout.voxel_path(seq, frame, "inst")
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"instance file {str(path)!r} not found: instance ids (with_instances, train.voxnt_target="
+                "'instance') need voxels/*.inst next to every .label (voxdet-jax synth writes them; the "
+                "SemanticKITTI release has none)"
+            )
+        if path.stat().st_size != expected:
+            raise ValueError(
+                f"instance file {str(path)!r} has {path.stat().st_size} bytes, expected {expected} (uint16 per "
+                f"voxel of a {'x'.join(map(str, layout.grid_shape))} grid): truncated or another grid"
+            )
 
 
 class Kitti360Source(SemanticKittiSource):
@@ -434,7 +475,8 @@ class GeneratorSource:
       fn: picklable callable (module-level function or ``functools.partial``) returning a dict with
         ``labels`` (X, Y, Z) uint8 and ``points`` (N, 4) float32, or an object with those attributes; a camera
         generator adds the raw frame (:data:`CAMERA_RECORD_KEYS`: ``image``, ``stereo_depth_raw``, ``P2``, ``Tr``,
-        optionally ``point_labels``), which the records keep.
+        optionally ``point_labels``), which the records keep, and so are a dict's ``"instances"`` ((X, Y, Z)
+        integer ids, for ``PipelineConfig.with_instances``).
       num_records: dataset length.
       name: used in ``repr`` (grain checks the repr when restoring a state), default ``repr(fn)``.
     """
@@ -460,19 +502,31 @@ class GeneratorSource:
         if labels is None:
             raise ValueError(f"{self!r}: record {index} has no 'labels'")
         camera = {k: get(k) for k in CAMERA_RECORD_KEYS}
+        if isinstance(out, dict) and out.get(INSTANCES_KEY) is not None:
+            camera[INSTANCES_KEY] = out[INSTANCES_KEY]
         return _record(labels, get("points"), index=index, sequence=-1, frame_id=index, camera=camera)
 
 
-def _synthetic_record(index: int, *, seed: int, kwargs: tuple) -> dict:
-    from voxdet_jax.data.synthetic import generate_scene
+def _synthetic_record(index: int, *, seed: int, kwargs: tuple, instances: bool = False) -> dict:
+    from voxdet_jax.data.synthetic import frame_instances, generate_scene
 
     scene = generate_scene(seed + index, **dict(kwargs))
-    return {"labels": scene.labels, "points": scene.points}
+    rec = {"labels": scene.labels, "points": scene.points}
+    if instances:
+        rec[INSTANCES_KEY] = frame_instances(scene)
+    return rec
 
 
-def synthetic_source(num_records: int, *, seed: int = 0, **generate_kwargs: Any) -> GeneratorSource:
-    """:class:`GeneratorSource` of ``voxdet_jax.data.synthetic.generate_scene(seed + index, **generate_kwargs)``."""
+def synthetic_source(
+    num_records: int, *, seed: int = 0, with_instances: bool = False, **generate_kwargs: Any
+) -> GeneratorSource:
+    """:class:`GeneratorSource` of ``voxdet_jax.data.synthetic.generate_scene(seed + index, **generate_kwargs)``;
+    ``with_instances`` adds the scene's ``instances`` (:func:`voxdet_jax.data.synthetic.frame_instances`, what
+    ``voxels/*.inst`` holds)."""
     kw = tuple(sorted(generate_kwargs.items()))
+    if with_instances:
+        fn = functools.partial(_synthetic_record, seed=int(seed), kwargs=kw, instances=True)
+        return GeneratorSource(fn, num_records, name=f"synthetic(seed={seed}, {dict(kw)}, instances=True)")
     fn = functools.partial(_synthetic_record, seed=int(seed), kwargs=kw)
     return GeneratorSource(fn, num_records, name=f"synthetic(seed={seed}, {dict(kw)})")
 
@@ -514,6 +568,9 @@ class PipelineConfig:
         per-record rng.
       depth_targets: (camera) add the LiDAR-projected ``gt_depths`` / ``gt_semantics`` of the depth pretraining
         (records need ``points``; ``point_labels`` for the semantics, else they are all 255).
+      with_instances: add ``instances`` (int32 ``(B, X, Y, Z)``, the ground-truth instance ids on the label grid;
+        module docstring); every record must carry them (``ValueError`` naming the record otherwise). Off by
+        default: records' ids are dropped and the batches are unchanged.
     """
 
     batch_size: int = 1
@@ -536,6 +593,7 @@ class PipelineConfig:
     camera_input_size: tuple[int, int] | None = None
     color_jitter: bool = False
     depth_targets: bool = False
+    with_instances: bool = False
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -571,6 +629,7 @@ class _PrepareLabels(grain.transforms.Map):
             if not np.issubdtype(labels.dtype, np.integer) or labels.min() < 0 or labels.max() > 255:
                 raise ValueError(f"record {int(el['index'])}: labels must be integers in 0..255, got {labels.dtype}")
             labels = labels.astype(np.uint8)
+        full = labels
         if cfg.label_downsample > 1:
             if cfg.keep_full_labels:
                 el["labels_full"] = labels
@@ -581,6 +640,18 @@ class _PrepareLabels(grain.transforms.Map):
                 f"{cfg.label_downsample}, expected occ_size {tuple(cfg.occ_size)}"
             )
         el["labels"] = labels
+        instances = el.pop(INSTANCES_KEY, None)
+        if cfg.with_instances:
+            if instances is None:
+                raise ValueError(
+                    f"record {int(el['index'])}: with_instances needs the ground-truth instance ids, and this record "
+                    "has none (a SemanticKITTI-layout tree needs voxels/*.inst files, which voxdet-jax synth writes; "
+                    "a generator must return 'instances')"
+                )
+            try:
+                el[INSTANCES_KEY] = downsample_instances(full, instances, cfg.label_downsample, labels)
+            except ValueError as err:
+                raise ValueError(f"record {int(el['index'])}: {err}") from None
         return el
 
 
@@ -595,6 +666,8 @@ class _RandomFlipY(grain.transforms.RandomMap):
             return element
         el = dict(element)
         el["labels"], el["points"] = mirror_y(el["labels"], el.get("points"), self.config.point_cloud_range)
+        if el.get(INSTANCES_KEY) is not None:
+            el[INSTANCES_KEY] = mirror_y(el[INSTANCES_KEY], None)[0]
         return el
 
 
@@ -803,6 +876,7 @@ _ADDED_FIELDS = {
     "camera_input_size": None,
     "color_jitter": False,
     "depth_targets": False,
+    "with_instances": False,
 }
 
 

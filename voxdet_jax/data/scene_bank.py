@@ -6,8 +6,9 @@ generate a scene twice). :class:`SceneList` (``index -> {"labels", "points", ...
 :class:`voxdet_jax.data.pipeline.GeneratorSource`) holds the generated arrays: grain workers receive them
 pickled and never generate. Imports no JAX (the spawned generators stay light).
 
-Generators: :func:`generate` (LiDAR: ``(labels, points)``) and :func:`generate_camera` (the camera benchmark: a
-dict with the LiDAR fields, the per-point labels and the raw camera frame of
+Generators: :func:`generate` (LiDAR: ``(labels, points)``), :func:`generate_with_instances` (the same plus the
+ground-truth ``instances``, for the instance-aware VoxNT target) and :func:`generate_camera` (the camera benchmark:
+a dict with the LiDAR fields, the per-point labels and the raw camera frame of
 :func:`voxdet_jax.data.synthetic_camera.render_camera`).
 """
 
@@ -33,6 +34,17 @@ def generate(seed: int, grid: tuple[int, int, int]) -> Scene:
 
     s = generate_scene(seed, grid_shape=grid)
     return s.labels, s.points
+
+
+def generate_with_instances(seed: int, grid: tuple[int, int, int]) -> dict:
+    """:func:`generate`'s scene with its ground-truth instance ids: ``{"labels": (X, Y, Z) uint8, "points": (N, 4)
+    float32, "instances": (X, Y, Z) int32}``, the ids of :func:`voxdet_jax.data.synthetic.frame_instances` (what
+    ``write_sequences`` stores in ``voxels/*.inst`` for the same scene seed). A generator of its own, so that
+    :func:`generate`'s scenes, their repr and saved iterator states stay as they were."""
+    from voxdet_jax.data.synthetic import frame_instances, generate_scene
+
+    s = generate_scene(seed, grid_shape=grid)
+    return {"labels": s.labels, "points": s.points, "instances": frame_instances(s)}
 
 
 def generate_camera(seed: int, grid: tuple[int, int, int], image_size: tuple[int, int] = (1241, 376)) -> dict:
