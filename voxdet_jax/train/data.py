@@ -8,7 +8,9 @@ each) and kept in memory, so epochs and grain workers do not regenerate them. Wo
 :mod:`voxdet_jax.data` (no JAX); this module is the device-facing glue. Labels are downsampled to the model's
 label grid with the LMSCNet rule when ``data.label_downsample > 1``; the validation batches then also hold the
 labels at the dataset's grid (``labels_full``), where scores are taken. GT refinement and VoxNT targets are
-computed on device by the train step.
+computed on device by the train step. With ``train.voxnt_target = "instance"`` the training batches also hold the
+ground-truth ``instances`` (:func:`wants_instances`): from ``voxels/*.inst`` under ``data.root`` (a tree written by
+``voxdet-jax synth``), or from :func:`voxdet_jax.data.scene_bank.generate_with_instances` for the built-in scenes.
 """
 
 from __future__ import annotations
@@ -59,6 +61,21 @@ def _coarse_ratio(cfg) -> int:
     return ratios.pop()
 
 
+def wants_instances(cfg, *, train: bool) -> bool:
+    """Whether the ``train`` (or validation) stream of ``cfg`` carries ground-truth ``instances``: the training
+    stream of a run with the instance-aware VoxNT target (``train.voxnt_target = "instance"``). ``ValueError`` for a
+    model or dataset that cannot deliver them (camera models, KITTI-360)."""
+    if not train or cfg.train.voxnt_target != "instance":
+        return False
+    if is_camera(cfg) or cfg.data.dataset != "semantickitti":
+        raise ValueError(
+            "train.voxnt_target='instance' needs ground-truth instance ids, which only the LiDAR pipeline on "
+            "SemanticKITTI-layout data delivers (the built-in synthetic scenes, or a tree with voxels/*.inst files "
+            f"from voxdet-jax synth); this run has a {type(cfg.model).__name__} on data.dataset={cfg.data.dataset!r}"
+        )
+    return True
+
+
 def pipeline_config(cfg, *, train: bool) -> pl.PipelineConfig:
     """The :class:`~voxdet_jax.data.pipeline.PipelineConfig` for the train or validation stream (validation keeps
     the labels at the dataset's grid too, ``labels_full``, when the model's grid is downsampled)."""
@@ -83,6 +100,7 @@ def pipeline_config(cfg, *, train: bool) -> pl.PipelineConfig:
         camera_input_size=tuple(cfg.model.input_size) if is_camera(cfg) else None,
         color_jitter=cfg.data.color_jitter and train and is_camera(cfg),
         depth_targets=is_depth_pretrain(cfg),
+        with_instances=wants_instances(cfg, train=train),
     )
 
 
@@ -109,6 +127,8 @@ def _source(cfg, *, train: bool, with_labels: bool = True):
         seed = cfg.data.seed + (0 if train else VAL_SEED_OFFSET)
         count = cfg.data.num_train_scenes if train else cfg.data.num_val_scenes
         generator = scene_bank.generate_camera if is_camera(cfg) else scene_bank.generate
+        if wants_instances(cfg, train=train):
+            generator = scene_bank.generate_with_instances
         fn = SceneList(seed, count, grid, "train" if train else "val", generator=generator)
         return pl.GeneratorSource(fn, count, name=repr(fn))
     split = _split(cfg.data.train_split if train else cfg.data.val_split)
@@ -121,7 +141,7 @@ def _source(cfg, *, train: bool, with_labels: bool = True):
         return pl.Kitti360Source(d.root, split, label_root=d.label_root, with_points=True, **common)
     if is_camera(cfg):
         return pl.SemanticKittiCameraSource(d.root, split, **camera, **common)
-    return pl.SemanticKittiSource(d.root, split, **common)
+    return pl.SemanticKittiSource(d.root, split, with_instances=wants_instances(cfg, train=train), **common)
 
 
 class TrainData:

@@ -76,6 +76,7 @@ def step_config(cfg: ExperimentConfig) -> StepConfig:
         gt_refine=cfg.train.gt_refine,
         task="depth_pretrain" if pretrain else "occupancy",
         model_config=cfg.model if pretrain else None,
+        voxnt_target=cfg.train.voxnt_target,
     )
 
 

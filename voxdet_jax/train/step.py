@@ -17,7 +17,9 @@ optionally ``labels_full (B, fX, fY, fZ) uint8``: the dataset's labels before th
 The depth pretraining (``StepConfig.task = "depth_pretrain"``, :mod:`voxdet_jax.models.cgformer_seg_depth`) takes
 camera batches with ``gt_depths (B, H, W) float32`` and ``gt_semantics (B, H, W) uint8`` instead of ``labels``
 (:data:`DEPTH_PRETRAIN_BATCH_KEYS`): its loss is the KLD depth loss plus the 2-D segmentation loss, its
-``eval_step`` matrix the segmentation's on the LiDAR pixels.
+``eval_step`` matrix the segmentation's on the LiDAR pixels. With ``StepConfig.voxnt_target = "instance"`` a
+training batch also holds ``instances (B, X, Y, Z) int32`` (the ground-truth instance ids on the label grid,
+sharded like ``labels``), from which the regression targets are taken (:func:`regression_run_lengths`).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from voxdet_jax import losses, metrics
+from voxdet_jax.choices import VOXNT_TARGETS, check_choice
 from voxdet_jax.models import cgformer_seg_depth
 from voxdet_jax.models.voxdet_camera import CAMERA_PARAM_NAMES
 from voxdet_jax.ops import voxnt
@@ -43,7 +46,8 @@ LIDAR_BATCH_KEYS = ("points", "grid_ind", "point_mask", "labels")
 CAMERA_BATCH_KEYS = ("img", *CAMERA_PARAM_NAMES, "stereo_depth", "labels")
 DEPTH_PRETRAIN_BATCH_KEYS = cgformer_seg_depth.BATCH_KEYS
 BATCH_KEYS = LIDAR_BATCH_KEYS  # the keys of a LiDAR batch (earlier releases' name)
-OPTIONAL_BATCH_KEYS = ("labels_full",)
+INSTANCES_KEY = "instances"
+OPTIONAL_BATCH_KEYS = ("labels_full", INSTANCES_KEY)
 TASKS = ("occupancy", "depth_pretrain")
 
 
@@ -61,7 +65,9 @@ class StepConfig:
 
     ``task``: ``"occupancy"`` (the detectors: VoxDet losses, voxel confusion matrix) or ``"depth_pretrain"``
     (:mod:`voxdet_jax.models.cgformer_seg_depth`, whose loss reads ``model_config``, the run's frozen
-    :class:`~voxdet_jax.configs.model.DepthPretrainConfig`).
+    :class:`~voxdet_jax.configs.model.DepthPretrainConfig`). ``voxnt_target``: one of
+    :data:`voxdet_jax.choices.VOXNT_TARGETS`, where the regression targets come from
+    (:func:`regression_run_lengths`); ``"instance"`` makes ``instances`` a required key of the training batch.
     """
 
     num_classes: int
@@ -71,10 +77,14 @@ class StepConfig:
     gt_refine: bool = True
     task: str = "occupancy"
     model_config: object = None
+    voxnt_target: str = "released"
 
     def __post_init__(self):
         if self.task not in TASKS:
             raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
+        check_choice("voxnt_target", self.voxnt_target, VOXNT_TARGETS)
+        if self.voxnt_target == "instance" and self.task != "occupancy":
+            raise ValueError(f"voxnt_target: 'instance' is a target of the occupancy task, not of {self.task!r}")
 
 
 def make_mesh(data: int = -1, spatial: int = 1, devices=None) -> Mesh:
@@ -94,7 +104,7 @@ def batch_shardings(mesh: Mesh, keys: tuple[str, ...] = BATCH_KEYS) -> dict[str,
     """Shardings of the batch entries ``keys``: batch over ``data``; label X (both grids) over ``spatial``."""
     per_sample = NamedSharding(mesh, P("data"))
     known = {k: per_sample for k in (*LIDAR_BATCH_KEYS, *CAMERA_BATCH_KEYS, *DEPTH_PRETRAIN_BATCH_KEYS)}
-    known["labels"] = known["labels_full"] = NamedSharding(mesh, P("data", "spatial"))
+    known["labels"] = known["labels_full"] = known[INSTANCES_KEY] = NamedSharding(mesh, P("data", "spatial"))
     unknown = sorted(set(keys) - set(known))
     if unknown:
         raise ValueError(f"batch: unknown keys {unknown}; expected {sorted(known)}")
@@ -105,10 +115,32 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 
 
-def _targets(labels: jax.Array, gt_refine: bool) -> tuple[jax.Array, jax.Array]:
-    """(refined target, official-normalised VoxNT offsets of the unrefined labels), as the released code."""
+def regression_run_lengths(labels: jax.Array, instances: jax.Array | None, voxnt_target: str) -> jax.Array:
+    """The run lengths the regression targets are normalised from: ``"released"``:
+    :func:`voxdet_jax.ops.voxnt.run_lengths` of the (unrefined) labels, as the released code; ``"instance"``:
+    :func:`voxdet_jax.ops.voxnt.instance_run_lengths` of the labels and the batch's ``instances`` (a run also ends
+    where the instance id changes, so touching same-class objects get their own targets). ``(B, X, Y, Z, 6)``
+    int32 either way."""
+    check_choice("voxnt_target", voxnt_target, VOXNT_TARGETS)
+    if voxnt_target == "released":
+        return voxnt.run_lengths(labels)
+    if instances is None:
+        raise ValueError(
+            "batch: voxnt_target='instance' needs the ground-truth 'instances' (B, X, Y, Z) int32 in the batch "
+            "(the pipeline's with_instances, voxdet_jax.train.data.wants_instances)"
+        )
+    return voxnt.instance_run_lengths(labels, instances)
+
+
+def _targets(
+    labels: jax.Array, gt_refine: bool, instances: jax.Array | None = None, voxnt_target: str = "released"
+) -> tuple[jax.Array, jax.Array]:
+    """(refined target, official-normalised VoxNT offsets of the unrefined labels), as the released code; with
+    ``voxnt_target="instance"`` the offsets come from the instance-aware run lengths. The GT refinement always
+    uses the released run lengths (its car filter is defined on class runs: the released rule, unchanged)."""
     rl = voxnt.run_lengths(labels)
-    offsets = voxnt.official_offsets(rl)
+    reg = rl if voxnt_target == "released" else regression_run_lengths(labels, instances, voxnt_target)
+    offsets = voxnt.official_offsets(reg)
     target = voxnt.refine_labels_official(labels, rl) if gt_refine else labels
     return target.astype(jnp.int32), offsets
 
@@ -126,7 +158,7 @@ def _loss(cfg: StepConfig, model, batch, step: jax.Array, logits_sharding: Named
         outputs = cgformer_seg_depth.forward(model, batch)
         outputs = {k: v.astype(jnp.float32) for k, v in outputs.items()}
         return cgformer_seg_depth.loss(outputs, batch, cfg.model_config)
-    target, gt_offsets = _targets(batch["labels"], cfg.gt_refine)
+    target, gt_offsets = _targets(batch["labels"], cfg.gt_refine, batch.get(INSTANCES_KEY), cfg.voxnt_target)
     outputs = _forward(model, batch, jax.random.fold_in(jax.random.key(0), step))
     if logits_sharding is not None:
         outputs = dict(outputs)
@@ -191,7 +223,14 @@ def jit_loss_and_grads(
     def fn(state, batch):
         return loss_and_grads(defs, cfg, state, batch)
 
-    return jax.jit(fn, in_shardings=(s_sh, batch_shardings(mesh, keys)))
+    return jax.jit(fn, in_shardings=(s_sh, batch_shardings(mesh, _train_keys(cfg, keys))))
+
+
+def _train_keys(cfg: StepConfig, keys: tuple[str, ...]) -> tuple[str, ...]:
+    """The training batch's keys: ``keys`` plus ``instances`` when the regression targets need them."""
+    if cfg.voxnt_target == "instance" and INSTANCES_KEY not in keys:
+        return (*keys, INSTANCES_KEY)
+    return tuple(keys)
 
 
 def upsample_prediction(pred: jax.Array, shape: tuple[int, ...]) -> jax.Array:
@@ -254,7 +293,7 @@ def jit_train_step(
     """``jax.jit(train_step)`` with explicit shardings over ``mesh`` (state replicated, batch data-parallel);
     ``keys``: the batch's (:data:`LIDAR_BATCH_KEYS` or :data:`CAMERA_BATCH_KEYS`)."""
     s_sh = state_shardings(state, mesh)
-    b_sh = batch_shardings(mesh, keys)
+    b_sh = batch_shardings(mesh, _train_keys(cfg, keys))
     logits_sh = NamedSharding(mesh, P("data", "spatial")) if mesh.shape["spatial"] > 1 else None
 
     def step(state, batch):
