@@ -9,24 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_run import TINY
 
 from voxdet_jax.configs import apply_overrides, get_experiment
 from voxdet_jax.ops import voxnt
 from voxdet_jax.train import data as data_lib
 from voxdet_jax.train import step as step_lib
-
-TINY = [
-    "model.label_shape=(32,32,16)",
-    "data.label_downsample=2",
-    "model.point_cloud_range=(0,-6.4,-2,12.8,6.4,4.4)",
-    "model.channels=8",
-    "model.num_groups=2",
-    "model.head_channels=8",
-    "model.num_inst_layer=1",
-    "data.num_train_scenes=2",
-    "data.num_val_scenes=1",
-    "data.max_points=512",
-]
 
 
 def touching_cars(b: int = 1, shape=(32, 32, 16)) -> tuple[np.ndarray, np.ndarray]:
