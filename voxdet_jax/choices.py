@@ -16,6 +16,7 @@ __all__ = [
     "LABEL_DOWNSAMPLES",
     "LOSS_WEIGHT_PRESETS",
     "NONFINITE_POINTS",
+    "PARKING",
     "SAMPLERS",
     "SVE_MODES",
     "VOXNT_TARGETS",
@@ -41,6 +42,8 @@ LABEL_DOWNSAMPLES = (1, 2, 4)
 # what to do with a point of a velodyne file whose x, y, z or remission is NaN or infinite: drop it (counted, with
 # a warning naming the file) or refuse the file
 NONFINITE_POINTS = ("drop", "error")
+# how the synthetic street parks its vehicles (data.synthetic_parking): spaced apart, or cars bumper to bumper in rows
+PARKING = ("spaced", "rows")
 # the datasets a training run reads (data.dataset): class table, layout and evaluation
 DATASETS = ("semantickitti", "kitti360")
 # the train step's VoxNT regression targets (train.voxnt_target): the released run lengths (a run ends where the

@@ -304,3 +304,25 @@ def test_cli_synth(tmp_path, capsys):
     assert len(lay.load_points("08", 0)) > 10_000
     assert main(["synth", "--out", str(out), "--sequences", "bad"]) == 2
     assert "sequences" in capsys.readouterr().err
+
+
+def test_parking_rows_make_touching_cars_and_leave_the_default_alone():
+    from voxdet_jax.data.synthetic import frame_instances, generate_scene
+
+    spaced = generate_scene(2, grid_shape=(128, 128, 32))
+    rows = generate_scene(2, grid_shape=(128, 128, 32), parking="rows")
+    assert np.array_equal(spaced.labels, generate_scene(2, grid_shape=(128, 128, 32), parking="spaced").labels)
+
+    def touching_car_pairs(scene):
+        ids, lab = frame_instances(scene), scene.labels_clean
+        pairs = set()
+        for ax in (0, 1):
+            a, car = np.moveaxis(ids, ax, 0), np.moveaxis(lab == 1, ax, 0)
+            m = car[:-1] & car[1:] & (a[:-1] != a[1:]) & (a[:-1] > 0) & (a[1:] > 0)
+            pairs |= set(zip(a[:-1][m].tolist(), a[1:][m].tolist()))
+        return pairs
+
+    assert len(touching_car_pairs(rows)) >= 2  # bumper to bumper: neighbours share voxel faces
+    assert not touching_car_pairs(spaced)
+    with pytest.raises(ValueError, match="parking"):
+        generate_scene(2, grid_shape=(128, 128, 32), parking="dense")

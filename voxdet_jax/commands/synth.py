@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from voxdet_jax.choices import PARKING
+
 NAME = "synth"
 HELP = (
     "write a synthetic street-scene benchmark in the SemanticKITTI layout (voxels, velodyne, calib, poses; "
@@ -25,6 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "depth/sequences/SS/NNNNNN.npy and per-point labels sequences/SS/labels/NNNNNN.label")  # fmt: skip
     p.add_argument("--image-size", default=None, metavar="WxH",
                    help="camera image size with --camera (default 1241x376, KITTI 00-02; 1226x370 as 04 onwards)")  # fmt: skip
+    p.add_argument("--parking", choices=PARKING, default="spaced",
+                   help="how parked vehicles stand: spaced (default, the benchmark's) or rows (cars bumper to bumper, "
+                        "touching same-class objects for instance studies)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -51,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         info = write_sequences(args.out, args.sequences, seed=args.seed, faults=args.faults,
                                progress=not args.no_progress, overwrite=args.overwrite, camera=args.camera,
-                               image_size=image_size)  # fmt: skip
+                               image_size=image_size, parking=args.parking)  # fmt: skip
     except ValueError as err:
         raise ValueError(f"--{err}" if str(err).startswith("sequences:") else str(err)) from None
     print(json.dumps(info))

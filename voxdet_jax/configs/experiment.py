@@ -24,6 +24,7 @@ from voxdet_jax.choices import (
     LABEL_DOWNSAMPLES,
     LOSS_WEIGHT_PRESETS,
     NONFINITE_POINTS,
+    PARKING,
     VOXNT_TARGETS,
 )
 from voxdet_jax.configs._fields import check, from_fields
@@ -62,6 +63,9 @@ class DataConfig:
         the raw voxel files).
       color_jitter: camera models: the released training ``ColorJitter(0.4, 0.4, 0.4)`` (spec §2.1, §7); never
         applied to validation or prediction.
+      synthetic_parking: the built-in synthetic scenes' ``parking`` (:data:`voxdet_jax.choices.PARKING`:
+        ``"spaced"``, the benchmark's, or ``"rows"``, cars bumper to bumper for the instance studies,
+        :func:`voxdet_jax.data.synthetic.generate_scene`); not read with ``root``.
     """
 
     root: str | None = None
@@ -80,6 +84,7 @@ class DataConfig:
     stereo_depth_root: str | None = None
     label_root: str | None = None
     color_jitter: bool = True
+    synthetic_parking: str = "spaced"
 
     def __post_init__(self):
         check(self.label_downsample in LABEL_DOWNSAMPLES, "data.label_downsample", "1, 2 or 4", self.label_downsample)
@@ -88,6 +93,12 @@ class DataConfig:
         check(self.num_train_scenes > 0, "data.num_train_scenes", "> 0", self.num_train_scenes)
         check(self.num_val_scenes > 0, "data.num_val_scenes", "> 0", self.num_val_scenes)
         check(self.worker_count >= 0, "data.worker_count", ">= 0", self.worker_count)
+        check(
+            self.synthetic_parking in PARKING,
+            "data.synthetic_parking",
+            f"one of {PARKING}",
+            self.synthetic_parking,
+        )
         check(
             self.nonfinite_points in NONFINITE_POINTS,
             "data.nonfinite_points",

@@ -28,26 +28,29 @@ Scene = tuple[np.ndarray, np.ndarray] | dict[str, np.ndarray]
 """``(labels (X, Y, Z) uint8, points (N, 4) float32)``, or a dict of named arrays (``"labels"`` among them)."""
 
 
-def generate(seed: int, grid: tuple[int, int, int]) -> Scene:
-    """One scene of :func:`voxdet_jax.data.synthetic.generate_scene` on a ``grid`` of 0.2 m voxels."""
+def generate(seed: int, grid: tuple[int, int, int], parking: str = "spaced") -> Scene:
+    """One scene of :func:`voxdet_jax.data.synthetic.generate_scene` on a ``grid`` of 0.2 m voxels (``parking``: its
+    option of that name)."""
     from voxdet_jax.data.synthetic import generate_scene
 
-    s = generate_scene(seed, grid_shape=grid)
+    s = generate_scene(seed, grid_shape=grid, parking=parking)
     return s.labels, s.points
 
 
-def generate_with_instances(seed: int, grid: tuple[int, int, int]) -> dict:
+def generate_with_instances(seed: int, grid: tuple[int, int, int], parking: str = "spaced") -> dict:
     """:func:`generate`'s scene with its ground-truth instance ids: ``{"labels": (X, Y, Z) uint8, "points": (N, 4)
     float32, "instances": (X, Y, Z) int32}``, the ids of :func:`voxdet_jax.data.synthetic.frame_instances` (what
     ``write_sequences`` stores in ``voxels/*.inst`` for the same scene seed). A generator of its own, so that
     :func:`generate`'s scenes, their repr and saved iterator states stay as they were."""
     from voxdet_jax.data.synthetic import frame_instances, generate_scene
 
-    s = generate_scene(seed, grid_shape=grid)
+    s = generate_scene(seed, grid_shape=grid, parking=parking)
     return {"labels": s.labels, "points": s.points, "instances": frame_instances(s)}
 
 
-def generate_camera(seed: int, grid: tuple[int, int, int], image_size: tuple[int, int] = (1241, 376)) -> dict:
+def generate_camera(
+    seed: int, grid: tuple[int, int, int], image_size: tuple[int, int] = (1241, 376), parking: str = "spaced"
+) -> dict:
     """One scene of the synthetic camera benchmark: :func:`generate`'s scene and the frame's camera.
 
     Returns ``{"labels": (X, Y, Z) uint8, "points": (N, 4) float32, "point_labels": (N,) uint8 learning ids,
@@ -59,7 +62,7 @@ def generate_camera(seed: int, grid: tuple[int, int, int], image_size: tuple[int
     from voxdet_jax.data.synthetic import generate_scene
     from voxdet_jax.data.synthetic_camera import camera_rng, render_camera
 
-    s = generate_scene(seed, grid_shape=grid)
+    s = generate_scene(seed, grid_shape=grid, parking=parking)
     frame = render_camera(s, image_size=image_size, rng=camera_rng(s.seed))
     return {"labels": s.labels, "points": s.points, "point_labels": s.point_labels,
             **{k: frame[k] for k in ("image", "stereo_depth_raw", "P2", "Tr")}}  # fmt: skip

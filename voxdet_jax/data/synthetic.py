@@ -50,6 +50,8 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from voxdet_jax.choices import PARKING as PARKING_MODES
+from voxdet_jax.choices import check_choice
 from voxdet_jax.data.labels import IGNORE, SEMANTIC_KITTI, learning_to_raw
 
 VOXEL_SIZE: float = 0.2
@@ -162,9 +164,10 @@ class SyntheticScene:
 class _Builder:
     """Mutable state while composing one scene: label volume, instance ids, footprint map, road frame."""
 
-    def __init__(self, rng: np.random.Generator, shape: tuple[int, int, int]):
+    def __init__(self, rng: np.random.Generator, shape: tuple[int, int, int], parking: str = "spaced"):
         self.rng = rng
         self.shape = shape
+        self.parking = parking
         X, Y, Z = shape
         self.origin = np.array([0.0, -Y * VOXEL_SIZE / 2, -SENSOR_Z_INDEX * VOXEL_SIZE])
         self.labels = np.zeros(shape, np.uint8)
@@ -520,10 +523,13 @@ class _Builder:
         self.fill(ii, jj, kc - kh, kc + kh, TRAFFIC_SIGN, inst, only_empty=False)
 
     # --- things -------------------------------------------------------------------------------------------
-    def vehicle(self, x, y, yaw, kind, check=True):
-        """Place one vehicle (``kind`` a class id); returns the instance id or 0 when blocked."""
+    def vehicle(self, x, y, yaw, kind, check=True, *, margin=0.35, dims=None):
+        """Place one vehicle (``kind`` a class id); returns the instance id or 0 when blocked. ``margin``: the free
+        space (m) it needs around its footprint; ``dims``: ``(L, W, H)`` instead of drawing them."""
         rng = self.rng
-        if kind == CAR:
+        if dims is not None:
+            L, W, H = dims
+        elif kind == CAR:
             L, W, H = rng.uniform(3.9, 4.9), rng.uniform(1.7, 1.95), rng.uniform(1.4, 1.65)
         elif kind == TRUCK:
             L, W, H = rng.uniform(6.0, 9.0), rng.uniform(2.3, 2.55), rng.uniform(2.8, 3.6)
@@ -533,7 +539,7 @@ class _Builder:
             L, W, H = rng.uniform(1.9, 2.2), rng.uniform(0.6, 0.85), rng.uniform(1.1, 1.3)
         else:  # bicycle
             L, W, H = rng.uniform(1.6, 1.8), rng.uniform(0.4, 0.55), rng.uniform(0.95, 1.1)
-        ii, jj = self.footprint(x, y, yaw, L / 2, W / 2, margin=0.35)
+        ii, jj = self.footprint(x, y, yaw, L / 2, W / 2, margin=margin)
         if check and not self.free(ii, jj):
             return 0
         self.taken[ii, jj] = True
@@ -599,6 +605,24 @@ class _Builder:
         self.fill(ri, rj, k0 - 3, k0, kind, inst)
         return inst
 
+    def parked_row(self, v: float) -> None:
+        """``parking="rows"``: cars parked bumper to bumper along the lane line ``v`` (gaps of 0-0.2 m, so that
+        neighbours touch on the voxel grid; footprints never overlap), in runs of 2-6 with a free slot between
+        runs."""
+        rng = self.rng
+        u = rng.uniform(-3, 3)
+        while u < 58:
+            for _ in range(int(rng.integers(2, 7))):
+                dims = (rng.uniform(3.9, 4.9), rng.uniform(1.7, 1.95), rng.uniform(1.4, 1.65))
+                u += dims[0] / 2
+                if u >= 58:
+                    return
+                if not self.in_cross(u, 3):
+                    yaw = self.theta + rng.normal(0, 0.01) + (math.pi if rng.random() < 0.5 else 0)
+                    self.vehicle(*self.to_world(u, v + rng.normal(0, 0.05)), yaw, CAR, margin=0.0, dims=dims)
+                u += dims[0] / 2 + rng.uniform(0.0, 0.2)
+            u += rng.uniform(4.0, 8.0)
+
     def lane_v(self, lane: int) -> float:
         return -self.half + self.lane_w * (lane + 0.5)
 
@@ -631,6 +655,9 @@ class _Builder:
             elif rng.random() < 0.5:
                 v = self.half - 1.1
             else:
+                continue
+            if self.parking == "rows":
+                self.parked_row(sign * v)
                 continue
             u = rng.uniform(-3, 5)
             while u < 58:
@@ -898,6 +925,7 @@ def generate_scene(
     aux_max_range: float = 35.0,
     dropout: float = 0.03,
     range_noise: float = 0.02,
+    parking: str = "spaced",
 ) -> SyntheticScene:
     """Generate one synthetic SemanticKITTI-like SSC frame, deterministically from ``seed``.
 
@@ -915,6 +943,9 @@ def generate_scene(
         little but cost time).
       dropout: fraction of rays of the current scan without a return.
       range_noise: std (m) of the range noise, clipped so each point stays inside the voxel it hit.
+      parking: ``"spaced"`` (default: parked vehicles 0.7 m or more apart) or ``"rows"`` (cars parked bumper to
+        bumper, touching on the voxel grid: same-class objects that share a VoxNT run, for the instance studies);
+        :data:`voxdet_jax.choices.PARKING`. The default's scenes are unchanged by the option.
 
     Returns:
       :class:`SyntheticScene` (see its attributes for shapes and dtypes).
@@ -927,7 +958,8 @@ def generate_scene(
         raise ValueError(f"seed: expected a non-negative int, got {seed}")
     shape = tuple(int(s) for s in grid_shape)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5C3E]))
-    b = _Builder(rng, shape)
+    check_choice("parking", parking, PARKING_MODES)
+    b = _Builder(rng, shape, parking)
     b.build_ground()
     b.build_buildings()
     b.build_fences()

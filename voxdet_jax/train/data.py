@@ -16,6 +16,7 @@ ground-truth ``instances`` (:func:`wants_instances`): from ``voxels/*.inst`` und
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -129,6 +130,8 @@ def _source(cfg, *, train: bool, with_labels: bool = True):
         generator = scene_bank.generate_camera if is_camera(cfg) else scene_bank.generate
         if wants_instances(cfg, train=train):
             generator = scene_bank.generate_with_instances
+        if cfg.data.synthetic_parking != "spaced":
+            generator = functools.partial(generator, parking=cfg.data.synthetic_parking)
         fn = SceneList(seed, count, grid, "train" if train else "val", generator=generator)
         return pl.GeneratorSource(fn, count, name=repr(fn))
     split = _split(cfg.data.train_split if train else cfg.data.val_split)
