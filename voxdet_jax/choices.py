@@ -13,6 +13,7 @@ __all__ = [
     "DATASETS",
     "DTYPES",
     "FIDELITIES",
+    "INSTANCE_METHODS",
     "LABEL_DOWNSAMPLES",
     "LOSS_WEIGHT_PRESETS",
     "NONFINITE_POINTS",
@@ -44,6 +45,8 @@ NONFINITE_POINTS = ("drop", "error")
 DATASETS = ("semantickitti", "kitti360")
 # which checkpoint of a work directory to restore
 CHECKPOINT_WHICH = ("best", "latest")
+# how `voxdet-jax instances` groups thing voxels: the offset field, or connected components (the baseline)
+INSTANCE_METHODS = ("offsets", "components")
 
 
 def check_choice(name: str, value, allowed: tuple) -> None:

@@ -1,4 +1,5 @@
-"""``voxdet-jax render``: PNG pictures of semantic occupancy (see :mod:`voxdet_jax.data.render`)."""
+"""``voxdet-jax render``: PNG pictures of semantic occupancy (see :mod:`voxdet_jax.data.render`); with
+``--instances`` / ``--boxes`` the objects of ``voxdet-jax instances`` over the labels."""
 
 from __future__ import annotations
 
@@ -17,6 +18,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-invalid", action="store_true", help="do not apply a sibling .invalid")
     p.add_argument("--offsets", help="optional .npy (X, Y, Z, 6) offset / run-length field: draw its 6 channels "
                    "(BEV at the top-most labelled voxel) instead of the class views")  # fmt: skip
+    p.add_argument("--instances", help="optional .inst instance ids (uint16, the grid of --labels): voxels coloured "
+                   "by instance and the instances' boxes drawn over the labels (tight extents, or --boxes)")  # fmt: skip
+    p.add_argument("--boxes", help="optional JSON of `voxdet-jax instances` (NNNNNN.json): draw its box_voxels "
+                   "(its grid must be the grid of --labels)")  # fmt: skip
     p.add_argument("--out", required=True, help="output PNG")
     p.add_argument("--view", choices=("bev", "iso", "both"), default="both", help="which views (default both)")
     p.add_argument("--title", help="figure title (default: the labels file name)")
@@ -78,13 +83,47 @@ def load_volume(path: str, grid, invalid: str | None = None, use_sibling_invalid
     raise ValueError(f"{str(p)!r}: expected a .npy or .label file")
 
 
+def load_instances(path: str, grid):
+    """``--instances``: a ``.inst`` file (:func:`voxdet_jax.data.semantickitti.read_instances`) at the grid of
+    ``--labels``; a file of another size is a one-line error naming both."""
+    from voxdet_jax.data import semantickitti as sk
+
+    if Path(path).suffix != ".inst":
+        raise ValueError(f"--instances {path!r}: expected a .inst file (uint16 instance ids)")
+    try:
+        return sk.read_instances(path, tuple(grid))
+    except ValueError as err:
+        raise ValueError(f"--instances: {err} (the grid of --labels is {tuple(grid)})") from None
+
+
+def load_boxes(path: str, grid):
+    """``--boxes``: ``(ids (N,), boxes (N, 6))`` from the JSON ``voxdet-jax instances`` writes (its ``grid`` must
+    be the grid of ``--labels``; each instance's ``id`` and ``box_voxels``)."""
+    import json
+
+    import numpy as np
+
+    try:
+        doc = json.loads(Path(path).read_text())
+        rows = doc["instances"]
+        ids = np.array([int(r["id"]) for r in rows], np.int64)
+        boxes = np.array([[float(v) for v in r["box_voxels"]] for r in rows], np.float64).reshape(-1, 6)
+        file_grid = tuple(int(g) for g in doc["grid"])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as err:
+        raise ValueError(f"--boxes {path!r}: expected the JSON of `voxdet-jax instances` (grid, instances with "
+                         f"id and box_voxels [x0, x1, y0, y1, z0, z1]): {type(err).__name__}: {err}") from None  # fmt: skip
+    if file_grid != tuple(grid):
+        raise ValueError(f"--boxes {path!r}: its boxes are on a {file_grid} grid, --labels is {tuple(grid)}")
+    return ids, boxes
+
+
 def run(args: argparse.Namespace) -> int:
     import time
 
     from voxdet_jax.commands._validate import check_input_file
 
     grid = _grid(args.grid)
-    for flag in ("labels", "pred", "invalid", "offsets"):
+    for flag in ("labels", "pred", "invalid", "offsets", "instances", "boxes"):
         if getattr(args, flag) is not None:
             check_input_file(getattr(args, flag), f"--{flag}")
     if Path(args.out).is_dir():
@@ -97,7 +136,18 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     gt = load_volume(args.labels, grid, args.invalid, not args.no_invalid)
     title = args.title or Path(args.labels).name
-    if args.offsets:
+    if (args.instances or args.boxes) and (args.offsets or args.pred):
+        raise ValueError("--instances/--boxes: draw them without --pred and --offsets (one kind of picture at a time)")
+    if args.instances or args.boxes:
+        ids = load_instances(args.instances, gt.shape) if args.instances else None
+        box_ids, boxes = load_boxes(args.boxes, gt.shape) if args.boxes else (None, None)
+        try:
+            out = render.save_instances(args.out, gt, ids, boxes, box_ids=box_ids, title=title, view=args.view)
+        except ValueError as err:
+            if args.boxes and str(err).startswith("box"):
+                raise ValueError(f"--boxes {args.boxes!r}: {err}") from None
+            raise
+    elif args.offsets:
         from voxdet_jax.data.npfile import load_npy
 
         off = load_npy(args.offsets, "--offsets")

@@ -157,7 +157,8 @@ def render_iso(
     z_scale: float = 1.0,
     show_ignore: bool = False,
     background=EMPTY_COLOR,
-) -> np.ndarray:
+    return_projection: bool = False,
+):
     """Isometric-style 3-D view of the occupied voxels (visible faces shaded, top brightest).
 
     Args:
@@ -168,9 +169,12 @@ def render_iso(
       px_per_voxel: pixels per voxel edge (3 gives ~1100 px wide for the full grid).
       z_scale: vertical exaggeration.
       show_ignore: also draw 255 voxels (light grey).
+      return_projection: also return ``project(points (N, 3)) -> (N, 2)``: the image ``(column, row)`` of points
+        in voxel index coordinates (voxel ``(i, j, k)`` spans ``[i, i + 1) x ...``), pixel centres at integers
+        as ``imshow`` draws them (how :func:`save_instances` draws wireframe boxes); ``None`` for an empty scene.
 
     Returns:
-      ``(H, W, 3) uint8`` image.
+      ``(H, W, 3) uint8`` image (with ``return_projection``: ``(image, project)``).
     """
     labels = _check_labels(labels)
     ls = get_labelset(labelset)
@@ -180,7 +184,8 @@ def render_iso(
     c, right, up = _view_basis(azimuth_deg, elevation_deg)
     pal = _palette(ls).astype(np.float32)
     if not occ.any():
-        return np.full((64, 64, 3), background, np.uint8)
+        blank = np.full((64, 64, 3), background, np.uint8)
+        return (blank, None) if return_projection else blank
     # exposed faces towards the camera: (axis, sign, shade)
     faces = []
     shades = {2: 1.0, 0: 0.78, 1: 0.62}
@@ -229,8 +234,9 @@ def render_iso(
     sy = np.concatenate(all_sy) * px_per_voxel
     depth = np.concatenate(all_depth)
     col = np.concatenate(all_col)
-    px = np.floor(sx - sx.min()).astype(np.int64) + 2
-    py = np.floor(sy.max() - sy).astype(np.int64) + 2
+    sx_min, sy_max = float(sx.min()), float(sy.max())
+    px = np.floor(sx - sx_min).astype(np.int64) + 2
+    py = np.floor(sy_max - sy).astype(np.int64) + 2
     W, H = int(px.max()) + 3, int(py.max()) + 3
     lin = py * W + px
     q = np.round((depth - depth.min()) * 64).astype(np.int64)  # depth key, 1/64 voxel
@@ -240,7 +246,15 @@ def render_iso(
     img = np.empty((H * W, 3), np.uint8)
     img[:] = np.asarray(background, np.uint8)
     img[lin[win]] = np.clip(col[win], 0, 255).astype(np.uint8)
-    return img.reshape(H, W, 3)
+    img = img.reshape(H, W, 3)
+    if not return_projection:
+        return img
+
+    def project(points) -> np.ndarray:
+        q = np.asarray(points, np.float64).reshape(-1, 3) * scale
+        return np.stack([q @ right * px_per_voxel - sx_min + 1.5, sy_max - q @ up * px_per_voxel + 1.5], axis=-1)
+
+    return img, project
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -493,3 +507,181 @@ def save_image(path: str | os.PathLike, img: np.ndarray) -> Path:
     buf = io.BytesIO()
     mpimg.imsave(buf, img, format="png")
     return atomic_write_bytes(path, buf.getvalue())
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Instances and boxes (issue 21)
+
+OTHER_COLOR = (175, 175, 175)  # occupied voxels of no instance, in the instance panels
+
+
+def instance_colors(ids) -> np.ndarray:
+    """Stable, distinct colours of instance ids: ``(N,) int`` -> ``(N, 3) uint8``. Id ``k`` always gets the same
+    colour, whatever else the frame holds: matplotlib's ``tab20``, its ten dark colours first, then the ten light
+    ones (neighbouring ids differ in hue), cycled (ids 20 apart share one)."""
+    import matplotlib
+
+    tab = np.asarray(matplotlib.colormaps["tab20"].colors)
+    pal = (np.concatenate([tab[0::2], tab[1::2]]) * 255).round().astype(np.uint8)
+    return pal[(np.asarray(ids, np.int64) - 1) % len(pal)]
+
+
+def instance_boxes(ids) -> tuple[np.ndarray, np.ndarray]:
+    """The tight extent of every instance of an id volume: ``ids (X, Y, Z)`` integer, 0 = none -> ``(box ids
+    (N,) int64, boxes (N, 6) float32)`` with boxes ``(x0, x1, y0, y1, z0, z1)`` half-open in voxel index
+    coordinates (voxel ``i`` covers ``[i, i + 1)``), ascending ids (``scipy.ndimage.find_objects``)."""
+    from scipy import ndimage
+
+    ids = np.asarray(ids)
+    if ids.ndim != 3 or not np.issubdtype(ids.dtype, np.integer):
+        raise ValueError(f"ids: expected an (X, Y, Z) integer volume, got shape {ids.shape} dtype {ids.dtype}")
+    if ids.size and ids.min() < 0:
+        raise ValueError(f"ids: expected instance ids >= 0 (0 = none), got {int(ids.min())}")
+    found = [(k + 1, sl) for k, sl in enumerate(ndimage.find_objects(ids.astype(np.int64))) if sl is not None]
+    boxes = np.array([[v for a in sl for v in (a.start, a.stop)] for _, sl in found], np.float32).reshape(-1, 6)
+    return np.array([k for k, _ in found], np.int64), boxes
+
+
+def _instance_volume(labels: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, LabelSet]:
+    """A label volume and a palette that colour voxels by instance: 1 = occupied without an instance (grey),
+    ``2 + j`` = the ``j``-th colour of :func:`instance_colors` (the id's)."""
+    pal = instance_colors(np.arange(1, 21))
+    lab = np.where((labels != 0) & (labels != IGNORE), 1, 0).astype(np.uint8)
+    lab = np.where(ids > 0, 2 + (ids.astype(np.int64) - 1) % len(pal), lab).astype(np.uint8)
+    colors = np.concatenate([np.zeros((1, 3), np.uint8), np.asarray([OTHER_COLOR], np.uint8), pal])
+    names = ("empty", "other") + tuple(f"i{j}" for j in range(len(pal)))
+    fake = LabelSet(name="instances", class_names=names, learning_map={}, learning_map_inv=tuple(range(len(names))),
+                    colors=colors, class_frequencies=np.ones(len(names)), remap_lut=np.zeros(1, np.uint8),
+                    inverse_lut=np.zeros(256, np.uint16))  # fmt: skip
+    return lab, fake
+
+
+def _check_boxes(boxes, box_ids, grid) -> tuple[np.ndarray, np.ndarray]:
+    boxes = np.asarray(boxes, np.float64)
+    if boxes.ndim != 2 or boxes.shape[1] != 6 or not np.isfinite(boxes).all():
+        raise ValueError(f"boxes: expected finite (N, 6) boxes (x0, x1, y0, y1, z0, z1), got shape {boxes.shape}")
+    if (boxes[:, 1::2] < boxes[:, 0::2]).any():
+        raise ValueError("boxes: expected x0 <= x1, y0 <= y1, z0 <= z1 (x0, x1, y0, y1, z0, z1)")
+    hi = np.repeat(np.asarray(grid, np.float64), 2)
+    if (boxes < 0).any() or (boxes > hi).any():
+        raise ValueError(f"boxes: expected boxes inside the {tuple(grid)} grid (voxel coordinates), got some outside")
+    box_ids = np.arange(1, len(boxes) + 1) if box_ids is None else np.asarray(box_ids, np.int64).reshape(-1)
+    if box_ids.shape != (len(boxes),):
+        raise ValueError(f"box_ids: expected {len(boxes)} ids (one per box), got {box_ids.shape[0]}")
+    return boxes, box_ids
+
+
+def _bev_rectangles(ax, boxes, colors, X: int, Y: int) -> None:
+    """Boxes as rectangles over a :func:`render_bev` image (forward up: rows ``X - x1 .. X - x0``)."""
+    from matplotlib.patches import Rectangle
+
+    for (x0, x1, y0, y1, _, _), c in zip(boxes, colors, strict=True):
+        ax.add_patch(Rectangle((Y - y1 - 0.5, X - x1 - 0.5), y1 - y0, x1 - x0, fill=False, linewidth=1.0,
+                               edgecolor=np.asarray(c) / 255.0))  # fmt: skip
+        ax.add_patch(Rectangle((Y - y1 - 0.5, X - x1 - 0.5), y1 - y0, x1 - x0, fill=False, linewidth=2.2,
+                               edgecolor="k", alpha=0.35, zorder=1))  # fmt: skip
+
+
+_BOX_EDGES = ((0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7))
+
+
+def _iso_wireframes(ax, project, boxes, colors, shape) -> None:
+    """The 12 edges of every box, projected like the :func:`render_iso` image (``project``) of ``shape``; the
+    axes span the image and every box (a box may reach beyond the voxels drawn)."""
+    from matplotlib.collections import LineCollection
+
+    lo, hi = np.array([-0.5, -0.5]), np.array([shape[1] - 0.5, shape[0] - 0.5])
+    if project is None or not len(boxes):
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(hi[1], lo[1])
+        return
+    corner = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # corner bits (x, y, z)
+    segs, cols = [], []
+    for b, c in zip(boxes, colors, strict=True):
+        pts = project(np.where(corner == 1, b[1::2], b[0::2]))  # (8, 2): corner (i, j, k) -> image
+        for a, e in _BOX_EDGES:
+            segs.append(pts[[a, e]])
+            cols.append(np.asarray(c) / 255.0)
+    ax.add_collection(LineCollection(segs, colors=cols, linewidths=1.2))
+    pts = np.concatenate(segs)
+    lo, hi = np.minimum(lo, pts.min(0) - 1), np.maximum(hi, pts.max(0) + 1)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(hi[1], lo[1])
+
+
+def save_instances(
+    path: str | os.PathLike,
+    labels,
+    ids=None,
+    boxes=None,
+    *,
+    box_ids=None,
+    title: str | None = None,
+    view: str = "both",
+    labelset: LabelSet | str = SEMANTIC_KITTI,
+) -> Path:
+    """PNG of a frame's instances: the labels (class colours) with the boxes drawn over them, beside the voxels
+    coloured by instance id, as a bird's-eye row (boxes as rectangles) and/or an isometric row (wireframe boxes).
+
+    Args:
+      labels: ``(X, Y, Z)`` learning ids (255 = ignore).
+      ids: optional ``(X, Y, Z)`` integer instance ids (0 = none), e.g. a ``.inst`` file; without it the
+        instance panels colour the voxels inside each box instead.
+      boxes: optional ``(N, 6)`` boxes ``(x0, x1, y0, y1, z0, z1)`` half-open in voxel index coordinates of this
+        grid (the ``box_voxels`` of ``voxdet-jax instances``' JSON); default: the tight extents of ``ids``
+        (:func:`instance_boxes`). At least one of ``ids`` and ``boxes``.
+      box_ids: ``(N,)`` the id of each box (its colour, :func:`instance_colors`); default ``1..N``.
+      view: ``"bev"``, ``"iso"`` or ``"both"``.
+
+    Orientation as :func:`render_bev` / :func:`render_iso`. Hand-drawn with matplotlib patches over the
+    rendered images (no counterpart in the released code). Returns the path.
+    """
+    labels = _check_labels(labels)
+    ls = get_labelset(labelset)
+    views = _views(view)
+    if ids is None and boxes is None:
+        raise ValueError("ids, boxes: expected an instance volume, boxes or both, got neither")
+    if ids is not None:
+        ids = np.asarray(ids)
+        if ids.shape != labels.shape:
+            raise ValueError(f"ids: expected shape {labels.shape} (like labels), got {ids.shape}")
+        if boxes is None:
+            box_ids, boxes = instance_boxes(ids)
+    boxes, box_ids = _check_boxes(boxes, box_ids, labels.shape)
+    if ids is None:  # colour the voxels inside each box
+        ids = np.zeros(labels.shape, np.int64)
+        occ = (labels != 0) & (labels != IGNORE)
+        for (x0, x1, y0, y1, z0, z1), k in zip(np.floor(boxes + 0.5).astype(np.int64), box_ids, strict=True):
+            sub = ids[x0:x1, y0:y1, z0:z1]
+            sub[occ[x0:x1, y0:y1, z0:z1]] = k
+    colors = instance_colors(box_ids) if len(box_ids) else np.zeros((0, 3), np.uint8)
+    inst_lab, inst_ls = _instance_volume(labels, ids)
+    X, Y, _ = labels.shape
+    rows = []
+    if "bev" in views:
+        rows.append(("bev", render_bev(labels, labelset=ls), render_bev(inst_lab, labelset=inst_ls), None))
+    if "iso" in views:
+        img, project = render_iso(labels, labelset=ls, return_projection=True)
+        inst_img, inst_project = render_iso(inst_lab, labelset=inst_ls, return_projection=True)
+        rows.append(("iso", img, inst_img, (project, inst_project)))
+    aspect = max(r[1].shape[1] / r[1].shape[0] for r in rows)
+    fig, axes = _new_figure(len(rows), 2, (2 * 4.2 * aspect + 1.2, 4.4 * len(rows)))
+    fig.subplots_adjust(wspace=0.03, hspace=0.08, right=0.86)
+    for r, (kind, img, inst_img, proj) in enumerate(rows):
+        for cidx, (name, im) in enumerate(((f"labels, {len(boxes)} boxes", img), ("instances", inst_img))):
+            ax = axes[r, cidx]
+            ax.imshow(im, interpolation="nearest")
+            if kind == "bev":
+                _bev_rectangles(ax, boxes, colors, X, Y)
+                ax.set_xlim(-0.5, im.shape[1] - 0.5)
+                ax.set_ylim(im.shape[0] - 0.5, -0.5)
+            else:
+                _iso_wireframes(ax, proj[cidx], boxes, colors, im.shape)
+            if r == 0:
+                ax.set_title(name, fontsize=10)
+            ax.set_axis_off()
+    fig.legend(handles=_legend_handles(ls, _present([labels], ls)), loc="center left", bbox_to_anchor=(0.86, 0.5),
+               fontsize=8, frameon=False)  # fmt: skip
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return _save(fig, path)

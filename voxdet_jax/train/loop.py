@@ -645,9 +645,7 @@ def predict(
         pred = np.asarray(jax.device_get(pred))[0]
         if f > 1:
             pred = pred.repeat(f, 0).repeat(f, 1).repeat(f, 2)
-        seq = int(batch["sequence"][0])
-        frame = int(batch["frame_id"][0])
-        seq_name, frame_no = ("08", 5 * frame) if seq < 0 else (f"{seq:02d}", frame)
+        seq_name, frame_no = batch_frame(batch)
         sequences.add(seq_name)
         sub.write_prediction(out, seq_name, frame_no, pred, grid_shape=pred.shape)
     print(f"wrote predictions for sequences {sorted(sequences)} under {out}")
@@ -661,3 +659,85 @@ def predict(
         )
         print(f"wrote {zpath}")
     return out
+
+
+def batch_frame(batch: dict) -> tuple[str, int]:
+    """``(sequence name, frame number)`` of a batch of one frame, as ``predict`` names its files: the built-in
+    synthetic validation scenes (``sequence < 0``) are sequence ``"08"``, frames ``0, 5, 10, ...``."""
+    seq = int(batch["sequence"][0])
+    frame = int(batch["frame_id"][0])
+    return ("08", 5 * frame) if seq < 0 else (f"{seq:02d}", frame)
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameOutputs:
+    """The eval-mode model outputs of one frame, on the host (see :func:`frame_outputs`).
+
+    ``logits (X, Y, Z, C) float32`` at the model's label grid; ``offsets (X', Y', Z', 6) float32`` the regression
+    branch's sigmoid outputs at its own grid (``label_shape // 4``), ``None`` for a model without the branch;
+    ``batch`` the host batch (``labels``, and ``labels_full`` at the dataset's grid when the split was read with
+    ground truth).
+    """
+
+    sequence: str
+    frame: int
+    logits: np.ndarray
+    offsets: np.ndarray | None
+    batch: dict
+
+
+def jit_forward(run: Run):
+    """``jax.jit`` of the eval-mode forward of ``run``'s detector (LiDAR or camera): ``fn(state, batch) ->
+    {"logits": (B, X, Y, Z, C) float32, "offsets": (B, X', Y', Z', 6) float32}`` (``offsets`` only with the
+    regression branch), everything the model returns that ``eval_step`` reduces to a class map. Refuses a
+    depth-pretraining run (it predicts no occupancy)."""
+    from voxdet_jax.train.state import merge_model
+    from voxdet_jax.train.step import _forward
+
+    if run.step_cfg.task != "occupancy":
+        raise ValueError(f"run: a {run.step_cfg.task!r} run predicts no occupancy (no logits / offsets)")
+
+    def fn(state, batch):
+        out = _forward(merge_model(run.defs, state, train=False), batch)
+        return {k: out[k].astype(jnp.float32) for k in ("logits", "offsets") if out.get(k) is not None}
+
+    return jax.jit(fn)
+
+
+def frame_outputs(
+    workdir: str | Path,
+    *,
+    data_root: str | None = None,
+    split: str | None = None,
+    which: str = "best",
+    labels: bool = False,
+    progress: bool = True,
+    desc: str = "forward",
+):
+    """The model outputs of every frame of a split, one at a time: ``(cfg, iterator of FrameOutputs)``.
+
+    The split's batches are read (``val_split`` replaced by ``split``, ``data.root`` by ``data_root``) and the
+    work directory's ``which`` checkpoint restored before this returns; the iterator then runs the forward
+    (:func:`jit_forward`, compiled on the first frame) per frame, under a progress bar over the frames. Without
+    ``labels`` no ground truth is read (:func:`voxdet_jax.train.data.prediction_batches`, as ``predict``); with
+    it the validation batches (``labels``, ``labels_full``). Frames are named like ``predict``'s files
+    (:func:`batch_frame`). Used by ``voxdet-jax instances``; the released code has no counterpart (its test
+    hook returns class maps only).
+    """
+    repl = {k: str(v) for k, v in (("root", data_root), ("val_split", split)) if v is not None}
+    cfg = workdir_config(workdir, repl)
+    if data_lib.is_depth_pretrain(cfg):
+        raise ValueError(f"workdir {str(workdir)!r}: a depth-pretraining run predicts no occupancy")
+    batches = data_lib.val_batches(cfg) if labels else data_lib.prediction_batches(cfg)
+    run, _, _ = restore_from_workdir(workdir, which, data=repl)
+    forward = jit_forward(run)
+
+    def frames():
+        for batch in tqdm(batches, desc=desc, total=len(batches), disable=not progress):
+            out = jax.device_get(forward(run.state, put_batch(batch, run.mesh)))
+            seq, frame = batch_frame(batch)
+            offsets = out.get("offsets")
+            yield FrameOutputs(seq, frame, np.asarray(out["logits"][0]),
+                               None if offsets is None else np.asarray(offsets[0]), batch)  # fmt: skip
+
+    return cfg, frames()
