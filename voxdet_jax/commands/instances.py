@@ -44,15 +44,22 @@ HELP = "objects and 3-D boxes of a split (offset grouping or connected component
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from voxdet_jax.choices import INSTANCE_METHODS
 
-    add_workdir_arguments(p, "best", "work directory written by `voxdet-jax train` or `convert` (a LiDAR or camera run)")
-    p.add_argument("--out", required=True, help="output folder (gets sequences/SS/instances/ and instances_metrics.json)")
+    add_workdir_arguments(
+        p, "best", "work directory written by `voxdet-jax train` or `convert` (a LiDAR or camera run)"
+    )
+    p.add_argument(
+        "--out", required=True, help="output folder (gets sequences/SS/instances/ and instances_metrics.json)"
+    )
     p.add_argument("--data", default=None, help="SemanticKITTI-layout directory (default: the run's data)")
     p.add_argument("--split", default=None, help="split or sequences (default: the run's val split)")
     p.add_argument("--method", choices=INSTANCE_METHODS, default="offsets",
                    help="offsets: group thing voxels with the regressed offsets (default); components: class-aware "
                         "26-connected components of the predicted semantics (the baseline)")  # fmt: skip
-    p.add_argument("--optional-things", action="store_true",
-                   help="also treat trunk, pole and traffic-sign as things (default: the eight panoptic things)")
+    p.add_argument(
+        "--optional-things",
+        action="store_true",
+        help="also treat trunk, pole and traffic-sign as things (default: the eight panoptic things)",
+    )
     add_distributed_arguments(p)
 
 
