@@ -161,3 +161,81 @@ def test_cli_render(tmp_path, capsys):
     _read_png(out)
     assert main(["render", "--labels", str(tmp_path / "nope.npy"), "--out", str(out)]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def _two_objects(grid=(16, 12, 6)):
+    lab = np.zeros(grid, np.uint8)
+    lab[:, :, 0] = 9
+    ids = np.zeros(grid, np.int32)
+    lab[2:6, 1:4, 1:3], ids[2:6, 1:4, 1:3] = 1, 3  # ids need not be 1..N
+    lab[9:11, 7:9, 1:5], ids[9:11, 7:9, 1:5] = 6, 7
+    ids[3, 2, 2] = 0  # a hole does not change the extent
+    return lab, ids
+
+
+def test_instance_boxes_and_colours():
+    _, ids = _two_objects()
+    box_ids, boxes = render.instance_boxes(ids)
+    np.testing.assert_array_equal(box_ids, [3, 7])
+    np.testing.assert_array_equal(boxes, [[2, 6, 1, 4, 1, 3], [9, 11, 7, 9, 1, 5]])
+    assert render.instance_boxes(np.zeros((2, 2, 2), np.int32))[1].shape == (0, 6)
+    c = render.instance_colors(np.arange(1, 41))
+    np.testing.assert_array_equal(c[:20], c[20:])  # stable: an id's colour depends on the id alone
+    assert len({tuple(v) for v in c[:20]}) == 20 and (np.abs(np.diff(c[:10].astype(int), axis=0)).sum(1) > 60).all()
+    with pytest.raises(ValueError, match="ids: expected an"):
+        render.instance_boxes(np.zeros((2, 2), np.int32))
+
+
+def test_boxes_drawn_where_their_voxels_are(tmp_path):
+    """BEV rectangles span exactly the pixels of the box's columns; iso wireframe corners land on the voxel
+    drawing (the projection of render_iso)."""
+    from matplotlib.figure import Figure
+
+    lab, ids = _two_objects()
+    X, Y, _ = lab.shape
+    box_ids, boxes = render.instance_boxes(ids)
+    ax = Figure().subplots()
+    render._bev_rectangles(ax, boxes, render.instance_colors(box_ids), X, Y)
+    rect = ax.patches[0]
+    bev_car = np.all(render.render_bev(lab, shade=False) == COL[1], axis=-1)
+    rows, cols = np.nonzero(bev_car)
+    assert (rect.get_x(), rect.get_y()) == (cols.min() - 0.5, rows.min() - 0.5)
+    assert (rect.get_width(), rect.get_height()) == (cols.max() - cols.min() + 1, rows.max() - rows.min() + 1)
+    single = np.zeros((4, 4, 4), np.uint8)
+    single[1, 2, 1] = 1
+    img, project = render.render_iso(single, px_per_voxel=8, return_projection=True)
+    corners = project([[i, j, k] for i in (1, 2) for j in (2, 3) for k in (1, 2)])
+    rr, cc = np.nonzero(~np.all(img == render.EMPTY_COLOR, axis=-1))
+    assert abs(corners[:, 0].min() - cc.min()) <= 1.5 and abs(corners[:, 0].max() - cc.max()) <= 1.5
+    assert abs(corners[:, 1].min() - rr.min()) <= 1.5 and abs(corners[:, 1].max() - rr.max()) <= 1.5
+    out = render.save_instances(tmp_path / "i.png", lab, ids, title="two")
+    assert _read_png(out).shape[0] > 100
+    render.save_instances(tmp_path / "b.png", lab, boxes=boxes, box_ids=box_ids, view="bev")  # boxes alone
+    with pytest.raises(ValueError, match=r"ids: expected shape \(16, 12, 6\)"):
+        render.save_instances(tmp_path / "x.png", lab, ids[:8])
+    with pytest.raises(ValueError, match="boxes: expected boxes inside"):
+        render.save_instances(tmp_path / "x.png", lab, boxes=boxes + 20)
+
+
+def test_cli_render_instances(tmp_path, capsys):
+    import json
+
+    from voxdet_jax.cli import main
+
+    lab, ids = _two_objects()
+    np.save(tmp_path / "l.npy", lab)
+    (tmp_path / "i.inst").write_bytes(ids.astype("<u2").tobytes())
+    box_ids, boxes = render.instance_boxes(ids)
+    doc = {"grid": list(lab.shape), "instances": [{"id": int(k), "box_voxels": b.tolist()}
+                                                  for k, b in zip(box_ids, boxes, strict=True)]}  # fmt: skip
+    (tmp_path / "i.json").write_text(json.dumps(doc))
+    out = tmp_path / "r.png"
+    base = ["render", "--labels", str(tmp_path / "l.npy"), "--out", str(out)]
+    assert main([*base, "--instances", str(tmp_path / "i.inst")]) == 0
+    _read_png(out)
+    out.unlink()
+    assert main([*base, "--instances", str(tmp_path / "i.inst"), "--boxes", str(tmp_path / "i.json")]) == 0
+    _read_png(out)
+    np.save(tmp_path / "small.npy", lab[:8])
+    assert main([*base[:2], str(tmp_path / "small.npy"), *base[3:], "--instances", str(tmp_path / "i.inst")]) == 2
+    assert "--instances: " in capsys.readouterr().err
