@@ -325,8 +325,12 @@ def save_scene(
         ax.imshow(img, interpolation="nearest")
         ax.set_title(name, fontsize=10)
         ax.set_axis_off()
-    fig.legend(handles=_legend_handles(ls, _present([labels], ls)), loc="center left", bbox_to_anchor=(1.0, 0.5),
-               fontsize=8, frameon=False)  # fmt: skip
+    return _finish(fig, path, _legend_handles(ls, _present([labels], ls)), 1.0, title)
+
+
+def _finish(fig, path, handles, legend_x: float, title: str | None) -> Path:
+    """The legend (right of the panels, from ``legend_x`` in figure coordinates), the title, the PNG."""
+    fig.legend(handles=handles, loc="center left", bbox_to_anchor=(legend_x, 0.5), fontsize=8, frameon=False)
     if title:
         fig.suptitle(title, fontsize=11)
     return _save(fig, path)
@@ -387,10 +391,7 @@ def save_comparison(
     handles = _legend_handles(ls, _present([gt, pred], ls))
     handles += [Patch(facecolor=np.array(v) / 255.0, edgecolor="k", linewidth=0.3, label=f"error: {k}")
                 for k, v in ERROR_COLORS.items()]  # fmt: skip
-    fig.legend(handles=handles, loc="center left", bbox_to_anchor=(0.9, 0.5), fontsize=8, frameon=False)
-    if title:
-        fig.suptitle(title, fontsize=11)
-    return _save(fig, path)
+    return _finish(fig, path, handles, 0.9, title)
 
 
 def _iso_with_palette(lab: np.ndarray, pal: np.ndarray) -> np.ndarray:
@@ -680,8 +681,4 @@ def save_instances(
             if r == 0:
                 ax.set_title(name, fontsize=10)
             ax.set_axis_off()
-    fig.legend(handles=_legend_handles(ls, _present([labels], ls)), loc="center left", bbox_to_anchor=(0.86, 0.5),
-               fontsize=8, frameon=False)  # fmt: skip
-    if title:
-        fig.suptitle(title, fontsize=11)
-    return _save(fig, path)
+    return _finish(fig, path, _legend_handles(ls, _present([labels], ls)), 0.86, title)
