@@ -190,8 +190,8 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
     from voxdet_jax.train.loop import frame_outputs
 
     out = check_writable_dir(out, "out")
-    cfg, frames = frame_outputs(workdir, data_root=data_root, split=split, which=which, labels=evaluate,
-                                progress=progress, desc=f"instances ({method})")  # fmt: skip
+    cfg, frames = frame_outputs(workdir, data_root=data_root, split=split, which=which, progress=progress,
+                                desc=f"instances ({method})")  # fmt: skip
     labelset = label_tables.get_labelset(data_lib.labelset_name(cfg))
     things = labelset.thing_ids(optional=optional_things)
     grid = data_lib.file_grid(cfg)
@@ -216,9 +216,9 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
         atomic_write_text(folder / f"{fo.frame:06d}.json", json.dumps(record, indent=1))
         if scorer is not None:
             sem = _upsample(np.argmax(fo.logits, axis=-1), f)
-            gt_path = sk.SemanticKittiLayout(cfg.data.root, grid_shape=grid).voxel_path(fo.sequence, fo.frame, "inst")
-            scorer.add(sem, ids, np.asarray(fo.batch.get("labels_full", fo.batch["labels"]))[0],
-                       sk.read_instances(gt_path, grid), record)  # fmt: skip
+            gt = sk.SemanticKittiLayout(cfg.data.root, grid_shape=grid, labelset=labelset)
+            scorer.add(sem, ids, gt.load_target(fo.sequence, fo.frame),
+                       sk.read_instances(gt.voxel_path(fo.sequence, fo.frame, "inst"), grid), record)  # fmt: skip
         count += 1
         objects += len(record["instances"])
     print(f"wrote {objects} instances of {count} frames ({method}) under {out / 'sequences'}")

@@ -675,8 +675,7 @@ class FrameOutputs:
 
     ``logits (X, Y, Z, C) float32`` at the model's label grid; ``offsets (X', Y', Z', 6) float32`` the regression
     branch's sigmoid outputs at its own grid (``label_shape // 4``), ``None`` for a model without the branch;
-    ``batch`` the host batch (``labels``, and ``labels_full`` at the dataset's grid when the split was read with
-    ground truth).
+    ``batch`` the host batch it was computed from.
     """
 
     sequence: str
@@ -710,7 +709,6 @@ def frame_outputs(
     data_root: str | None = None,
     split: str | None = None,
     which: str = "best",
-    labels: bool = False,
     progress: bool = True,
     desc: str = "forward",
 ):
@@ -718,17 +716,17 @@ def frame_outputs(
 
     The split's batches are read (``val_split`` replaced by ``split``, ``data.root`` by ``data_root``) and the
     work directory's ``which`` checkpoint restored before this returns; the iterator then runs the forward
-    (:func:`jit_forward`, compiled on the first frame) per frame, under a progress bar over the frames. Without
-    ``labels`` no ground truth is read (:func:`voxdet_jax.train.data.prediction_batches`, as ``predict``); with
-    it the validation batches (``labels``, ``labels_full``). Frames are named like ``predict``'s files
-    (:func:`batch_frame`). Used by ``voxdet-jax instances``; the released code has no counterpart (its test
+    (:func:`jit_forward`, compiled on the first frame) per frame, under a progress bar over the frames. No ground
+    truth is read (:func:`voxdet_jax.train.data.prediction_batches`, as ``predict``: the batches' ``labels`` are
+    zeros for a data root, the scenes' labels for the built-in synthetic ones). Frames are named like
+    ``predict``'s files (:func:`batch_frame`). Used by ``voxdet-jax instances``; the released code has no counterpart (its test
     hook returns class maps only).
     """
     repl = {k: str(v) for k, v in (("root", data_root), ("val_split", split)) if v is not None}
     cfg = workdir_config(workdir, repl)
     if data_lib.is_depth_pretrain(cfg):
         raise ValueError(f"workdir {str(workdir)!r}: a depth-pretraining run predicts no occupancy")
-    batches = data_lib.val_batches(cfg) if labels else data_lib.prediction_batches(cfg)
+    batches = data_lib.prediction_batches(cfg)
     run, _, _ = restore_from_workdir(workdir, which, data=repl)
     forward = jit_forward(run)
 
