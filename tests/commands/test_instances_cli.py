@@ -25,13 +25,14 @@ ROW_KEYS = {"id", "class", "class_name", "score", "voxels", "box_voxels", "box_m
 
 
 def _dataset(root: Path) -> Path:
-    """Frame 08/000000: road, a car and a person, with their ground-truth ``.inst`` ids."""
+    """Frame 08/000000: road, a car and a person, with their ground-truth ``.inst`` ids (2-voxel aligned: the
+    model's 16x16x8 grid holds them exactly)."""
     inv = SEMANTIC_KITTI.learning_map_inv
     raw = np.zeros(GRID, np.uint16)
     ids = np.zeros(GRID, np.uint16)
-    raw[:, :, 0] = inv[9]
-    raw[4:10, 4:8, 1:4], ids[4:10, 4:8, 1:4] = inv[1], 1
-    raw[12:16, 20:24, 1:6], ids[12:16, 20:24, 1:6] = inv[6], 2
+    raw[:, :, 0:2] = inv[9]
+    raw[4:10, 4:8, 2:4], ids[4:10, 4:8, 2:4] = inv[1], 1
+    raw[12:16, 20:24, 2:6], ids[12:16, 20:24, 2:6] = inv[6], 2
     pts = np.random.default_rng(0).uniform([0, -25, -2, 0], [51, 25, 4, 1], (400, 4)).astype(np.float32)
     layout = sk.SemanticKittiLayout(root, grid_shape=GRID)
     layout.write_frame("08", 0, raw_label=raw, invalid=np.zeros(GRID), occupancy=np.zeros(GRID), points=pts)
@@ -123,3 +124,26 @@ def test_bad_method_is_a_usage_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["instances", "--ckpt", str(tmp_path), "--out", str(tmp_path / "o"), "--method", "meanshift"])
     assert e.value.code == 2 and "--method: invalid choice: 'meanshift'" in capsys.readouterr().err
+
+
+def test_perfect_semantics_score_one(offsets_run, tmp_path, monkeypatch, capsys):
+    """Logits that are the target itself: the baseline finds the two objects exactly, PQ = SQ = RQ = 1 and box
+    AP = 1 at both thresholds (the scoring reads the files and the boxes at the file grid)."""
+    import dataclasses
+
+    from voxdet_jax.train import loop
+
+    tmp, argv, seen = offsets_run
+    cfg = loop.workdir_config(tmp / "wd", {"root": str(tmp / "ds"), "val_split": "08"})
+    target = sk.SemanticKittiLayout(tmp / "ds", grid_shape=GRID).load_target("08", 0)[::2, ::2, ::2]
+    perfect = dataclasses.replace(seen[0], logits=10.0 * np.eye(20, dtype=np.float32)[target])
+    monkeypatch.setattr(loop, "frame_outputs", lambda *a, **k: (cfg, iter([perfect])))
+    out = tmp_path / "out"
+    assert main([*argv[:-1], str(out), "--method", "components"]) == 0
+    doc = _check_frame(out / "sequences" / "08" / "instances", "components")
+    got = sorted((r["class_name"], r["box_voxels"]) for r in doc["instances"])
+    assert got == [("car", [4, 10, 4, 8, 2, 4]), ("person", [12, 16, 20, 24, 2, 6])]
+    scores = json.loads((out / "instances_metrics.json").read_text())
+    for k in ("pq", "sq", "rq", "pq_dagger", "pq_things", "pq_stuff", "ap25", "ap50", "ap50_car", "ap50_person"):
+        assert scores[k] == pytest.approx(1.0), k
+    assert "components: PQ 100.00" in capsys.readouterr().out

@@ -15,7 +15,8 @@ Per frame, atomically, under ``OUT/sequences/SS/instances/``:
 
 ``--method offsets`` groups the voxels of the thing classes with the regressed offset field
 (:func:`voxdet_jax.ops.instances.extract_instances`); ``--method components`` is the baseline, class-aware
-26-connected components of the predicted semantics (:func:`voxdet_jax.ops.instances.connected_components`).
+26-connected components of the predicted semantics (:func:`voxdet_jax.ops.instances.connected_components`),
+each scored by the mean softmax probability of its voxels' class.
 Both run at the model's label grid. When every frame of the split has a ground-truth ``voxels/NNNNNN.inst``, the
 prediction is also scored at the file grid against the ``.label`` / ``.invalid`` target (255 ignored, the
 official rule): PQ / SQ / RQ / PQ-dagger and box AP at 3-D IoU 0.25 / 0.5
@@ -128,8 +129,10 @@ def frame_record(inst, *, sequence: str, frame: int, f: int, grid, voxel_size, o
     and voxel counts scaled by the upsampling factor ``f`` to the file grid ``grid``."""
     import numpy as np
 
+    from voxdet_jax.ops.instances import boxes_to_metres
+
     boxes = np.asarray(inst.boxes, np.float64).reshape(-1, 6) * f
-    metres = boxes_in_metres(boxes, voxel_size, origin)
+    metres = boxes_to_metres(boxes, voxel_size, origin)
     rows = []
     for k in range(len(inst.classes)):
         c = int(inst.classes[k])
@@ -157,22 +160,6 @@ def _voxel_geometry(cfg, grid) -> tuple[list[float], list[float]]:
     return sizes.tolist(), pcr[:3].tolist()
 
 
-def boxes_in_metres(boxes, sizes, origin):
-    """``boxes (N, 6)`` in voxels -> metres with per-axis voxel edges ``sizes (3,)``
-    (:func:`voxdet_jax.ops.instances.boxes_to_metres`, once per distinct edge)."""
-    import numpy as np
-
-    from voxdet_jax.ops.instances import boxes_to_metres
-
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 6)
-    origin = np.asarray(origin, np.float64)
-    if np.allclose(sizes, sizes[0], rtol=1e-6):
-        return np.asarray(boxes_to_metres(boxes, float(sizes[0]), origin), np.float64).reshape(-1, 6)
-    axes = [np.asarray(boxes_to_metres(boxes, float(s), origin)).reshape(-1, 6)[:, 2 * a : 2 * a + 2]
-            for a, s in enumerate(sizes)]  # fmt: skip
-    return np.concatenate(axes, axis=1).astype(np.float64)
-
-
 def write_instances(workdir, out, *, data_root=None, split=None, which="best", method="offsets",
                     optional_things=False, evaluate=False, progress=True) -> dict | None:  # fmt: skip
     """Run the model over a split and write every frame's ``.inst`` and ``.json`` (module docstring); with
@@ -197,7 +184,7 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
     grid = data_lib.file_grid(cfg)
     f = cfg.data.label_downsample
     voxel_size, origin = _voxel_geometry(cfg, grid)
-    scorer = _Scorer(cfg, labelset, things, grid) if evaluate else None
+    scorer = _Scorer(labelset, things) if evaluate else None
     count, objects = 0, 0
     for fo in frames:
         if method == "offsets":
@@ -205,7 +192,10 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
                 raise ValueError(f"--method offsets: the model of {str(workdir)!r} returns no offsets")
             inst = inst_ops.extract_instances(fo.logits[None], fo.offsets[None], thing_ids=things)[0]
         else:
-            inst = inst_ops.connected_components(np.argmax(fo.logits, axis=-1), thing_ids=things)
+            # scored by the mean softmax probability of the voxels' class (AP ranks by score)
+            top = fo.logits.max(axis=-1, keepdims=True)
+            conf = 1.0 / np.exp(fo.logits - top).sum(axis=-1)
+            inst = inst_ops.connected_components(np.argmax(fo.logits, axis=-1), thing_ids=things, scores=conf)
         ids = _upsample(np.asarray(inst.ids), f)
         if ids.max(initial=0) > np.iinfo(np.uint16).max:
             raise ValueError(f"frame {fo.sequence}/{fo.frame:06d}: {int(ids.max())} instances do not fit uint16")
@@ -235,14 +225,19 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
 
 
 class _Scorer:
-    """Panoptic statistics and box-AP inputs accumulated over frames (:mod:`voxdet_jax.instance_metrics`)."""
+    """Panoptic statistics and box lists accumulated over frames (:mod:`voxdet_jax.instance_metrics`), at the
+    file grid."""
 
-    def __init__(self, cfg, labelset, things, grid):
-        self.labelset, self.things, self.grid = labelset, tuple(things), grid
+    def __init__(self, labelset, things):
+        from voxdet_jax.instance_metrics import BoxAPAccumulator
+
+        self.labelset, self.things = labelset, tuple(things)
         self.stats = None
-        self.pred_boxes, self.gt_boxes = [], []
+        self.boxes = BoxAPAccumulator()
 
     def add(self, sem, ids, gt_sem, gt_ids, record) -> None:
+        """One frame: predicted classes and instance ids, the target (255 = ignored) and its instance ids,
+        ``(X, Y, Z)`` each; ``record`` the frame's JSON document (its boxes, classes, scores)."""
         import numpy as np
 
         from voxdet_jax import instance_metrics as im
@@ -251,15 +246,13 @@ class _Scorer:
                                thing_ids=self.things, ignore_index=255)  # fmt: skip
         self.stats = st if self.stats is None else self.stats + st
         rows = record["instances"]
-        self.pred_boxes.append((np.asarray([r["box_voxels"] for r in rows], np.float32).reshape(-1, 6),
-                                np.asarray([r["class"] for r in rows], np.int32),
-                                np.asarray([r["score"] for r in rows], np.float32)))  # fmt: skip
-        boxes, classes, _ = im.boxes_from_instances(np.where(gt_sem == 255, 0, gt_sem), gt_ids, self.things)
-        self.gt_boxes.append((boxes, classes))
+        gt_boxes, gt_classes, _ = im.boxes_from_instances(gt_sem, gt_ids, self.things)
+        self.boxes.add(np.asarray([r["box_voxels"] for r in rows], np.float64).reshape(-1, 6),
+                       np.asarray([r["class"] for r in rows], np.int64), np.asarray([r["score"] for r in rows]),
+                       gt_boxes, gt_classes)  # fmt: skip
 
     def scores(self) -> dict:
         from voxdet_jax import instance_metrics as im
 
-        s = im.panoptic_scores(self.stats, self.labelset.class_names, self.things)
-        s.update(im.box_ap(self.pred_boxes, self.gt_boxes, self.labelset.class_names, self.things))
-        return s
+        names = self.labelset.class_names
+        return {**im.panoptic_scores(self.stats, names, self.things), **self.boxes.scores(names, self.things)}
