@@ -171,7 +171,7 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
 
     from voxdet_jax.data import labels as label_tables
     from voxdet_jax.data import semantickitti as sk
-    from voxdet_jax.io_utils import atomic_write_bytes, atomic_write_text, check_writable_dir
+    from voxdet_jax.io_utils import atomic_write_text, check_writable_dir
     from voxdet_jax.ops import instances as inst_ops
     from voxdet_jax.train import data as data_lib
     from voxdet_jax.train.loop import frame_outputs
@@ -185,6 +185,7 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
     f = cfg.data.label_downsample
     voxel_size, origin = _voxel_geometry(cfg, grid)
     scorer = _Scorer(labelset, things) if evaluate else None
+    gt = sk.SemanticKittiLayout(cfg.data.root, grid_shape=grid, labelset=labelset) if evaluate else None
     count, objects = 0, 0
     for fo in frames:
         if method == "offsets":
@@ -197,16 +198,13 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
             conf = 1.0 / np.exp(fo.logits - top).sum(axis=-1)
             inst = inst_ops.connected_components(np.argmax(fo.logits, axis=-1), thing_ids=things, scores=conf)
         ids = _upsample(np.asarray(inst.ids), f)
-        if ids.max(initial=0) > np.iinfo(np.uint16).max:
-            raise ValueError(f"frame {fo.sequence}/{fo.frame:06d}: {int(ids.max())} instances do not fit uint16")
         folder = out / "sequences" / fo.sequence / "instances"
-        atomic_write_bytes(folder / f"{fo.frame:06d}.inst", ids.astype("<u2").tobytes())
+        sk.write_instances(folder / f"{fo.frame:06d}.inst", ids)  # uint16, atomic; ValueError past 65535 ids
         record = frame_record(inst, sequence=fo.sequence, frame=fo.frame, f=f, grid=grid, voxel_size=voxel_size,
                               origin=origin, class_names=labelset.class_names, method=method)  # fmt: skip
         atomic_write_text(folder / f"{fo.frame:06d}.json", json.dumps(record, indent=1))
         if scorer is not None:
             sem = _upsample(np.argmax(fo.logits, axis=-1), f)
-            gt = sk.SemanticKittiLayout(cfg.data.root, grid_shape=grid, labelset=labelset)
             scorer.add(sem, ids, gt.load_target(fo.sequence, fo.frame),
                        sk.read_instances(gt.voxel_path(fo.sequence, fo.frame, "inst"), grid), record)  # fmt: skip
         count += 1
