@@ -147,3 +147,28 @@ def test_perfect_semantics_score_one(offsets_run, tmp_path, monkeypatch, capsys)
     for k in ("pq", "sq", "rq", "pq_dagger", "pq_things", "pq_stuff", "ap25", "ap50", "ap50_car", "ap50_person"):
         assert scores[k] == pytest.approx(1.0), k
     assert "components: PQ 100.00" in capsys.readouterr().out
+
+
+def test_builtin_synthetic_scenes_are_scored_against_their_generator(offsets_run, tmp_path, monkeypatch):
+    """Without a data root the scenes' own objects are the ground truth (generate_with_instances, the
+    validation seed): logits that are the scene at the model's grid find its things."""
+    import dataclasses
+
+    from voxdet_jax.data.lidar import downsample_labels
+    from voxdet_jax.data.scene_bank import generate_with_instances
+    from voxdet_jax.train import loop
+    from voxdet_jax.train.data import VAL_SEED_OFFSET
+
+    tmp, _, seen = offsets_run
+    cfg = loop.workdir_config(tmp / "wd")
+    assert cfg.data.root is None
+    scene = generate_with_instances(cfg.data.seed + VAL_SEED_OFFSET, GRID)
+    down = downsample_labels(scene["labels"], 2)  # what the model's 16x16x8 grid can hold
+    down = np.where(down == 255, 0, down)
+    frame = dataclasses.replace(seen[0], logits=10.0 * np.eye(20, dtype=np.float32)[down])
+    monkeypatch.setattr(loop, "frame_outputs", lambda *a, **k: (cfg, iter([frame])))
+    out = tmp_path / "out"
+    assert main(["instances", "--ckpt", str(tmp / "wd"), "--out", str(out), "--method", "components"]) == 0
+    scores = json.loads((out / "instances_metrics.json").read_text())
+    # the scene's things are found (boxes overlap); their 1-voxel shells, doubled by the 2x grid, reach IoU ~0.5
+    assert scores["n_ap_classes"] >= 1 and scores["n_things"] >= 1 and scores["ap25"] > 0.5

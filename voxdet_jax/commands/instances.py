@@ -17,13 +17,15 @@ Per frame, atomically, under ``OUT/sequences/SS/instances/``:
 (:func:`voxdet_jax.ops.instances.extract_instances`); ``--method components`` is the baseline, class-aware
 26-connected components of the predicted semantics (:func:`voxdet_jax.ops.instances.connected_components`),
 each scored by the mean softmax probability of its voxels' class.
-Both run at the model's label grid. When every frame of the split has a ground-truth ``voxels/NNNNNN.inst``, the
-prediction is also scored at the file grid against the ``.label`` / ``.invalid`` target (255 ignored, the
-official rule): PQ / SQ / RQ / PQ-dagger and box AP at 3-D IoU 0.25 / 0.5
-(:mod:`voxdet_jax.instance_metrics`), written to ``OUT/instances_metrics.json`` and summarised on stdout.
+Both run at the model's label grid. When every frame of the split has a ground-truth ``voxels/NNNNNN.inst`` (or
+the run reads the built-in synthetic scenes, whose generator knows every object), the prediction is also scored
+at the file grid against the ``.label`` / ``.invalid`` target (255 ignored, the official rule): PQ / SQ / RQ /
+PQ-dagger and box AP at 3-D IoU 0.25 / 0.5 (:mod:`voxdet_jax.instance_metrics`), written to
+``OUT/instances_metrics.json`` and summarised on stdout.
 
 Checked before JAX is imported: the work directory (not a depth-pretraining run), ``--out`` writable, the split's
-frames and scans (like ``predict``: no ground truth needed), and which frames hold ``.inst`` files.
+frames and scans (like ``predict``: no ground truth needed), and whether every frame holds a ``.inst`` file (then
+its ``.label`` / ``.invalid`` too).
 """
 
 from __future__ import annotations
@@ -64,28 +66,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_distributed_arguments(p)
 
 
-def ground_truth_frames(exp, data: str | None, split: str) -> list[tuple[str, str]] | None:
-    """The split's frames ``(sequence, frame)`` when every one has a ground-truth ``voxels/NNNNNN.inst`` (then
-    the prediction is scored); ``None`` when none has (or the run reads the built-in synthetic scenes, which
-    write no files). JAX-free, by stat; a split where only some frames have one gets a warning and no scores."""
+def has_ground_truth(exp, data: str | None, split: str) -> bool:
+    """Whether the split is scored: the built-in synthetic scenes always are (the generator knows every object,
+    :func:`voxdet_jax.data.scene_bank.generate_with_instances`); a SemanticKITTI-layout tree when every frame
+    has a ground-truth ``voxels/NNNNNN.inst``. JAX-free, by stat; a tree where only some frames have one gets a
+    warning and no scores; KITTI-360 has no instance files."""
     from voxdet_jax.commands._validate import warn
     from voxdet_jax.data.semantickitti import SemanticKittiLayout
 
     root = data if data is not None else exp.data.root
-    if root is None or exp.data.dataset != "semantickitti":
-        return None
+    if exp.data.dataset != "semantickitti":
+        return False
+    if root is None:
+        return True
     grid = tuple(s * exp.data.label_downsample for s in exp.model.label_shape)
     layout = SemanticKittiLayout(root, grid_shape=grid)
     frames = layout.frame_list([s.strip() for s in split.split(",")] if "," in split else split)
-    have = [f for f in frames if layout.voxel_path(*f, "inst").is_file()]
-    if not have:
-        return None
-    if len(have) < len(frames):
-        missing = next(f for f in frames if f not in have)
-        warn(NAME, f"{len(frames) - len(have)} of {len(frames)} frames have no ground-truth instances, first "
-                   f"{str(layout.voxel_path(*missing, 'inst'))!r}: the split is not scored")  # fmt: skip
-        return None
-    return frames
+    missing = [f for f in frames if not layout.voxel_path(*f, "inst").is_file()]
+    if missing and len(missing) < len(frames):
+        warn(NAME, f"{len(missing)} of {len(frames)} frames have no ground-truth instances, first "
+                   f"{str(layout.voxel_path(*missing[0], 'inst'))!r}: the split is not scored")  # fmt: skip
+    return not missing
 
 
 def run(args: argparse.Namespace) -> int:
@@ -107,14 +108,14 @@ def run(args: argparse.Namespace) -> int:
     check_output_dir(args.out, "--out")
     split = args.split if args.split is not None else exp.data.val_split
     check_run_data(exp, args.data, {"--split": split}, NAME, labels=False)
-    gt_frames = ground_truth_frames(exp, args.data, split)
-    if gt_frames is not None:  # scoring reads the .label / .invalid targets too
+    scored = has_ground_truth(exp, args.data, split)
+    if scored:  # scoring reads the .label / .invalid targets too
         check_run_data(exp, args.data, {"--split": split}, NAME, labels=True)
     init_distributed(args)
     warn_if_converted_paper(args.ckpt)
     write_instances(args.ckpt, args.out, data_root=args.data, split=args.split, which=args.which,
                     method=args.method, optional_things=args.optional_things,
-                    evaluate=gt_frames is not None)  # fmt: skip
+                    evaluate=scored)  # fmt: skip
     return 0
 
 
@@ -185,7 +186,6 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
     f = cfg.data.label_downsample
     voxel_size, origin = _voxel_geometry(cfg, grid)
     scorer = _Scorer(labelset, things) if evaluate else None
-    gt = sk.SemanticKittiLayout(cfg.data.root, grid_shape=grid, labelset=labelset) if evaluate else None
     count, objects = 0, 0
     for fo in frames:
         if method == "offsets":
@@ -205,8 +205,7 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
         atomic_write_text(folder / f"{fo.frame:06d}.json", json.dumps(record, indent=1))
         if scorer is not None:
             sem = _upsample(np.argmax(fo.logits, axis=-1), f)
-            scorer.add(sem, ids, gt.load_target(fo.sequence, fo.frame),
-                       sk.read_instances(gt.voxel_path(fo.sequence, fo.frame, "inst"), grid), record)  # fmt: skip
+            scorer.add(sem, ids, *_ground_truth(cfg, fo, grid, labelset), record)
         count += 1
         objects += len(record["instances"])
     print(f"wrote {objects} instances of {count} frames ({method}) under {out / 'sequences'}")
@@ -220,6 +219,24 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
           f"AP25 {100 * scores['ap25']:.2f}  AP50 {100 * scores['ap50']:.2f}  (at {'x'.join(map(str, grid))}) "
           f"-> {out / 'instances_metrics.json'}")  # fmt: skip
     return scores
+
+
+def _ground_truth(cfg, fo, grid, labelset):
+    """``(target (X, Y, Z) uint8 with 255 = ignored, instance ids (X, Y, Z) int32)`` of a frame at the file grid:
+    the tree's ``.label`` / ``.invalid`` (the official target) and ``.inst``, or for the built-in synthetic
+    scenes the scene itself (seed ``data.seed + VAL_SEED_OFFSET + index``, as the validation scenes)."""
+    from voxdet_jax.data import semantickitti as sk
+
+    if cfg.data.root is None:
+        from voxdet_jax.data.scene_bank import generate_with_instances
+        from voxdet_jax.train.data import VAL_SEED_OFFSET
+
+        scene = generate_with_instances(cfg.data.seed + VAL_SEED_OFFSET + int(fo.batch["frame_id"][0]), grid)
+        return scene["labels"], scene["instances"]
+    layout = sk.SemanticKittiLayout(cfg.data.root, grid_shape=grid, labelset=labelset)
+    return layout.load_target(fo.sequence, fo.frame), sk.read_instances(
+        layout.voxel_path(fo.sequence, fo.frame, "inst"), grid
+    )
 
 
 class _Scorer:
