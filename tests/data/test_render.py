@@ -221,10 +221,11 @@ def test_cli_render_instances(tmp_path, capsys):
     import json
 
     from voxdet_jax.cli import main
+    from voxdet_jax.data import semantickitti as sk
 
     lab, ids = _two_objects()
     np.save(tmp_path / "l.npy", lab)
-    (tmp_path / "i.inst").write_bytes(ids.astype("<u2").tobytes())
+    sk.write_instances(tmp_path / "i.inst", ids)
     box_ids, boxes = render.instance_boxes(ids)
     doc = {"grid": list(lab.shape), "instances": [{"id": int(k), "box_voxels": b.tolist()}
                                                   for k, b in zip(box_ids, boxes, strict=True)]}  # fmt: skip
