@@ -231,7 +231,8 @@ def _ground_truth(cfg, fo, grid, labelset):
         from voxdet_jax.data.scene_bank import generate_with_instances
         from voxdet_jax.train.data import VAL_SEED_OFFSET
 
-        scene = generate_with_instances(cfg.data.seed + VAL_SEED_OFFSET + int(fo.batch["frame_id"][0]), grid)
+        seed = cfg.data.seed + VAL_SEED_OFFSET + int(fo.batch["frame_id"][0])
+        scene = generate_with_instances(seed, grid, parking=cfg.data.synthetic_parking)
         return scene["labels"], scene["instances"]
     layout = sk.SemanticKittiLayout(cfg.data.root, grid_shape=grid, labelset=labelset)
     return layout.load_target(fo.sequence, fo.frame), sk.read_instances(
