@@ -19,6 +19,7 @@ import _study as study  # noqa: E402
 import ablation  # noqa: E402
 import alpha_sweep  # noqa: E402
 import fidelity  # noqa: E402
+import instances  # noqa: E402
 
 
 def _row(mious, ious=None):
@@ -136,3 +137,18 @@ def test_write_results_is_complete_and_atomic(tmp_path):
     assert (out / "demo.md").read_text() == "# demo\n"
     assert (out / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["demo.json", "demo.md", "demo.png"]  # no temp files left
+
+
+@pytest.mark.parametrize(
+    ("values", "expected"),
+    [
+        ([0.05, 0.06, 0.055], "helps"),
+        ([-0.05, -0.06, -0.055], "hurts"),
+        ([0.05, -0.01, 0.02], "no measurable difference"),
+        ([0.001, 0.2], "no measurable difference"),  # every seed agrees, but the mean is within 2 standard errors
+        ([0.05], "no measurable difference"),  # one seed: no spread, no verdict
+    ],
+)
+def test_instances_verdict_follows_the_paired_seeds(values, expected):
+    d = {**study.spread(values), "values": values}
+    assert expected in instances.verdict(d, "grouping")
