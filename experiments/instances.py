@@ -24,8 +24,8 @@ Two phases, each resumable:
 
 Results: ``experiments/results/instances.{json,md,png}``.
 
-Usage: ``python experiments/instances.py {train,evaluate,all} [--seeds 0 1] [--targets released instance]
-[--steps 1500]``. Runtime (2-core CPU): ~10-20 min per (target, seed) to train, ~2 min to evaluate.
+Usage: ``python experiments/instances.py {train,evaluate,all,report} [--seeds 0 1] [--targets released
+instance] [--steps 1500]`` (``report`` rewrites the markdown and figure from the committed JSON). Runtime (2-core CPU): ~10-20 min per (target, seed) to train, ~2 min to evaluate.
 """
 
 from __future__ import annotations
@@ -86,22 +86,26 @@ def train(targets, seeds, steps: int) -> None:
 OVERLAPS = (0.1, 0.2, 0.3, 0.5, 0.7)  # the grouping overlap swept on the oracle
 
 
-def ground_truth(cfg, factor: int | None = None) -> list[dict]:
+def ground_truth(cfg, factor: int | None = None, *, solid: bool = False) -> list[dict]:
     """The held-out scenes at the model's label grid (``factor`` = ``data.label_downsample``; 1 = the scenes' own
     0.2 m grid): ``{"labels", "instances", "boxes", "box_classes"}`` each, the labels and ids downsampled as the
-    training pipeline does (seeds ``data.seed + VAL_SEED_OFFSET + i``)."""
+    training pipeline does (seeds ``data.seed + VAL_SEED_OFFSET + i``). The labels are the training targets (the
+    never-observed voxels, a car's inside among them, are 255: objects are shells), or with ``solid`` the scene's
+    truth (``labels_clean``: objects filled, nothing ignored)."""
     from voxdet_jax import instance_metrics as im
-    from voxdet_jax.data import lidar, scene_bank
+    from voxdet_jax.data import lidar
     from voxdet_jax.data.labels import SEMANTIC_KITTI
+    from voxdet_jax.data.synthetic import frame_instances, generate_scene
     from voxdet_jax.train.data import VAL_SEED_OFFSET, file_grid
 
     f = cfg.data.label_downsample if factor is None else factor
     out = []
     for i in range(cfg.data.num_val_scenes):
         seed = cfg.data.seed + VAL_SEED_OFFSET + i
-        scene = scene_bank.generate_with_instances(seed, file_grid(cfg), parking=cfg.data.synthetic_parking)
-        labels = lidar.downsample_labels(scene["labels"], f)
-        ids = lidar.downsample_instances(scene["labels"], scene["instances"], f, labels)
+        scene = generate_scene(seed, grid_shape=file_grid(cfg), parking=cfg.data.synthetic_parking)
+        full = scene.labels_clean if solid else scene.labels
+        labels = lidar.downsample_labels(full, f)
+        ids = lidar.downsample_instances(full, frame_instances(scene), f, labels)
         boxes, classes, _ = im.boxes_from_instances(labels, ids, SEMANTIC_KITTI.thing_ids())
         out.append({"labels": labels, "instances": ids, "boxes": boxes, "box_classes": classes})
     return out
@@ -257,7 +261,10 @@ def evaluate(targets, seeds, steps: int, out_dir) -> dict:
     gts = ground_truth(config(targets[0], seeds[0], steps))
     study.log(f"ground truth: {len(gts)} held-out scenes, {sum(len(g['boxes']) for g in gts)} thing instances")
     oracle = evaluate_oracles(gts)
-    oracle_full = evaluate_oracles(ground_truth(config(targets[0], seeds[0], steps), factor=1))
+    cfg0 = config(targets[0], seeds[0], steps)
+    oracle_full = evaluate_oracles(ground_truth(cfg0, factor=1))
+    oracle_solid = {grid: evaluate_oracles(ground_truth(cfg0, factor=f, solid=True)) for grid, f in
+                    (("model", None), ("full", 1))}  # fmt: skip
     anchors = anchor_target_changes(config(targets[0], seeds[0], steps))
     study.log(f"instance-aware targets differ at {anchors}")
     runs = {}
@@ -273,9 +280,15 @@ def evaluate(targets, seeds, steps: int, out_dir) -> dict:
                 f"{target} seed {seed}: PQ_th offsets {100 * r['offsets_predicted']['pq_things']:.2f} components "
                 f"{100 * r['components_predicted']['pq_things']:.2f}"
             )
+    identical = {}  # per seed: the largest relative difference of the paired runs' logged training losses
+    if set(runs) == set(TARGETS):
+        for seed in seeds:
+            logs = [[json.loads(x) for x in (workdir(t, seed) / "log.jsonl").read_text().splitlines()] for t in TARGETS]
+            losses = [[r["loss"] for r in log if r["kind"] == "train"] for log in logs]
+            identical[str(seed)] = max(abs(a - b) / abs(a) for a, b in zip(*losses, strict=True))
     cfg = config(targets[0], seeds[0], steps)
-    fields = {"config": cfg.to_dict(), "seeds": list(seeds), "targets": list(targets), "oracle": oracle,
-              "oracle_full_grid": oracle_full, "anchor_target_changes": anchors, "runs": runs, "scenes": len(gts), "gt_instances": int(sum(len(g["boxes"]) for g in gts))}  # fmt: skip
+    fields = {"identical_training": identical, "config": cfg.to_dict(), "seeds": list(seeds), "targets": list(targets), "oracle": oracle,
+              "oracle_full_grid": oracle_full, "oracle_solid": oracle_solid, "anchor_target_changes": anchors, "runs": runs, "scenes": len(gts), "gt_instances": int(sum(len(g["boxes"]) for g in gts))}  # fmt: skip
     return study.finish("instances", t0, fields, markdown, figure, out_dir)
 
 
@@ -309,36 +322,45 @@ def verdict(d: dict, what: str) -> str:
     return f"{what} {word}: {100 * mean:+.2f} PQ-things points (seeds {vals}; standard error {100 * se:.2f})."
 
 
+def _car(r: dict) -> float:
+    return r["per_class_pq"].get("pq_car", 0.0)
+
+
 def markdown(payload: dict) -> str:
     runs, oracle = payload["runs"], payload["oracle"]
     cfg = payload["config"]
+    cols = (*HEADLINE, "pq_car")
     lines = [
         "# Instances from the offset field vs connected components (issue 21)",
         "",
         f"`{payload['command']}` ({payload['runtime_s'] / 60:.1f} min to evaluate; training: `python "
-        "experiments/instances.py train`). Held-out synthetic scenes: "
-        f"{payload['scenes']} scenes with {payload['gt_instances']} thing instances (the eight panoptic things),",
-        f"scored at the model's label grid {tuple(cfg['model']['label_shape'])} (0.4 m; ground-truth ids downsampled "
-        "with the labels). The model: the `synthetic_study` network (16 channels), "
-        f"{cfg['train']['steps']} steps of batch 1 on {cfg['data']['num_train_scenes']} scenes, seeds "
-        f"{payload['seeds']}. Panoptic quality with PaSCo's rules (`voxdet_jax.instance_metrics`), box AP at 3-D "
-        "IoU 0.25 / 0.5 over the thing classes with ground truth. Values: mean ± std over seeds, in %.",
+        "experiments/instances.py train`, ~8 min per run). Held-out synthetic scenes with cars parked in rows, bumper "
+        f"to bumper (`data.synthetic_parking=rows`): {payload['scenes']} scenes, {payload['gt_instances']} thing "
+        f"instances (the eight panoptic things), scored at the model's label grid {tuple(cfg['model']['label_shape'])} "
+        "(0.4 m; ground-truth ids downsampled with the labels) unless a table says otherwise. The model: the "
+        f"`synthetic_study` network (16 channels), {cfg['train']['steps']} steps of batch 1 at lr "
+        f"{cfg['train']['max_lr']} on {cfg['data']['num_train_scenes']} scenes, seeds {payload['seeds']}. Panoptic "
+        "quality with PaSCo's rules (`voxdet_jax.instance_metrics`; PQ-things is the mean over the thing classes "
+        "present, so a rare class weighs as much as cars), box AP at 3-D IoU 0.25 / 0.5. Values: mean ± std over "
+        "seeds, in %. Grouping overlap 0.3 (`ops.instances.DEFAULT_OVERLAP`).",
         "",
         "## Trained models",
         "",
-        "| VoxNT target | semantics | grouping | " + " | ".join(HEADLINE) + " |",
-        "|---|---|---|" + "---:|" * len(HEADLINE),
+        "| VoxNT target | semantics | grouping | " + " | ".join(cols) + " |",
+        "|---|---|---|" + "---:|" * len(cols),
     ]
     for target, rs in runs.items():
         for key, sem, meth in (
             ("offsets_predicted", "predicted", "offsets"),
             ("components_predicted", "predicted", "components"),
-            ("offsets_ground_truth", "ground truth", "offsets"),
+            ("offsets_ground_truth", "ground truth", "offsets (predicted)"),
         ):
             cells = [study.pct(_spread(rs, key, m)) for m in HEADLINE]
+            cells.append(study.pct(study.spread([_car(r[key]) for r in rs])))
             lines.append(f"| {target} | {sem} | {meth} | " + " | ".join(cells) + " |")
     gt_cc = oracle["components"]
-    lines.append("| — | ground truth | components | " + " | ".join(f"{100 * gt_cc[m]:.2f}" for m in HEADLINE) + " |")
+    cells = [f"{100 * gt_cc[m]:.2f}" for m in HEADLINE] + [f"{100 * _car(gt_cc):.2f}"]
+    lines.append("| — | ground truth | components | " + " | ".join(cells) + " |")
     lines += ["", "Semantic quality of the same models (held-out, dataset grid 128x128x32, official rule):", ""]
     lines += ["| VoxNT target | completion IoU | mIoU | car IoU | person IoU |", "|---|---:|---:|---:|---:|"]
     for target, rs in runs.items():
@@ -346,6 +368,27 @@ def markdown(payload: dict) -> str:
             k: study.spread([r["semantic"][k] for r in rs]) for k in ("completion_iou", "miou", "iou_car", "iou_person")
         }
         lines.append(f"| {target} | " + " | ".join(study.pct(sp[k]) for k in sp) + " |")
+
+    lines += ["", "## Oracles: ground-truth semantics and offsets (no model)", ""]
+    lines += [
+        "`shells` are the training targets (a never-observed voxel is 255, a car's inside among them, so objects are "
+        "hollow), `solid` the scenes' truth with filled objects. Offsets: the VoxNT targets of either kind at the "
+        "anchors.",
+        "",
+        "| labels | grid | grouping | " + " | ".join(cols) + " |",
+        "|---|---|---|" + "---:|" * len(cols),
+    ]
+    grids = (("shells", "model", oracle), ("shells", "full", payload["oracle_full_grid"]))
+    grids += tuple(("solid", g, payload["oracle_solid"][g]) for g in ("model", "full"))
+    model_grid = "x".join(map(str, cfg["model"]["label_shape"]))
+    for kind, g, orc in grids:
+        name = model_grid if g == "model" else "128x128x32"
+        for key, label in (("components", "components"), ("offsets_released_overlap0.3", "offsets, released"),
+                           ("offsets_instance_overlap0.3", "offsets, instance-aware")):  # fmt: skip
+            r = orc[key]
+            cells = [f"{100 * r[m]:.2f}" for m in HEADLINE] + [f"{100 * _car(r):.2f}"]
+            lines.append(f"| {kind} | {name} | {label} | " + " | ".join(cells) + " |")
+
     lines += ["", "## What the numbers say", ""]
     for target, rs in runs.items():
         lines.append("* " + verdict(_paired(rs, "offsets_predicted", "components_predicted"),
@@ -357,31 +400,35 @@ def markdown(payload: dict) -> str:
         lines.append("* " + verdict({**study.spread(diffs), "values": diffs},
                                     "Training on the instance-aware target instead of the released one (offsets "
                                     "grouping, predicted semantics; seeds paired)"))  # fmt: skip
-    for grid_name, orc in (("the model's grid", oracle), ("the scenes' own 0.2 m grid", payload["oracle_full_grid"])):
-        o_rel = orc["offsets_released_overlap0.3"]["pq_things"]
-        o_ins = orc["offsets_instance_overlap0.3"]["pq_things"]
-        lines.append(
-            f"* With perfect semantics and offsets (no model) at {grid_name}, offsets grouping scores PQ-things "
-            f"{100 * o_ins:.2f} with the instance-aware target and {100 * o_rel:.2f} with the released one; "
-            f"connected components score {100 * orc['components']['pq_things']:.2f}."
-        )
+        rel = payload.get("identical_training", {})
+        if rel:
+            lines.append(
+                f"  The paired runs are nearly the same run: their logged training losses differ by at most "
+                f"{max(rel.values()):.1e} (relative). The regression loss reads the anchors only, the instance-aware "
+                "target changes few of them (below), and an L1 loss's gradient depends only on the sign of "
+                "prediction - target, which those changes seldom flip."
+            )
     for grid, c in payload["anchor_target_changes"].items():
         lines.append(
             f"* On the {cfg['data']['num_train_scenes']} training scenes at {grid}, the instance-aware target differs "
-            f"from the released one at {c['anchors_changed']} anchors (of {c['thing_anchors']} thing anchors; "
-            f"{c['car_anchors_changed']} on cars). The regression loss reads the anchors only (every 4th voxel of the "
-            "label grid), so where this count is ~0 the two targets train the same model and their difference "
-            "above is seed noise."
+            f"from the released one at {c['anchors_changed']} anchors of {c['thing_anchors']} thing anchors "
+            f"({c['car_anchors_changed']} on cars): the anchors (every 4th voxel) seldom fall on a contact between "
+            "two objects' runs."
         )
-    for title, orc in (("at the model's grid", oracle), ("at the scenes' own 0.2 m grid", payload["oracle_full_grid"])):
-        lines += ["", f"## Oracle {title}: ground-truth semantics and offsets, grouping overlap swept", ""]
-        lines += ["| offsets | overlap | " + " | ".join(HEADLINE) + " |", "|---|---:|" + "---:|" * len(HEADLINE)]
-        for target in TARGETS:
-            for ov in OVERLAPS:
-                r = orc[f"offsets_{target}_overlap{ov}"]
-                lines.append(f"| {target} | {ov} | " + " | ".join(f"{100 * r[m]:.2f}" for m in HEADLINE) + " |")
-        cc = orc["components"]
-        lines.append("| (components) | — | " + " | ".join(f"{100 * cc[m]:.2f}" for m in HEADLINE) + " |")
+    for kind, g, orc in grids:
+        cc, rel, ins = (orc[k] for k in ("components", "offsets_released_overlap0.3", "offsets_instance_overlap0.3"))
+        lines.append(
+            f"* Oracle, {kind} at the {g} grid: offsets grouping PQ-things {100 * ins['pq_things']:.2f} "
+            f"(instance-aware) / {100 * rel['pq_things']:.2f} (released) vs components {100 * cc['pq_things']:.2f}; "
+            f"cars {100 * _car(ins):.2f} / {100 * _car(rel):.2f} vs {100 * _car(cc):.2f}."
+        )
+    lines += ["", "## Grouping overlap swept (oracle, shells, model grid)", ""]
+    lines += ["| offsets | overlap | " + " | ".join(cols) + " |", "|---|---:|" + "---:|" * len(cols)]
+    for target in TARGETS:
+        for ov in OVERLAPS:
+            r = oracle[f"offsets_{target}_overlap{ov}"]
+            cells = [f"{100 * r[m]:.2f}" for m in HEADLINE] + [f"{100 * _car(r):.2f}"]
+            lines.append(f"| {target} | {ov} | " + " | ".join(cells) + " |")
     lines.append("")
     return "\n".join(lines)
 
@@ -390,7 +437,9 @@ def figure(payload: dict):
     runs = payload["runs"]
     fig, axes = study.new_figure(2, (10, 3.6))
     groups = [(t, k) for t in runs for k in ("offsets_predicted", "components_predicted", "offsets_ground_truth")]
-    labels = [f"{t}\n{k.replace('_predicted', ' (pred)').replace('_ground_truth', ' (GT sem)')}" for t, k in groups]
+    short = {"offsets_predicted": "offsets\npred. sem.", "components_predicted": "components\npred. sem.",
+             "offsets_ground_truth": "offsets\nGT sem."}  # fmt: skip
+    labels = [f"{t[:4]}.\n{short[k]}" for t, k in groups]
     for ax, metric in zip(axes, ("pq_things", "ap50")):
         for i, (t, k) in enumerate(groups):
             vals = [100 * r[k][metric] for r in runs[t]]
@@ -409,7 +458,8 @@ def figure(payload: dict):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("phase", choices=("train", "evaluate", "all"))
+    p.add_argument("phase", choices=("train", "evaluate", "all", "report"),
+                   help="report: rewrite the markdown and figure from the committed JSON")  # fmt: skip
     p.add_argument("--targets", nargs="+", default=list(TARGETS), choices=TARGETS)
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     p.add_argument("--steps", type=int, default=STEPS)
@@ -417,6 +467,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.phase in ("train", "all"):
         train(args.targets, args.seeds, args.steps)
+    if args.phase == "report":
+        out = Path(args.out) if args.out else study.RESULTS
+        payload = json.loads((out / "instances.json").read_text())
+        study.write_results("instances", payload, markdown(payload), figure(payload), out)
+        print(markdown(payload))
     if args.phase in ("evaluate", "all"):
         evaluate(args.targets, args.seeds, args.steps, args.out)
     return 0

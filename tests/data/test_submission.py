@@ -112,7 +112,8 @@ def test_synth_test_sequences_hold_no_ground_truth_and_their_zip_validates(tmp_p
     seq = tmp_path / "ds" / "sequences"
     assert sorted(p.name for p in (seq / "11" / "voxels").iterdir()) == ["000000.bin"]
     assert (seq / "11" / "velodyne" / "000000.bin").stat().st_size > 0
-    assert {p.suffix for p in (seq / "08" / "voxels").iterdir()} == {".bin", ".label", ".invalid", ".occluded", ".npz", ".inst"}
+    suffixes = {".bin", ".label", ".invalid", ".occluded", ".npz", ".inst"}
+    assert {p.suffix for p in (seq / "08" / "voxels").iterdir()} == suffixes
     for s in sub.TEST_SEQUENCES:
         sub.write_prediction(tmp_path / "pred", s, 0, np.zeros(grid, np.uint8), grid_shape=grid)
     z = sub.make_submission_zip(tmp_path / "pred", tmp_path / "s.zip", dataset_root=tmp_path / "ds")

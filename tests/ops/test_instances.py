@@ -96,6 +96,19 @@ def test_an_object_between_anchors_comes_from_the_leftover_components():
     assert _partition(found.ids) == _partition(ids)
 
 
+def test_a_leftover_strip_between_touching_objects_is_shared_by_nearest_voxel():
+    # two touching cars of 160 voxels whose proposals are cut short (offsets halved): the voxels no box claims form
+    # one strip across both cars, which is shared by nearest grouped voxel (140 / 180), not given whole to one car
+    labels, ids = _scene([(CAR, (4, 12, 4, 8, 2, 7)), (CAR, (12, 20, 4, 8, 2, 7))])
+    logits, offsets = _outputs(labels, ids)
+    (found,) = inst.extract_instances(logits, offsets * 0.5, thing_ids=THINGS)
+    assert len(found) == 2 and sorted(found.sizes.tolist()) == [140, 180]
+    for k in (1, 2):
+        gt = np.bincount(ids[found.ids == k]).argmax()
+        both = np.count_nonzero((found.ids == k) & (ids == gt))
+        assert both / np.count_nonzero((found.ids == k) | (ids == gt)) > 0.85
+
+
 def test_corner_voxels_outside_every_box_join_the_object_they_touch():
     # an L-shaped car: the short leg holds no anchor and lies outside the long leg's boxes
     labels, ids = _scene([(CAR, (4, 14, 4, 8, 2, 7))])
@@ -162,6 +175,10 @@ def test_group_proposals_nms_groups_nested_boxes_not_touching_ones():
     merged, mboxes, roots = inst.merge_groups(np.array([0, 1]), np.array([[0, 8, 0, 4, 0, 4], [2, 9, 0, 4, 0, 4]]),
                                               np.array([1, 1]))  # fmt: skip
     assert merged.tolist() == [0, 0] and roots.tolist() == [0] and mboxes[0].tolist() == [0, 9, 0, 4, 0, 4]
+    # a cabin on a body (footprint inside, z ranges touching) merges; a car beside it (touching along x) does not
+    stacked = np.array([[0, 8, 0, 4, 0, 3], [2, 6, 1, 3, 3, 5], [8, 16, 0, 4, 0, 3]], float)
+    merged, _, roots = inst.merge_groups(np.arange(3), stacked, np.array([1, 1, 1]))
+    assert merged.tolist() == [0, 0, 1] and roots.tolist() == [0, 2]
 
 
 def test_boxes_to_metres():

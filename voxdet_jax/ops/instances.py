@@ -14,13 +14,14 @@ proposal, and proposals of one object agree on its extent; this module turns the
    kept box of its class by at least ``overlap`` joins that kept box's group. The overlap is the intersection over
    the smaller box (IoMin), not the IoU: proposals of a rotated or composite object (a car's cross-sections, a
    truck's cabin and box) nest inside each other with a small IoU, while two touching objects' boxes share no
-   volume. Groups whose union boxes overlap that much again are merged (:func:`merge_groups`), until stable.
+   volume. Groups whose union boxes overlap that much again, or stand one on the other, are merged
+   (:func:`merge_groups`), until stable.
 3. :func:`extract_instances`: every voxel predicted as a thing joins the group of its own cell's anchor when the
    anchor has the voxel's class and the anchor's box contains the voxel, otherwise the highest-scoring group of its class whose box (the union of the
    group's proposal boxes) contains it; voxels no group claims (objects too small to hold an anchor, e.g. a pole
    between anchors, or the corners of a rotated car outside its cross-section boxes) are split into connected
-   components per class: a component touching groups of its class joins the one it touches most, the others
-   become instances of their own, so no predicted thing voxel is lost.
+   components per class: a component touching groups of its class goes to them, each voxel to the group of its
+   nearest grouped voxel; the others become instances of their own, so no predicted thing voxel is lost.
 
 The baseline, :func:`connected_components`, labels the 26-connected components of each thing class of a semantic
 volume (predicted or ground truth). Both return :class:`Instances`, whose box is the tight extent of the
@@ -200,6 +201,21 @@ def _overlap(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return np.where(smaller > 0, inter / np.where(smaller > 0, smaller, 1.0), 0.0)
 
 
+def _stacked(box: np.ndarray, boxes: np.ndarray, overlap: float) -> np.ndarray:
+    """Which of ``boxes (N, 6)`` stand on or under ``box (6,)``: footprints (x, y) overlapping by at least
+    ``overlap`` (intersection over the smaller footprint) and z ranges touching or overlapping."""
+    inter = np.ones(len(boxes))
+    for a in range(2):
+        inter *= np.clip(
+            np.minimum(box[2 * a + 1], boxes[:, 2 * a + 1]) - np.maximum(box[2 * a], boxes[:, 2 * a]), 0, None
+        )
+    area = np.prod(np.clip(boxes[:, 1:4:2] - boxes[:, 0:4:2], 0, None), axis=-1)
+    smaller = np.minimum(area, np.prod(np.clip(box[1:4:2] - box[0:4:2], 0, None)))
+    footprint = np.where(smaller > 0, inter / np.where(smaller > 0, smaller, 1.0), 0.0)
+    gap = np.maximum(box[4], boxes[:, 4]) - np.minimum(box[5], boxes[:, 5])
+    return (footprint >= overlap) & (gap <= 0)
+
+
 def _check_overlap(overlap: float) -> None:
     if not 0.0 < overlap <= 1.0:
         raise ValueError(f"overlap: expected a value in (0, 1], got {overlap}")
@@ -248,7 +264,9 @@ def group_proposals(boxes, classes, scores, *, overlap: float = DEFAULT_OVERLAP)
 
 
 def merge_groups(group, boxes, classes, *, overlap: float = DEFAULT_OVERLAP):
-    """Merge groups of one class whose boxes overlap by at least ``overlap`` (IoMin), repeatedly, until stable.
+    """Merge groups of one class whose boxes overlap by at least ``overlap`` (IoMin), or stand one on the other
+    (footprints overlapping that much, z ranges touching: a car's cabin on its body; same-class objects do not stack
+    in a street, while they do stand side by side), repeatedly, until stable.
 
     Args:
       group: ``(N,)`` int group of every proposal (:func:`group_proposals`), groups in descending score.
@@ -271,7 +289,10 @@ def merge_groups(group, boxes, classes, *, overlap: float = DEFAULT_OVERLAP):
             if root[a] != a:
                 continue
             cand = np.flatnonzero((root == np.arange(k)) & (classes == classes[a]) & (np.arange(k) > a))
-            hit = cand[_overlap(boxes[a], boxes[cand]) >= overlap] if cand.size else cand
+            if cand.size:
+                hit = cand[(_overlap(boxes[a], boxes[cand]) >= overlap) | _stacked(boxes[a], boxes[cand], overlap)]
+            else:
+                hit = cand
             if hit.size:
                 root[np.isin(root, hit)] = a
                 boxes[a, 0::2] = np.minimum(boxes[a, 0::2], boxes[hit, 0::2].min(0))
@@ -429,24 +450,31 @@ def _frame_instances(sem, conf, cls, score, boxes, strides, things, overlap, min
     ids[vi[hit], vj[hit], vk[hit]] = (assigned[hit] + 1).astype(np.int32)
     classes = list(g_cls)
     inst_scores = list(g_score)
-    # (c) leftovers: connected components per class; a component touching groups of its class joins the one it
-    # touches most (an object's corners outside its cross-section boxes), the others become instances
+    # (c) leftovers: connected components per class. A component touching groups of its class goes to them, each
+    # voxel to the group of its nearest grouped voxel (an object's corners outside its boxes join it; a leftover
+    # strip between two touching objects is split between them, not given whole to one); the others become
+    # instances of their own
     if (~hit).any():
         left = np.zeros(shape, np.int32)
         left[vi[~hit], vj[~hit], vk[~hit]] = v_cls[~hit]
         cc = connected_components(left, thing_ids=things, scores=conf)
         for n, sl in enumerate(_grown_slices(cc.boxes, shape)):
+            sub = ids[sl]  # a view: writes go to ids
             comp = cc.ids[sl] == n + 1
             ring = ndimage.binary_dilation(comp, structure=_STRUCTURE_26) & ~comp
-            touch = ids[sl][ring]
+            touch = np.unique(sub[ring])
             touch = touch[touch > 0]
-            touch = touch[np.asarray(classes, np.int64)[touch - 1] == cc.classes[n]] if touch.size else touch
-            if touch.size:
-                ids[sl][comp] = np.bincount(touch).argmax()
+            touch = touch[np.asarray(classes, np.int64)[touch - 1] == cc.classes[n]]
+            if touch.size == 1:
+                sub[comp] = touch[0]
+            elif touch.size:
+                seeds = np.isin(sub, touch)
+                nearest = ndimage.distance_transform_edt(~seeds, return_distances=False, return_indices=True)
+                sub[comp] = sub[tuple(nearest)][comp]
             else:
                 classes.append(int(cc.classes[n]))
                 inst_scores.append(float(cc.scores[n]))
-                ids[sl][comp] = len(classes)
+                sub[comp] = len(classes)
     return _finish(ids, classes, inst_scores)
 
 
