@@ -16,16 +16,19 @@
 #
 # VoxDet (NeurIPS 2025) treats semantic occupancy as dense object detection: besides the class of each voxel, the
 # head regresses for every voxel the distances to the boundary of its instance in the six axis directions (the
-# VoxNT targets, notebook 01) and uses them to aggregate features from the instance's extent. This notebook trains
-# the `synthetic_study` preset (VoxDet-L with 16 channels on 64 x 64 x 8 label grids: the synthetic 256 x 256 x 32
-# scenes downsampled 4x) on a handful of synthetic LiDAR scenes, then looks at what it learned.
+# VoxNT targets, notebook 01) and uses them to aggregate features from the instance's extent. This notebook runs
+# the README's main job -- the `tiny_synthetic` preset: VoxDet-L with 16 channels on 64 x 64 x 8 label grids (the
+# synthetic 256 x 256 x 32 scenes downsampled 4x), lr 8e-3 -- on a shorter schedule, then looks at what it learned.
 #
-# It is a CPU-sized run, cut down further so the notebook fits CI: 200 batch-1 steps on 6 training scenes, 2
-# validation scenes (the preset itself runs 800 steps on 32 scenes). Expect geometry, not semantics.
+# The main job trains 1500 batch-1 steps on 64 scenes (~9.5 minutes on a quiet 2-core CPU); here it is 400 steps on
+# 16 training scenes and 4 held-out ones, so the notebook stays a few minutes. Scores are taken as the main job
+# takes them: on the held-out scenes at the dataset's 256 x 256 x 32 grid (the prediction upsampled by voxel
+# repetition), official rule.
 #
 # **Under CI** (`CI=true` in the environment, as the test suite's CI sets it) the notebook runs a 40-step schedule
-# (validation every 10 steps) on the same scenes: the test only checks that every cell runs, so the curves are
-# short and the printed numbers are those of an almost untrained model, not the 200-step run the text describes.
+# (validation every 10 steps) on 6 training and 2 held-out scenes: the test only checks that every cell runs, so
+# the curves are short and the printed numbers are those of an almost untrained model, not the 400-step run the
+# text describes.
 
 # %%
 # %matplotlib inline
@@ -57,21 +60,22 @@ NAMES = SEMANTIC_KITTI.class_names
 # %% [markdown]
 # ## Configuration
 #
-# The experiment preset plus command-line style overrides (`voxdet-jax train --config synthetic_study --set ...`
+# The main job's preset plus command-line style overrides (`voxdet-jax train --preset tiny_synthetic --set ...`
 # accepts the same strings). The work directory is a fresh temporary folder, never the repository.
 
 # %%
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
-STEPS = 40 if IN_CI else 200  # CI checks that every cell runs; the text describes the 200-step run
+STEPS = 40 if IN_CI else 400  # CI checks that every cell runs; the text describes the 400-step run
+SCENES = (6, 2) if IN_CI else (16, 4)  # (training, held-out)
 cfg = apply_overrides(
-    get_experiment("synthetic_study"),
+    get_experiment("tiny_synthetic"),
     [
         f"train.steps={STEPS}",
         f"train.eval_every={STEPS // 4}",
         f"train.log_every={STEPS // 20}",
         f"train.checkpoint_every={STEPS}",
-        "data.num_train_scenes=6",
-        "data.num_val_scenes=2",
+        f"data.num_train_scenes={SCENES[0]}",
+        f"data.num_val_scenes={SCENES[1]}",
     ],
 )
 workdir = Path(tempfile.mkdtemp(prefix="voxdet_nb02_"))
@@ -83,9 +87,9 @@ print(json.dumps({"model": {k: getattr(cfg.model, k) for k in ("num_classes", "s
 # ## Train
 #
 # `train` generates the scenes (in worker processes), compiles the pure sharded `train_step`, validates at step 0,
-# every 50 steps (10 under CI) and at the end, and writes `log.jsonl`, `metrics.json` and orbax checkpoints. This is the
-# slow cell (about 1.5 minutes on a quiet 2-core CPU, 3-4x that on a busy one: ~15 s of scene generation, ~30 s of compilation,
-# ~0.2 s per step).
+# every 100 steps (10 under CI) and at the end, and writes `log.jsonl`, `metrics.json` and orbax checkpoints (the
+# terminal's progress line, with steps/s, ETA and the last validation, is off here). This is the slow cell (about 3 minutes
+# on a quiet 2-core CPU: ~15 s of scene generation, ~50 s of compilation, ~0.3 s per step).
 
 # %%
 t = time.time()
@@ -226,26 +230,25 @@ for c, name in enumerate(voxnt.CHANNELS[:4]):  # z has only 2 levels on this gri
     )
 
 # %% [markdown]
-# ## What this small run does and does not learn
+# ## What this short run does and does not learn
 #
-# The numbers above are from this run (they move by a few points with the machine's thread timing, not with the
-# seed, which is fixed).
+# The numbers quoted here are from the 400-step run on a quiet 2-core CPU (2026-12-18; 3 min 39 s for the whole
+# notebook); the seed is fixed, so a rerun gives them again up to the machine's thread timing.
 #
-# * **Geometry: yes.** Completion IoU ends at about twice both the trivial baseline and the random start (whose
-#   near-all-occupied guess has recall 1 and an IoU around 30 %): the model completes the ground slab and the large
-#   structures from a sparse scan, which the baseline (only the voxels the LiDAR hit) cannot. It also
-#   over-completes: the predicted BEV is a filled, rounded blob.
-# * **Semantics: barely.** mIoU stays in the low single digits. After 200 steps only the ground classes (road
-#   first, then sidewalk, parking, terrain) get a non-zero IoU, and they swap from one validation to the next; cars, poles, people and the other small classes stay
-#   at 0, as the per-class curves show. The paper's results are for 25k steps of batch 4 on 256 x 256 x 32
-#   SemanticKITTI with 128 channels; the `synthetic_study` preset's full 800 steps learn the large classes better,
-#   and `--set train.steps=...` goes further.
+# * **Geometry: yes.** Completion IoU ends at 31.5, against 11.5 for the trivial baseline and 7.2 at the random
+#   start, at the dataset's 256 x 256 x 32 grid. That is close to what any model on 64 x 64 x 8 labels can score
+#   there (33.4 for the held-out scenes' own labels downsampled and upsampled back,
+#   `experiments/results/main_job_recipe.md`): an occupied 0.8 m block fills 64 voxels where the surface has a few.
+# * **Semantics: the ground and the large surfaces.** mIoU 2.3 (baseline 0.4): road 17, sidewalk 11, building 8,
+#   terrain 7, the other classes 0. The main job itself (1500 steps on 64 scenes, the README's Quickstart) ends at
+#   mIoU 8.1 with cars at 14 IoU; the paper's results are for 25k steps of batch 4 on SemanticKITTI with 128
+#   channels.
 # * **Offsets: not yet.** Compare the printed errors with "a constant at the mean": at this length the regressed
-#   x / y distances are no better than a constant (the scatter is flat: the head predicts about the mean run length
-#   everywhere), and their correlation with the VoxNT targets is near zero. The
-#   regression loss is a small term next to the classification losses and needs far longer training.
-#   Whether the instance-level regression helps the semantics (the paper's claim: VoxNT and the offset-guided
-#   aggregation add mIoU) cannot be read from a run this short; `experiments/` holds the ablations for that.
+#   x / y distances are no better than a constant, and their correlation with the VoxNT targets is near zero. The
+#   regression loss is a small term next to the classification losses and needs far longer training (the
+#   instance study, `experiments/results/instances.md`, trains 1500 steps on 0.4 m labels for that). Whether the
+#   instance-level regression helps the semantics (the paper's claim) cannot be read from a run this short;
+#   `experiments/` holds the ablations for that.
 
 # %%
 shutil.rmtree(workdir)  # the run was only for this notebook; comment out to keep it for `voxdet-jax evaluate`

@@ -4,9 +4,9 @@ Named after the paper setting they reproduce or the CPU job they serve:
 
 * ``voxdet_l_semantickitti`` -- the released VoxDet-L (``configs/voxdet-semnatickitti-lidar.py``, spec §1, §7):
   22,084,900 parameters (21,862,308 without the aux head);
-* ``tiny_synthetic`` -- the README's main job on the built-in synthetic benchmark (CPU, minutes); its ablation
-  rows ``tiny_ablation_a`` ... ``_f``;
-* ``synthetic_study`` -- the paper-analysis studies (``experiments/``) and notebook 02; its ablation rows
+* ``tiny_synthetic`` -- the README's main job on the built-in synthetic benchmark (CPU, minutes; notebook 02 runs it
+  on a shorter schedule); its ablation rows ``tiny_ablation_a`` ... ``_f``;
+* ``synthetic_study`` -- the paper-analysis studies (``experiments/``); its ablation rows
   ``synthetic_study_a`` ... ``_f``;
 * ``voxdet_c_semantickitti`` -- the released camera VoxDet (``configs/voxdet-semantickitti-cam.py``, spec §2, §7):
   52,757,158 trainable parameters; ``voxdet_c_kitti360`` -- its KITTI-360 variant
