@@ -325,18 +325,27 @@ def _check_things(thing_ids) -> tuple[int, ...]:
     return ids
 
 
-def _components(mask: np.ndarray) -> tuple[np.ndarray, int]:
-    """26-connected components of a bool volume, computed on its bounding box -> (labels int32, count)."""
+def _class_components(sem: np.ndarray, things: tuple[int, ...]) -> tuple[np.ndarray, list[int]]:
+    """26-connected components of every thing class of ``sem`` -> ``(ids int32, class of each id)``, each class
+    labelled on the bounding box of its voxels (found from one pass over the volume, not one per class)."""
     from scipy import ndimage
 
-    out = np.zeros(mask.shape, np.int32)
-    if not mask.any():
-        return out, 0
-    idx = np.nonzero(mask)
-    sl = tuple(slice(int(i.min()), int(i.max()) + 1) for i in idx)
-    lab, n = ndimage.label(mask[sl], structure=_STRUCTURE_26)
-    out[sl] = lab
-    return out, int(n)
+    ids = np.zeros(sem.shape, np.int32)
+    classes: list[int] = []
+    coords = np.nonzero(np.isin(sem, things))
+    if not coords[0].size:
+        return ids, classes
+    values = sem[coords]
+    for c in things:
+        at = values == c
+        if not at.any():
+            continue
+        sl = tuple(slice(int(i[at].min()), int(i[at].max()) + 1) for i in coords)
+        lab, n = ndimage.label(sem[sl] == c, structure=_STRUCTURE_26)
+        sub = ids[sl]
+        sub[lab > 0] = lab[lab > 0] + len(classes)
+        classes += [c] * int(n)
+    return ids, classes
 
 
 def _finish(ids: np.ndarray, classes, scores) -> Instances:
@@ -378,13 +387,7 @@ def connected_components(semantics, *, thing_ids, scores=None) -> Instances:
         scores = np.asarray(scores, np.float32)
         if scores.shape != sem.shape:
             raise ValueError(f"scores: expected shape {sem.shape} like semantics, got {scores.shape}")
-    ids = np.zeros(sem.shape, np.int32)
-    classes: list[int] = []
-    for c in things:
-        lab, n = _components(sem == c)
-        if n:
-            ids = np.where(lab > 0, lab + len(classes), ids)
-            classes += [c] * n
+    ids, classes = _class_components(sem, things)
     if scores is None:
         inst_scores = np.ones(len(classes), np.float32)
     else:
