@@ -8,7 +8,7 @@ that CPU contention hits both alike:
 
 * ``offsets``: :func:`~voxdet_jax.ops.instances.extract_instances` (argmax + confidence + proposals in one jitted
   program, then the NumPy grouping and assignment), from logits and offsets as a model returns them;
-* ``components``: the baseline, the same jitted argmax + confidence, then
+* ``components``: the baseline, the jitted argmax + confidence (``semantics_and_confidence``), then
   :func:`~voxdet_jax.ops.instances.connected_components` (26-connected, class-aware, scipy.ndimage).
 
 Fields: ``compile_s`` (first call), ``median_ms`` / ``min_ms`` / ``max_ms`` over ``--repeats`` steady-state calls
@@ -70,13 +70,12 @@ def main(argv=None) -> int:
     logits_np, offsets_np, _ = model_like_outputs(args.seed)
     logits, offsets = jnp.asarray(logits_np), jnp.asarray(offsets_np)
     things = SEMANTIC_KITTI.thing_ids()
-    sem_conf = jax.jit(lambda x: (jnp.argmax(x, -1), jnp.max(jax.nn.softmax(x, -1), -1)))
 
     def offsets_method():
         return instances.extract_instances(logits, offsets, thing_ids=things)[0]
 
     def components_method():
-        sem, conf = jax.device_get(sem_conf(logits))
+        sem, conf = jax.device_get(instances.semantics_and_confidence(logits))
         return instances.connected_components(sem[0], thing_ids=things, scores=conf[0])
 
     methods = {"offsets": offsets_method, "components": components_method}

@@ -112,44 +112,27 @@ def ground_truth(cfg, factor: int | None = None, *, solid: bool = False) -> list
 
 
 class Scorer:
-    """Panoptic stats and box AP of one (method, semantics) over frames."""
+    """:class:`voxdet_jax.instance_metrics.InstanceScorer` of one (method, semantics) over frames, fed
+    :class:`~voxdet_jax.ops.instances.Instances`, summarised to the study's columns."""
 
     def __init__(self):
-        from voxdet_jax import instance_metrics as im
-
-        self.stats = im.PanopticStats.zeros(20)
-        self.ap = im.BoxAPAccumulator()
-        self.count = 0
-
-    def add(self, found, stuff_sem, gt: dict) -> None:
-        """``found``: :class:`~voxdet_jax.ops.instances.Instances`; ``stuff_sem``: the semantics the instances came
-        from (their classes are written over it, so segments and instances agree)."""
-        import numpy as np
-
-        from voxdet_jax import instance_metrics as im
         from voxdet_jax.data.labels import SEMANTIC_KITTI
+        from voxdet_jax.instance_metrics import InstanceScorer
 
-        things = SEMANTIC_KITTI.thing_ids()
-        sem = np.where(found.ids > 0, found.classes[np.maximum(found.ids, 1) - 1], stuff_sem)
-        sem = np.where(np.isin(sem, things) & (found.ids == 0), 0, sem)  # thing voxels no instance claimed
-        self.stats = self.stats + im.panoptic_stats(sem, found.ids, gt["labels"], gt["instances"], num_classes=20,
-                                                    thing_ids=things)  # fmt: skip
-        self.ap.add(found.boxes, found.classes, found.scores, gt["boxes"], gt["box_classes"])
-        self.count += len(found)
+        self.inner = InstanceScorer(SEMANTIC_KITTI.class_names, SEMANTIC_KITTI.thing_ids())
+
+    def add(self, found, sem, gt: dict) -> None:
+        """``found``: the instances of ``sem``, the ``(X, Y, Z)`` semantics they were made from."""
+        self.inner.add(sem, found.ids, found.boxes, found.classes, found.scores, gt["labels"], gt["instances"])
 
     def scores(self) -> dict:
-        from voxdet_jax import instance_metrics as im
         from voxdet_jax.data.labels import SEMANTIC_KITTI
 
         names, things = SEMANTIC_KITTI.class_names, SEMANTIC_KITTI.thing_ids()
-        pan = im.panoptic_scores(self.stats, names, things)
-        ap = self.ap.scores(names, things, (0.25, 0.5))
-        keep = ("pq", "sq", "rq", "pq_dagger", "pq_things", "sq_things", "rq_things", "pq_stuff")
-        per_class = {
-            k: v for k, v in pan.items() if k.startswith("pq_") and k[3:] in names and int(names.index(k[3:])) in things
-        }
-        return {**{k: pan[k] for k in keep}, "ap25": ap["ap25"], "ap50": ap["ap50"], "instances": self.count,
-                "per_class_pq": per_class}  # fmt: skip
+        s = self.inner.scores()
+        keep = ("pq", "sq", "rq", "pq_dagger", "pq_things", "sq_things", "rq_things", "pq_stuff", "ap25", "ap50")
+        per_class = {f"pq_{names[c]}": s[f"pq_{names[c]}"] for c in things if f"pq_{names[c]}" in s}
+        return {**{k: s[k] for k in keep}, "instances": self.inner.instances, "per_class_pq": per_class}
 
 
 def oracle_offsets(gt: dict, target: str):
@@ -158,12 +141,10 @@ def oracle_offsets(gt: dict, target: str):
     import numpy as np
 
     from voxdet_jax.ops import voxnt
+    from voxdet_jax.train.step import regression_run_lengths
 
     labels = gt["labels"][None]
-    if target == "instance":
-        rl = voxnt.instance_run_lengths(labels, gt["instances"][None])
-    else:
-        rl = voxnt.run_lengths(labels)
+    rl = regression_run_lengths(labels, gt["instances"][None], target)
     offsets = np.asarray(voxnt.official_offsets(rl))[:, ::4, ::4, ::4]
     return np.zeros(labels.shape + (20,), np.float32), offsets
 
@@ -226,7 +207,6 @@ def anchor_target_changes(cfg) -> dict:
 
 def evaluate_run(wd: Path, gts: list[dict]) -> dict:
     """One trained run: offsets vs components on its predicted semantics and on the ground-truth semantics."""
-    import jax
     import numpy as np
 
     from voxdet_jax.data.labels import SEMANTIC_KITTI
@@ -239,8 +219,7 @@ def evaluate_run(wd: Path, gts: list[dict]) -> dict:
     for i, (out, gt) in enumerate(zip(frames, gts, strict=True)):
         assert int(out.batch["frame_id"][0]) == i, "frames out of order"
         logits, offsets = out.logits[None], out.offsets[None]
-        sem = np.argmax(out.logits, -1)
-        conf = np.asarray(jax.nn.softmax(out.logits, -1)).max(-1)
+        sem, conf = (np.asarray(a) for a in instances.semantics_and_confidence(out.logits))
         (found,) = instances.extract_instances(logits, offsets, thing_ids=things)
         scorers["offsets_predicted"].add(found, sem, gt)
         scorers["components_predicted"].add(instances.connected_components(sem, thing_ids=things, scores=conf), sem, gt)

@@ -9,6 +9,7 @@ import pytest
 
 from voxdet_jax.instance_metrics import (
     BoxAPAccumulator,
+    InstanceScorer,
     PanopticStats,
     average_precision,
     box_ap,
@@ -273,3 +274,22 @@ def test_matches_a_plain_loop_on_random_frames():
         assert ref["tp"].sum() > 0
         for k, v in ref.items():
             np.testing.assert_allclose(getattr(got, k), v, err_msg=k)
+
+
+def test_instance_scorer_accumulates_the_panoptic_and_box_scores():
+    sem = np.zeros((6, 6, 4), np.int64)
+    inst = np.zeros_like(sem)
+    sem[0:2, 0:2, 0:2], inst[0:2, 0:2, 0:2] = 1, 1
+    sem[4:6, 4:6, 0:3], inst[4:6, 4:6, 0:3] = 1, 2
+    sem[:, :, 3] = 9
+    names = ("empty",) + tuple(f"c{i}" for i in range(1, 20))
+    boxes, classes, _ = boxes_from_instances(sem, inst, (1,))
+    scorer = InstanceScorer(names, (1,))
+    for _ in range(2):
+        scorer.add(sem, inst, boxes, classes, np.array([0.9, 0.8]), sem, inst)
+    s = scorer.scores()
+    assert s["pq"] == pytest.approx(1.0) and s["pq_things"] == pytest.approx(1.0) and s["ap50"] == pytest.approx(1.0)
+    assert scorer.instances == 4
+    # the same as composing the parts by hand
+    stats = panoptic_stats(sem, inst, sem, inst, num_classes=20, thing_ids=(1,))
+    assert s["sq_things"] == panoptic_scores(stats + stats, names, (1,))["sq_things"]

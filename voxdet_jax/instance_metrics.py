@@ -84,6 +84,7 @@ __all__ = [
     "average_precision",
     "box_ap",
     "BoxAPAccumulator",
+    "InstanceScorer",
 ]
 
 MATCH_IOU = 0.5
@@ -493,3 +494,33 @@ class BoxAPAccumulator:
         self, class_names: Sequence[str], thing_ids: Sequence[int], thresholds: Sequence[float] = (0.25, 0.5)
     ) -> dict[str, float]:
         return box_ap(self.preds, self.gts, class_names=class_names, thing_ids=thing_ids, thresholds=thresholds)
+
+
+class InstanceScorer:
+    """Panoptic statistics and box AP of predicted instances, accumulated frame by frame.
+
+    ``scorer.add(...)`` per frame with the prediction (semantics, instance ids and the instances' box list) and the
+    ground truth (semantics with ``ignore_index``, instance ids; its boxes are :func:`boxes_from_instances`), then
+    ``scorer.scores()`` -> :func:`panoptic_scores` and :func:`box_ap` in one dict. The prediction's thing segments
+    are its ``(class, id)`` pairs (:func:`panoptic_stats`), so pass semantics whose thing voxels carry their
+    instance's class (the argmax the instances were made from does).
+    """
+
+    def __init__(self, class_names: Sequence[str], thing_ids: Sequence[int], *, ignore_index: int = 255) -> None:
+        self.class_names, self.thing_ids = tuple(class_names), tuple(int(t) for t in thing_ids)
+        self.ignore_index = ignore_index
+        self.stats = PanopticStats.zeros(len(self.class_names))
+        self.boxes = BoxAPAccumulator()
+        self.instances = 0
+
+    def add(self, pred_sem, pred_ids, pred_boxes, pred_classes, pred_scores, gt_sem, gt_ids) -> None:
+        """One frame: ``(X, Y, Z)`` integer volumes and the ``(N, 6)`` / ``(N,)`` / ``(N,)`` prediction box list."""
+        self.stats = self.stats + panoptic_stats(pred_sem, pred_ids, gt_sem, gt_ids, num_classes=len(self.class_names),
+                                                 thing_ids=self.thing_ids, ignore_index=self.ignore_index)  # fmt: skip
+        gt_boxes, gt_classes, _ = boxes_from_instances(gt_sem, gt_ids, self.thing_ids)
+        self.boxes.add(pred_boxes, pred_classes, pred_scores, gt_boxes, gt_classes)
+        self.instances += len(np.asarray(pred_classes))
+
+    def scores(self, thresholds: Sequence[float] = (0.25, 0.5)) -> dict[str, float]:
+        return {**panoptic_scores(self.stats, self.class_names, self.thing_ids),
+                **self.boxes.scores(self.class_names, self.thing_ids, thresholds)}  # fmt: skip

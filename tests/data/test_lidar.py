@@ -229,3 +229,16 @@ def test_downsample_instances_keeps_two_touching_cars_apart():
         downsample_instances(labels, inst[:4], 2)
     with pytest.raises(ValueError, match="labels_down"):
         downsample_instances(labels, inst, 2, labels[:2])
+
+
+def test_upsample_labels_repeats_every_voxel():
+    from voxdet_jax.data.lidar import upsample_labels
+
+    v = np.arange(8, dtype=np.uint8).reshape(2, 2, 2)
+    up = upsample_labels(v, 2)
+    assert up.shape == (4, 4, 4) and np.array_equal(up[::2, ::2, ::2], v) and np.array_equal(up[1::2, 1::2, 1::2], v)
+    assert upsample_labels(v, 1) is v
+    with pytest.raises(ValueError, match="factor"):
+        upsample_labels(v, 0)
+    with pytest.raises(ValueError, match="volume"):
+        upsample_labels(v[0], 2)

@@ -119,11 +119,6 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _upsample(volume, f: int):
-    """``(X, Y, Z)`` -> ``(fX, fY, fZ)`` by voxel repetition (``predict``'s rule for its class maps)."""
-    return volume if f == 1 else volume.repeat(f, 0).repeat(f, 1).repeat(f, 2)
-
-
 def frame_record(inst, *, sequence: str, frame: int, f: int, grid, voxel_size, origin, class_names,
                  method: str) -> dict:  # fmt: skip
     """The JSON document of one frame (see the module docstring) from model-grid ``Instances`` ``inst``: boxes
@@ -172,6 +167,8 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
 
     from voxdet_jax.data import labels as label_tables
     from voxdet_jax.data import semantickitti as sk
+    from voxdet_jax.data.lidar import upsample_labels
+    from voxdet_jax.instance_metrics import InstanceScorer
     from voxdet_jax.io_utils import atomic_write_text, check_writable_dir
     from voxdet_jax.ops import instances as inst_ops
     from voxdet_jax.train import data as data_lib
@@ -185,7 +182,7 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
     grid = data_lib.file_grid(cfg)
     f = cfg.data.label_downsample
     voxel_size, origin = _voxel_geometry(cfg, grid)
-    scorer = _Scorer(labelset, things) if evaluate else None
+    scorer = InstanceScorer(labelset.class_names, things) if evaluate else None
     count, objects = 0, 0
     for fo in frames:
         if method == "offsets":
@@ -194,18 +191,20 @@ def write_instances(workdir, out, *, data_root=None, split=None, which="best", m
             inst = inst_ops.extract_instances(fo.logits[None], fo.offsets[None], thing_ids=things)[0]
         else:
             # scored by the mean softmax probability of the voxels' class (AP ranks by score)
-            top = fo.logits.max(axis=-1, keepdims=True)
-            conf = 1.0 / np.exp(fo.logits - top).sum(axis=-1)
-            inst = inst_ops.connected_components(np.argmax(fo.logits, axis=-1), thing_ids=things, scores=conf)
-        ids = _upsample(np.asarray(inst.ids), f)
+            sem, conf = (np.asarray(a) for a in inst_ops.semantics_and_confidence(fo.logits))
+            inst = inst_ops.connected_components(sem, thing_ids=things, scores=conf)
+        ids = upsample_labels(np.asarray(inst.ids), f)
         folder = out / "sequences" / fo.sequence / "instances"
         sk.write_instances(folder / f"{fo.frame:06d}.inst", ids)  # uint16, atomic; ValueError past 65535 ids
         record = frame_record(inst, sequence=fo.sequence, frame=fo.frame, f=f, grid=grid, voxel_size=voxel_size,
                               origin=origin, class_names=labelset.class_names, method=method)  # fmt: skip
         atomic_write_text(folder / f"{fo.frame:06d}.json", json.dumps(record, indent=1))
         if scorer is not None:
-            sem = _upsample(np.argmax(fo.logits, axis=-1), f)
-            scorer.add(sem, ids, *_ground_truth(cfg, fo, grid, labelset), record)
+            sem = upsample_labels(np.argmax(fo.logits, axis=-1), f)
+            rows = record["instances"]
+            boxes = np.asarray([r["box_voxels"] for r in rows], np.float64).reshape(-1, 6)
+            scorer.add(sem, ids, boxes, np.asarray([r["class"] for r in rows], np.int64),
+                       np.asarray([r["score"] for r in rows]), *_ground_truth(cfg, fo, grid, labelset))  # fmt: skip
         count += 1
         objects += len(record["instances"])
     print(f"wrote {objects} instances of {count} frames ({method}) under {out / 'sequences'}")
@@ -238,37 +237,3 @@ def _ground_truth(cfg, fo, grid, labelset):
     return layout.load_target(fo.sequence, fo.frame), sk.read_instances(
         layout.voxel_path(fo.sequence, fo.frame, "inst"), grid
     )
-
-
-class _Scorer:
-    """Panoptic statistics and box lists accumulated over frames (:mod:`voxdet_jax.instance_metrics`), at the
-    file grid."""
-
-    def __init__(self, labelset, things):
-        from voxdet_jax.instance_metrics import BoxAPAccumulator
-
-        self.labelset, self.things = labelset, tuple(things)
-        self.stats = None
-        self.boxes = BoxAPAccumulator()
-
-    def add(self, sem, ids, gt_sem, gt_ids, record) -> None:
-        """One frame: predicted classes and instance ids, the target (255 = ignored) and its instance ids,
-        ``(X, Y, Z)`` each; ``record`` the frame's JSON document (its boxes, classes, scores)."""
-        import numpy as np
-
-        from voxdet_jax import instance_metrics as im
-
-        st = im.panoptic_stats(sem, ids, gt_sem, gt_ids, num_classes=self.labelset.num_classes,
-                               thing_ids=self.things, ignore_index=255)  # fmt: skip
-        self.stats = st if self.stats is None else self.stats + st
-        rows = record["instances"]
-        gt_boxes, gt_classes, _ = im.boxes_from_instances(gt_sem, gt_ids, self.things)
-        self.boxes.add(np.asarray([r["box_voxels"] for r in rows], np.float64).reshape(-1, 6),
-                       np.asarray([r["class"] for r in rows], np.int64), np.asarray([r["score"] for r in rows]),
-                       gt_boxes, gt_classes)  # fmt: skip
-
-    def scores(self) -> dict:
-        from voxdet_jax import instance_metrics as im
-
-        names = self.labelset.class_names
-        return {**im.panoptic_scores(self.stats, names, self.things), **self.boxes.scores(names, self.things)}

@@ -220,6 +220,20 @@ def downsample_labels(labels: np.ndarray, factor: int = 2) -> np.ndarray:
     return out.reshape(x, y, z)
 
 
+def upsample_labels(volume: np.ndarray, factor: int) -> np.ndarray:
+    """A model-grid volume ``(X, Y, Z)`` (classes, instance ids) -> ``(fX, fY, fZ)``, every voxel repeated
+    ``factor`` times per axis: how ``voxdet-jax predict`` and ``instances`` bring a downsampled preset's output to
+    the dataset's file grid (the device-side twin is :func:`voxdet_jax.train.step.upsample_prediction`).
+    ``factor = 1`` returns the volume itself."""
+    volume = np.asarray(volume)
+    if volume.ndim != 3:
+        raise ValueError(f"volume: expected shape (X, Y, Z), got {volume.shape}")
+    f = int(factor)
+    if f < 1:
+        raise ValueError(f"factor: expected an integer >= 1, got {factor}")
+    return volume if f == 1 else volume.repeat(f, 0).repeat(f, 1).repeat(f, 2)
+
+
 def downsample_instances(
     labels_full: np.ndarray, instances: np.ndarray, factor: int = 2, labels_down: np.ndarray | None = None
 ) -> np.ndarray:

@@ -51,6 +51,7 @@ __all__ = [
     "group_proposals",
     "merge_groups",
     "offset_proposals",
+    "semantics_and_confidence",
 ]
 
 DEFAULT_OVERLAP = 0.3
@@ -163,13 +164,24 @@ def offset_proposals(logits, offsets) -> dict[str, jax.Array]:
     return _offset_proposals(jnp.asarray(logits), jnp.asarray(offsets), strides)
 
 
+def _semantics_and_confidence(logits):
+    sem = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    conf = jnp.exp(jnp.max(jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1), axis=-1))
+    return sem, conf
+
+
+@jax.jit
+def semantics_and_confidence(logits) -> tuple[jax.Array, jax.Array]:
+    """``logits (..., C)`` -> ``(argmax class int32, its softmax probability float32)``, each ``(...)``: the
+    classes and per-voxel scores :func:`connected_components` takes for a prediction. Jitted."""
+    return _semantics_and_confidence(logits)
+
+
 @partial(jax.jit, static_argnums=2)
 def _offset_proposals(logits, offsets, strides):
     sx, sy, sz = strides
     grid = np.asarray(logits.shape[1:4], np.float32)
-    sem = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-    logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
-    conf = jnp.exp(jnp.max(logp, axis=-1))
+    sem, conf = _semantics_and_confidence(logits)
     rl = offsets.astype(jnp.float32) * jnp.asarray(np.repeat(grid, 2))
     rl = jnp.maximum(rl, 1.0)  # a run counts its own voxel (spec §6.1): at least 1
     anchors = [jnp.arange(n, dtype=jnp.float32) * s for n, s in zip(offsets.shape[1:4], strides, strict=True)]

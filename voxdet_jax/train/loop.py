@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 from voxdet_jax import losses, metrics
 from voxdet_jax.configs import ExperimentConfig
 from voxdet_jax.data import labels as label_tables
+from voxdet_jax.data.lidar import upsample_labels
 from voxdet_jax.io_utils import atomic_write_text, check_writable_dir
 from voxdet_jax.models import build_model
 from voxdet_jax.train import checkpoint as ckpt_lib
@@ -644,8 +645,7 @@ def predict(
     for batch in tqdm(pipe, desc="predict", total=len(pipe), disable=not progress):
         _, pred = run.eval_step(run.state, put_batch(batch, run.mesh))
         pred = np.asarray(jax.device_get(pred))[0]
-        if f > 1:
-            pred = pred.repeat(f, 0).repeat(f, 1).repeat(f, 2)
+        pred = upsample_labels(pred, f)
         seq_name, frame_no = batch_frame(batch)
         sequences.add(seq_name)
         sub.write_prediction(out, seq_name, frame_no, pred, grid_shape=pred.shape)
