@@ -9,19 +9,24 @@ Rows (:data:`voxdet_jax.configs.ABLATION_ROWS`, our reading of the paper's table
 * (e) + decoupled neck, SVE (TPV) on the classification branch only;
 * (f) full VoxDet: decoupled cls/reg necks, each with SVE.
 
-Each row trains the ``synthetic_study`` preset's model with the row's switches (800 batch-1 steps, ~2.5 min per
-run on a 2-core CPU) for every seed in ``--seeds`` (the seed sets the initialisation, drop-path and point
-subsampling; the train split, its order and the held-out split are the same for every run) and is scored on the
-8 held-out scenes (completion IoU, mIoU over classes 1-19, official rule). Results:
+Each row trains the ``synthetic_study`` preset's model with the row's switches (1000 batch-1 steps at max lr
+8e-3) for every seed in ``--seeds`` (the seed sets the initialisation, drop-path and point subsampling; the train
+split, its order and the held-out split are the same for every run) and is scored on the 8 held-out scenes
+(completion IoU, mIoU over classes 1-19, official rule, at the dataset's 256x256x32 grid). A claim of the paper
+("(f) beats (a)", "each addition helps") holds when its mIoU difference exceeds twice its standard error over
+seeds; the markdown says which hold, which are contradicted and which this scale cannot resolve. Runs are kept in
+``runs/studies`` and shared with ``alpha_sweep.py`` and ``fidelity.py`` (:mod:`_study`). Results:
 ``experiments/results/ablation.{json,md,png}``.
 
-Usage: ``python experiments/ablation.py [--seeds 0 1] [--rows a b c d e f] [--steps 800]``.
-Runtime: about 2.5-3 min per (row, seed) on a quiet 2-core CPU, i.e. ~30 min for the default 6 rows x 2 seeds.
+Usage: ``python experiments/ablation.py [--seeds 0 1 2 3] [--rows a b c d e f] [--steps N] [--jobs 2]``.
+Runtime: ~5 min per (row, seed) on one core; ``--jobs 2`` trains two side by side on the 2-core CPU, so the
+default 6 rows x 4 seeds take ~1 h wall (~2 CPU-hours).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import _study as study
@@ -37,48 +42,79 @@ ROW_NAMES = {
 
 
 def main(argv=None) -> dict:
+    from voxdet_jax.commands._common import add_override_argument
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rows", nargs="+", default=list(ROW_NAMES), choices=list(ROW_NAMES))
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
-    p.add_argument("--steps", type=int, default=None, help="train steps per run (default: the preset's 800)")
+    p.add_argument("--seeds", nargs="+", type=int, default=list(study.SEEDS))
+    p.add_argument("--steps", type=int, default=None, help="train steps per run (default: the preset's)")
+    add_override_argument(p, "a config override for every run, as `voxdet-jax train --set` (repeatable)")
+    p.add_argument("--name", default="ablation", help="results file name (default: ablation)")
     p.add_argument("--out", default=None, help="results directory (default: experiments/results)")
+    p.add_argument("--jobs", type=int, default=1, help="trainings side by side, one core each (default 1)")
     args = p.parse_args(argv)
     from voxdet_jax.configs import ABLATION_ROWS
 
     t0 = time.time()
     study.log(f"ablation: rows {args.rows} x seeds {args.seeds}")
+    keys = [(row, seed) for row in args.rows for seed in args.seeds]
+    configs = [
+        study.study_config(model_preset=f"synthetic_study_{r}", seed=s, steps=args.steps, overrides=args.overrides)
+        for r, s in keys
+    ]
+    results = dict(zip(keys, study.run_all(configs, args.jobs)))
     rows = {}
     for row in args.rows:
-        preset = f"synthetic_study_{row}"
-        res = study.train_seeds(
-            lambda seed, p=preset: study.study_config(model_preset=p, seed=seed, steps=args.steps),
-            args.seeds,
-            f"row ({row})",
-        )
-        rows[row] = {"name": ROW_NAMES[row], "switches": ABLATION_ROWS[row], "params": res["runs"][0]["params"], **res}
-    cfg0 = study.study_config(model_preset="synthetic_study_f", steps=args.steps)
-    fields = {"config": cfg0.to_dict(), "seeds": args.seeds, "rows": rows}
-    return study.finish("ablation", t0, fields, markdown, lambda payload: figure(payload["rows"]), args.out)
+        runs = [{"seed": seed, **results[row, seed]} for seed in args.seeds]
+        for r in runs:
+            study.log(f"row ({row}) seed {r['seed']}: IoU {100 * r['completion_iou']:.2f} mIoU {100 * r['miou']:.2f}")
+        res = study.summarize_runs(runs)
+        rows[row] = {"name": ROW_NAMES[row], "switches": ABLATION_ROWS[row], "params": runs[0]["params"], **res}
+    cfg0 = study.study_config(model_preset="synthetic_study_f", steps=args.steps, overrides=args.overrides)
+    cpu_hours = (
+        sum(run["train_seconds"] for r in rows.values() for run in r["runs"]) * study.cores_per_run(args.jobs) / 3600
+    )
+    fields = {
+        "config": cfg0.to_dict(),
+        "overrides": args.overrides,
+        "seeds": args.seeds,
+        "rows": rows,
+        "cpu_hours": cpu_hours,
+        "jobs": args.jobs,
+    }
+    return study.finish(args.name, t0, fields, markdown, lambda payload: figure(payload["rows"]), args.out)
+
+
+STEPS = {
+    "b": "the regression branch helps ((a) -> (b))",
+    "c": "the offset-guided aggregation helps ((b) -> (c))",
+    "d": "a task-shared SVE helps ((c) -> (d))",
+    "e": "decoupling the SVE (on the CLS branch) helps ((d) -> (e))",
+    "f": "SVE on both decoupled branches helps ((e) -> (f))",
+}
 
 
 def markdown(payload: dict) -> str:
     rows, seeds = payload["rows"], payload["seeds"]
+    cfg = payload["config"]
     lines = [
         "# Ablation (paper Tab. ablation, rows a-f) on the synthetic benchmark",
         "",
-        f"`{payload['command']}` — {payload['runtime_s'] / 60:.1f} min on {payload['environment']['cpu_count']} "
-        f"CPU cores; model `synthetic_study` (16 channels, 64x64x8 labels), "
-        f"{payload['config']['train']['steps']} batch-1 steps, {len(seeds)} seed(s) {seeds}, "
-        f"{payload['config']['data']['num_val_scenes']} held-out scenes. Mean ± sample std over seeds, in %.",
+        f"`{payload['command']}` — {payload['runtime_s'] / 60:.1f} min wall on "
+        f"{payload['environment']['cpu_count']} CPU cores ({payload.get('cpu_hours', float('nan')):.2f} CPU-h of "
+        f"training); model `synthetic_study` (16 channels, 64x64x8 labels), {cfg['train']['steps']} batch-1 steps "
+        f"at max lr {cfg['train']['max_lr']:g}, {len(seeds)} seed(s) {seeds}, {cfg['data']['num_train_scenes']} "
+        f"training and {cfg['data']['num_val_scenes']} held-out scenes, scored at the dataset's grid with the "
+        "official rule. In %: mean ± standard error over seeds (std: the seeds' sample standard deviation).",
         "",
-        "| row | change | params | IoU | mIoU | mIoU per seed |",
-        "|---|---|---:|---:|---:|---|",
+        "| row | change | params | IoU | mIoU | std | mIoU per seed |",
+        "|---|---|---:|---:|---:|---:|---|",
     ]
     for key, r in rows.items():
         per_seed = ", ".join(f"{100 * run['miou']:.2f}" for run in r["runs"])
         lines.append(
-            f"| ({key}) | {r['name']} | {r['params']:,} | {study.pct(r['completion_iou'])} | {study.pct(r['miou'])} "
-            f"| {per_seed} |"
+            f"| ({key}) | {r['name']} | {r['params']:,} | {study.pct(r['completion_iou'], 'se')} | "
+            f"{study.pct(r['miou'], 'se')} | {100 * r['miou']['std']:.2f} | {per_seed} |"
         )
     lines += ["", "Per-class IoU (%) of the large classes, mean over seeds:", ""]
     names = study.HEADLINE_CLASSES
@@ -90,39 +126,72 @@ def markdown(payload: dict) -> str:
     return "\n".join(lines)
 
 
-def trend_note(rows: dict) -> str:
-    """What the numbers say about the paper's trend (each row >= the previous, (f) best), computed, not assumed."""
+def claims(rows: dict) -> list[tuple[str, dict]]:
+    """The paper's claims this table tests, each with its measured difference (``_study.difference``)."""
     keys = list(rows)
-    means = {k: rows[k]["miou"]["mean"] for k in keys}
-    stds = {k: rows[k]["miou"]["std"] for k in keys}
-    best = max(means, key=means.get)
-    ups = [f"({a})->({b}) {100 * (means[b] - means[a]):+.2f}" for a, b in zip(keys, keys[1:])]
-    noise = max(stds.values()) if stds else 0.0
-    monotone = best == keys[-1] and all(means[b] >= means[a] for a, b in zip(keys, keys[1:]))
-    gain = means[keys[-1]] - means[keys[0]]
-    if rows[keys[0]]["miou"]["n"] < 2:
-        verdict = "One seed only: no noise estimate, so no verdict on the paper's trend."
-    elif monotone and gain > 2 * noise:
-        verdict = "The runs follow the paper's trend (every addition helps, the full model is best)."
-    elif monotone:
-        verdict = "The means are ordered as in the paper, but the total gain is within twice the seed noise."
-    elif gain > 2 * noise:
-        verdict = (
-            f"The full model beats the baseline by more than twice the seed noise, but the rows are not monotone "
-            f"as in the paper (best row ({best}))."
+    out = []
+    if keys[0] == "a" and keys[-1] == "f":
+        out.append(
+            ("the full model (f) beats the baseline (a)", study.difference(rows["a"]["miou"], rows["f"]["miou"]))
         )
-    else:
-        verdict = "The runs do NOT follow the paper's trend here: the full model does not clearly beat the baseline."
-    return (
-        f"Paper trend: each row improves on the previous one and (f) is best. Measured mIoU steps: {', '.join(ups)}; "
-        f"best row ({best}); the largest seed std is {100 * noise:.2f} points, so steps smaller than that are within "
-        f"seed noise. {verdict} This is a 16-channel model trained for minutes on synthetic scenes, not the paper's "
-        f"setting; the benchmark was not tuned to reproduce the trend."
-    )
+    for a, b in zip(keys, keys[1:]):
+        if b in STEPS and a == chr(ord(b) - 1):
+            out.append((STEPS[b], study.difference(rows[a]["miou"], rows[b]["miou"])))
+    if "f" in rows:
+        for k in keys:
+            if k not in ("f", "a"):
+                out.append((f"(f) beats ({k})", study.difference(rows[k]["miou"], rows["f"]["miou"])))
+    return out
+
+
+def target_gap(t: dict, rows: dict) -> str:
+    """Why the resolution target is missed: no gain to resolve, or how many seeds the spread would need."""
+    if t["gain"] <= 0:
+        return "the full model shows no gain over (a) at this scale, so no number of seeds can meet it."
+    n = min(r["miou"]["n"] for r in rows.values())
+    need = math.ceil(n * (t["largest_se"] / t["limit"]) ** 2)
+    return f"at this seed spread, about {need} seeds per row would meet it ({n} were run)."
+
+
+def trend_note(rows: dict) -> str:
+    """Which of the paper's claims hold at this scale, from the numbers (a claim holds when its mIoU difference
+    exceeds twice its standard error, is contradicted below minus twice it, else is not resolved)."""
+    keys = list(rows)
+    if rows[keys[0]]["miou"]["n"] < 2:
+        return "One seed only: no noise estimate, so no verdict on the paper's claims."
+    lines = [
+        "The paper's claims, mIoU difference ± its standard error (points); a claim **holds** when the difference "
+        "exceeds twice its standard error, is **contradicted** below minus twice it, else is **not resolved**:",
+        "",
+    ]
+    tally = {}
+    for text, d in claims(rows):
+        lines.append(f"- {text}: {study.pts(d)} -> **{d['verdict']}**")
+        tally.setdefault(d["verdict"], []).append(text)
+    if "a" in rows and "f" in rows:
+        t = study.se_target(rows, "a", "f")
+        lines += [
+            "",
+            f"Resolution target (issue 18): every row's standard error <= 1/3 of the full model's gain over (a) "
+            f"({100 * t['gain']:.2f} / 3 = {100 * t['limit']:.2f} points). Largest standard error: "
+            f"{100 * t['largest_se']:.2f} (row ({t['row']})) -> target **{'met' if t['met'] else 'not met'}**"
+            + ("." if t["met"] else f": {target_gap(t, rows)}"),
+        ]
+    best = max(keys, key=lambda k: rows[k]["miou"]["mean"])
+    lines += [
+        "",
+        f"Best mean row: ({best}). Of {sum(map(len, tally.values()))} claims, "
+        + ", ".join(f"{len(v)} {k}" for k, v in sorted(tally.items()))
+        + ". This is a 16-channel model trained for minutes on synthetic street scenes, not the paper's setting; "
+        "nothing here was tuned to reproduce the paper's trend.",
+    ]
+    return "\n".join(lines)
 
 
 def figure(rows: dict):
-    return study.seed_bars(rows, [f"({k})" for k in rows], "Ablation rows (a)-(f), synthetic benchmark", "#4c72b0")
+    return study.seed_bars(
+        rows, [f"({k})" for k in rows], "Ablation rows (a)-(f), synthetic benchmark", "#4c72b0", curves=True
+    )
 
 
 if __name__ == "__main__":

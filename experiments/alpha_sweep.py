@@ -7,19 +7,22 @@ samples at the voxel itself, ``alpha = 1`` at the regressed boundaries (what the
 ``alpha > 1`` beyond them. The paper argues that the regressed positions carry the useful instance context, so
 scores should peak near ``alpha = 1``.
 
-Trains the full model (row (f) of the ablation, ``synthetic_study`` preset) for each seed in ``--seeds``, then
-evaluates every alpha on the 8 held-out scenes with one jitted evaluation (alpha is a traced scalar, no
-recompilation). ``--workdir DIR`` keeps the trained runs in ``DIR/seed<k>`` and reuses finished ones.
+Trains the full model (row (f) of the ablation, ``synthetic_study`` preset) with each sampler in ``--samplers``
+(``official``: the released ``generate_grid`` + ``grid_sample``; ``paper``: each direction moved along its own
+axis, spec §10) for each seed in ``--seeds``, then evaluates every alpha on the held-out scenes with one jitted
+evaluation (alpha is a traced scalar, no recompilation). The runs are the studies' shared runs
+(``runs/studies``, :mod:`_study`): the official sampler's are ablation row (f)'s, the paper sampler's the
+sampler comparison's (``fidelity.py``), so after those two studies this one only evaluates.
 Results: ``experiments/results/alpha_sweep.{json,md,png}``.
 
-Usage: ``python experiments/alpha_sweep.py [--seeds 0 1] [--alphas 0 0.25 0.5 0.8 1 1.5 2]``.
-Runtime: ~3 min per seed on a quiet 2-core CPU (training) plus ~10 s per alpha.
+Usage: ``python experiments/alpha_sweep.py [--seeds 0 1 2 3] [--samplers official paper] [--alphas 0 0.5 1 2]
+[--jobs 2]``. Runtime: one training per (sampler, seed) not trained before (~4 min, see ``ablation.py``), plus
+~10 s per alpha and seed.
 """
 
 from __future__ import annotations
 
 import argparse
-import tempfile
 import time
 from pathlib import Path
 
@@ -27,6 +30,7 @@ import _study as study
 import numpy as np
 
 ALPHAS = (0.0, 0.25, 0.5, 0.8, 1.0, 1.5, 2.0)
+SAMPLERS = ("official", "paper")
 
 
 def scores_at_offset_scales(cfg, workdir: Path, alphas) -> list[dict]:
@@ -70,106 +74,150 @@ def scores_at_offset_scales(cfg, workdir: Path, alphas) -> list[dict]:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    p.add_argument("--seeds", nargs="+", type=int, default=list(study.SEEDS))
+    p.add_argument("--samplers", nargs="+", default=list(SAMPLERS), choices=list(SAMPLERS))
     p.add_argument("--alphas", nargs="+", type=float, default=list(ALPHAS))
-    p.add_argument("--steps", type=int, default=None, help="train steps per run (default: the preset's 800)")
-    p.add_argument("--workdir", default=None, help="keep/reuse the trained runs here (default: a temporary dir)")
+    p.add_argument("--steps", type=int, default=None, help="train steps per run (default: the preset's)")
+    p.add_argument("--jobs", type=int, default=1, help="trainings side by side, one core each (default 1)")
     p.add_argument("--out", default=None, help="results directory (default: experiments/results)")
     args = p.parse_args(argv)
     if any(a < 0 for a in args.alphas):
         p.error(f"--alphas must be >= 0, got {args.alphas}")
 
-    from voxdet_jax.train import checkpoint as ckpt_lib
-    from voxdet_jax.train import loop
-
     t0 = time.time()
-    root = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="voxdet-alpha-"))
-    per_seed = {}
-    for seed in args.seeds:
-        cfg = study.study_config(model_preset="synthetic_study_f", seed=seed, steps=args.steps)
-        workdir = root / f"seed{seed}"
-        done = (workdir / "checkpoints").exists() and ckpt_lib.Checkpointer(
-            workdir, read_only=True
-        ).latest_step() == cfg.train.steps
-        if not done:
-            study.log(f"training seed {seed} in {workdir}")
-            loop.train(cfg, workdir, resume=True, progress=False, render=False)
-        study.log(f"evaluating seed {seed} at alphas {args.alphas}")
-        per_seed[seed] = scores_at_offset_scales(cfg, workdir, args.alphas)
-    summary = []
-    for i, alpha in enumerate(args.alphas):
-        summary.append(
-            {
-                "alpha": alpha,
-                "completion_iou": study.spread([per_seed[s][i]["completion_iou"] for s in args.seeds]),
-                "miou": study.spread([per_seed[s][i]["miou"] for s in args.seeds]),
-            }
-        )
+    keys = [(sampler, seed) for sampler in args.samplers for seed in args.seeds]
+    configs = [config(sampler, seed, args.steps) for sampler, seed in keys]
+    study.run_all(configs, args.jobs)
+    study.use_compilation_cache()
+    samplers = {}
+    for sampler in args.samplers:
+        per_seed = {}
+        for seed in args.seeds:
+            cfg = config(sampler, seed, args.steps)
+            study.log(f"{sampler} sampler, seed {seed}: evaluating at alphas {args.alphas}")
+            per_seed[seed] = scores_at_offset_scales(cfg, study.run_dir(cfg), args.alphas)
+        summary = []
+        for i, alpha in enumerate(args.alphas):
+            summary.append(
+                {
+                    "alpha": alpha,
+                    "completion_iou": study.spread([per_seed[s][i]["completion_iou"] for s in args.seeds]),
+                    "miou": study.spread([per_seed[s][i]["miou"] for s in args.seeds]),
+                }
+            )
+        samplers[sampler] = {"per_seed": {str(k): v for k, v in per_seed.items()}, "summary": summary}
     fields = {
         "config": study.study_config(model_preset="synthetic_study_f", steps=args.steps).to_dict(),
         "seeds": args.seeds,
-        "per_seed": {str(k): v for k, v in per_seed.items()},
-        "summary": summary,
+        "samplers": samplers,
     }
     return study.finish("alpha_sweep", t0, fields, markdown, figure, args.out)
 
 
+def config(sampler: str, seed: int, steps: int | None):
+    """The full model (ablation row f) with ``sampler``: the same config (and run) as the ablation's and
+    the sampler comparison's."""
+    return study.study_config(
+        model_preset="synthetic_study_f", seed=seed, steps=steps, overrides=[f"model.sampler={sampler}"]
+    )
+
+
 def markdown(payload: dict) -> str:
-    summary = payload["summary"]
+    cfg = payload["config"]
     lines = [
         "# Alpha sweep: regressed offsets scaled by alpha at evaluation",
         "",
         f"`{payload['command']}` — {payload['runtime_s'] / 60:.1f} min on {payload['environment']['cpu_count']} CPU "
-        f"cores; full model (ablation row f, `synthetic_study`), {payload['config']['train']['steps']} batch-1 steps, "
-        f"seed(s) {payload['seeds']}, {payload['config']['data']['num_val_scenes']} held-out scenes. "
-        "Mean ± sample std over seeds, in %.",
+        f"cores (training runs shared with `ablation.py` and `fidelity.py`); full model (ablation row f, "
+        f"`synthetic_study`), {cfg['train']['steps']} batch-1 steps at max lr {cfg['train']['max_lr']:g}, seed(s) "
+        f"{payload['seeds']}, {cfg['data']['num_val_scenes']} held-out scenes, scored at the dataset's grid. In %: "
+        "mean ± standard error over seeds; the differences to alpha = 1 are paired (each seed's model evaluated at "
+        "both alphas).",
         "",
-        "| alpha | IoU | mIoU |",
-        "|---:|---:|---:|",
     ]
-    for r in summary:
-        lines.append(f"| {r['alpha']:g} | {study.pct(r['completion_iou'])} | {study.pct(r['miou'])} |")
-    lines += ["", trend_note(summary), ""]
+    names = list(payload["samplers"])
+    lines += ["| alpha | " + " | ".join(f"{n} sampler: IoU | mIoU | mIoU - mIoU(alpha=1)" for n in names) + " |"]
+    lines += ["|---:|" + "---:|---:|---:|" * len(names)]
+    alphas = [r["alpha"] for r in payload["samplers"][names[0]]["summary"]]
+    for i, alpha in enumerate(alphas):
+        cells = []
+        for n in names:
+            r = payload["samplers"][n]["summary"][i]
+            d = paired_to_one(payload["samplers"][n], alpha)
+            cells += [study.pct(r["completion_iou"], "se"), study.pct(r["miou"], "se"), study.pts(d) if d else "-"]
+        lines.append(f"| {alpha:g} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for n in names:
+        lines += [f"**{n} sampler.** " + trend_note(payload["samplers"][n]), ""]
     return "\n".join(lines)
 
 
-def trend_note(summary: list[dict]) -> str:
+def paired_to_one(res: dict, alpha: float) -> dict | None:
+    """``mIoU(alpha) - mIoU(1)`` paired over seeds (``None`` at alpha = 1 or when 1 was not evaluated)."""
+    alphas = [r["alpha"] for r in res["summary"]]
+    if alpha == 1.0 or 1.0 not in alphas:
+        return None
+    i, j = alphas.index(1.0), alphas.index(alpha)
+    seeds = list(res["per_seed"])
+    return study.paired_difference(
+        [res["per_seed"][s][i]["miou"] for s in seeds], [res["per_seed"][s][j]["miou"] for s in seeds]
+    )
+
+
+def trend_note(res: dict) -> str:
+    """The paper's claim -- sampling at the regressed positions (alpha = 1) beats the voxel itself (alpha = 0)
+    and the optimum is near 1 -- judged from paired differences (holds beyond twice their standard error)."""
+    summary = res["summary"]
     mious = {r["alpha"]: r["miou"]["mean"] for r in summary}
-    noise = max(r["miou"]["std"] for r in summary)
     best = max(mious, key=mious.get)
-    at1 = mious.get(1.0)
     text = f"Best mean mIoU at alpha = {best:g}."
-    if at1 is not None and 0.0 in mious:
-        d0 = at1 - mious[0.0]
-        text += f" alpha = 1 vs alpha = 0 (no offset guidance at test time): {100 * d0:+.2f} points"
-        text += f" (largest seed std {100 * noise:.2f})."
-        if summary[0]["miou"]["n"] < 2:
-            text += " One seed only: no noise estimate, so no verdict on the paper's trend."
-        elif d0 > 2 * noise and abs(best - 1.0) <= 0.5:
-            text += " As in the paper, sampling at the regressed positions helps and the optimum is near alpha = 1."
-        elif d0 > 2 * noise:
-            text += " Offset guidance helps, but the optimum is not near alpha = 1 as in the paper."
-        else:
-            text += (
-                " Unlike the paper, the scores barely depend on alpha here: this small model does not rely on the "
-                "sampled positions beyond seed noise."
-            )
+    if summary[0]["miou"]["n"] < 2:
+        return text + " One seed only: no noise estimate, so no verdict on the paper's claim."
+    if 1.0 not in mious:
+        return text
+    if 0.0 in mious:
+        d0 = paired_to_one(res, 0.0)
+        d0 = {**d0, "diff": -d0["diff"], "verdict": study.verdict(-d0["diff"], d0["se"], 2)}
+        text += f" alpha = 1 vs alpha = 0 (no offset guidance at test time): {study.pts(d0)} points, paired"
+        text += {
+            "holds": ": sampling at the regressed positions helps, as the paper claims.",
+            "contradicted": ": sampling at the voxel itself is better, against the paper's claim.",
+            "not resolved": ": within twice its standard error, the claim is not resolved at this scale.",
+        }[d0["verdict"]]
+    beaten = [a for a in mious if a != 1.0 and paired_to_one(res, a)["verdict"] == "holds"]
+    if beaten:
+        text += f" alpha = {', '.join(f'{a:g}' for a in beaten)} beat(s) alpha = 1 beyond twice the standard error:"
+        text += " the optimum is not at the trained scale."
+    else:
+        text += " No alpha beats alpha = 1 beyond twice the standard error (consistent with an optimum near 1)."
     return text + " The benchmark was not tuned to reproduce the paper."
 
 
 def figure(payload: dict):
+    names = list(payload["samplers"])
     fig, axes = study.new_figure(2, (10, 3.6))
-    alphas = [r["alpha"] for r in payload["summary"]]
     for ax, metric, title in zip(axes, ("completion_iou", "miou"), ("completion IoU (%)", "mIoU (%)")):
-        for seed, rows in payload["per_seed"].items():
-            ax.plot(alphas, [100 * r[metric] for r in rows], "o-", alpha=0.5, lw=1, label=f"seed {seed}")
-        ax.plot(alphas, [100 * r[metric]["mean"] for r in payload["summary"]], "k-", lw=2, label="mean")
+        for n, color in zip(names, ("#4c72b0", "#dd8452")):
+            res = payload["samplers"][n]
+            alphas = [r["alpha"] for r in res["summary"]]
+            for rows in res["per_seed"].values():
+                ax.plot(alphas, [100 * r[metric] for r in rows], "-", color=color, alpha=0.25, lw=1)
+            ax.errorbar(
+                alphas,
+                [100 * r[metric]["mean"] for r in res["summary"]],
+                yerr=[100 * r[metric].get("se", 0.0) for r in res["summary"]],
+                fmt="o-",
+                color=color,
+                lw=2,
+                capsize=3,
+                label=f"{n} sampler (mean ± SE)",
+            )
         ax.axvline(1.0, color="grey", ls=":", lw=1)
         ax.set_xlabel("alpha (offset scale at evaluation)")
         ax.set_title(title)
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=8)
-    fig.suptitle("Offset-guided aggregation: sampling at alpha x the regressed offsets")
+    fig.suptitle("Offset-guided aggregation: sampling at alpha x the regressed offsets (thin: seeds)")
     fig.tight_layout()
     return fig
 

@@ -46,19 +46,49 @@ def test_spread_sample_std_and_single_value():
     assert study.pct(study.spread([0.1234])) == "12.34"
 
 
+def test_differences_and_verdicts():
+    a, b = study.spread([0.05, 0.051]), study.spread([0.10, 0.101])
+    d = study.difference(a, b)
+    assert d["diff"] == pytest.approx(0.05) and d["se"] == pytest.approx((2 * 0.0005**2) ** 0.5)
+    assert d["verdict"] == "holds" and study.difference(b, a)["verdict"] == "contradicted"
+    assert study.difference(study.spread([0.05, 0.07]), study.spread([0.06, 0.08]))["verdict"] == "not resolved"
+    assert study.difference(study.spread([0.05]), study.spread([0.10]))["verdict"] == "one seed"
+    paired = study.paired_difference([0.10, 0.20, 0.30], [0.11, 0.21, 0.32])  # every seed +1 to +2 points
+    assert paired["diff"] == pytest.approx(0.04 / 3) and paired["verdict"] == "holds"
+    assert study.pts(d) == "+5.00 ± 0.07"
+    assert study.pct(study.spread([0.05, 0.06]), "se") == "5.50 ± 0.50"
+
+
 @pytest.mark.parametrize(
     ("mious", "expected"),
     [
-        ({"a": [0.05, 0.051], "f": [0.10, 0.101]}, "follow the paper's trend"),
-        ({"a": [0.05, 0.07], "f": [0.06, 0.08]}, "within twice the seed noise"),
-        ({"a": [0.05, 0.051], "b": [0.12, 0.121], "f": [0.10, 0.101]}, "not monotone"),
-        ({"a": [0.10, 0.101], "f": [0.05, 0.051]}, "do NOT follow"),
+        (
+            {"a": [0.05, 0.051], "f": [0.10, 0.101]},
+            "the full model (f) beats the baseline (a): +5.00 ± 0.07 -> **holds**",
+        ),
+        ({"a": [0.05, 0.07], "f": [0.06, 0.08]}, "beats the baseline (a): +1.00 ± 1.41 -> **not resolved**"),
+        (
+            {"a": [0.05, 0.051], "b": [0.12, 0.121], "f": [0.10, 0.101]},
+            "(f) beats (b): -2.00 ± 0.07 -> **contradicted**",
+        ),
+        ({"a": [0.10, 0.101], "f": [0.05, 0.051]}, "(a): -5.00 ± 0.07 -> **contradicted**"),
         ({"a": [0.05], "f": [0.10]}, "One seed only"),
     ],
 )
 def test_ablation_verdict_follows_the_numbers(mious, expected):
     rows = {k: _row(v) for k, v in mious.items()}
     assert expected in ablation.trend_note(rows)
+
+
+def test_ablation_resolution_target():
+    resolved = {"a": _row([0.05, 0.051, 0.052]), "f": _row([0.10, 0.101, 0.102])}
+    assert "target **met**" in ablation.trend_note(resolved)
+    noisy = {"a": _row([0.05, 0.09]), "f": _row([0.10, 0.11])}  # SE of (a) 2.0 > gain 3.5 / 3
+    note = ablation.trend_note(noisy)
+    assert "target **not met**" in note and "Largest standard error: 2.00 (row (a))" in note
+    assert "about 6 seeds per row would meet it (2 were run)" in note  # 2 x (2.00 / (3.5 / 3))^2 = 5.9
+    worse = {"a": _row([0.10, 0.11]), "f": _row([0.05, 0.06])}
+    assert "no gain over (a) at this scale, so no number of seeds can meet it" in ablation.trend_note(worse)
 
 
 def test_ablation_markdown_lists_every_row_and_seed():
@@ -68,59 +98,72 @@ def test_ablation_markdown_lists_every_row_and_seed():
         "seeds": [0, 1],
         "command": "python experiments/ablation.py",
         "runtime_s": 60.0,
+        "cpu_hours": 0.5,
         "environment": {"cpu_count": 2},
-        "config": {"train": {"steps": 800}, "data": {"num_val_scenes": 8}},
+        "config": {
+            "train": {"steps": 800, "max_lr": 0.008},
+            "data": {"num_val_scenes": 8, "num_train_scenes": 32},
+        },
     }
     md = ablation.markdown(payload)
     assert "| (a) |" in md and "| (f) |" in md
     assert "5.00, 6.00" in md and "10.00, 11.00" in md  # per-seed mIoU in %
-    assert "5.50 ± 0.71" in md
+    assert "5.50 ± 0.50 | 0.71 |" in md  # mean ± standard error, then the seeds' std
 
 
-def _alpha_summary(mious_by_alpha):
-    return [
-        {"alpha": a, "miou": study.spread(v), "completion_iou": study.spread([0.5] * len(v))}
-        for a, v in mious_by_alpha.items()
-    ]
+def _alpha_result(mious_by_alpha):
+    seeds = range(len(next(iter(mious_by_alpha.values()))))
+    return {
+        "summary": [
+            {"alpha": a, "miou": study.spread(v), "completion_iou": study.spread([0.5] * len(v))}
+            for a, v in mious_by_alpha.items()
+        ],
+        "per_seed": {
+            str(s): [{"alpha": a, "miou": v[s], "completion_iou": 0.5} for a, v in mious_by_alpha.items()]
+            for s in seeds
+        },
+    }
 
 
-def test_alpha_sweep_verdicts():
-    peak_at_1 = _alpha_summary({0.0: [0.05, 0.051], 1.0: [0.10, 0.101], 2.0: [0.07, 0.071]})
-    assert "As in the paper" in alpha_sweep.trend_note(peak_at_1)
-    flat = _alpha_summary({0.0: [0.10, 0.12], 1.0: [0.105, 0.125], 2.0: [0.10, 0.12]})
-    assert "barely depend on alpha" in alpha_sweep.trend_note(flat)
-    one_seed = _alpha_summary({0.0: [0.05], 1.0: [0.10]})
-    assert "One seed only" in alpha_sweep.trend_note(one_seed)
+def test_alpha_sweep_verdicts_are_paired_over_seeds():
+    # the seeds differ by 5 points, but every seed gains ~5 at alpha = 1: the paired difference resolves it
+    peak_at_1 = _alpha_result({0.0: [0.05, 0.10, 0.15], 1.0: [0.10, 0.151, 0.199], 2.0: [0.07, 0.12, 0.17]})
+    note = alpha_sweep.trend_note(peak_at_1)
+    assert "sampling at the regressed positions helps" in note and "No alpha beats alpha = 1" in note
+    flat = _alpha_result({0.0: [0.10, 0.12], 1.0: [0.11, 0.11], 2.0: [0.10, 0.12]})
+    assert "not resolved" in alpha_sweep.trend_note(flat)
+    worse = _alpha_result({0.0: [0.10, 0.15, 0.20], 1.0: [0.05, 0.101, 0.149]})
+    assert "sampling at the voxel itself is better" in alpha_sweep.trend_note(worse)
+    assert "One seed only" in alpha_sweep.trend_note(_alpha_result({0.0: [0.05], 1.0: [0.10]}))
 
 
-def test_fidelity_note_and_ablation_reuse(tmp_path, monkeypatch):
+def test_fidelity_note():
     res = {
         "official/official": {**_row([0.10, 0.101]), "sampler": "official", "loss_fidelity": "official"},
         "paper/paper": {**_row([0.05, 0.051]), "sampler": "paper", "loss_fidelity": "paper"},
+        "paper sampler": {**_row([0.09, 0.13]), "sampler": "paper", "loss_fidelity": "official"},
     }
     note = fidelity.note(res)
-    assert "paper/paper -5.00" in note and "beyond" in note
+    assert "paper/paper -5.00 ± 0.07 (worse than the released behaviour)" in note
+    assert "paper sampler +0.95 ± 2.00 (no difference resolved)" in note
 
-    # official/official is reused from ablation.json only when config and seeds match
-    monkeypatch.setattr(study, "RESULTS", tmp_path)
-    args = type("A", (), {"no_reuse": False, "out": None, "steps": None, "seeds": [0, 1]})()
-    assert fidelity.reuse_ablation_row_f(args) is None  # no ablation.json yet
-    cfg = study.study_config(model_preset="synthetic_study_f").to_dict()
-    ablation_json = {"config": cfg, "seeds": [0, 1], "rows": {"f": _row([0.1, 0.2])}}
-    (tmp_path / "ablation.json").write_text(json.dumps(ablation_json))
-    reused = fidelity.reuse_ablation_row_f(args)
-    assert reused is not None and reused["miou"]["mean"] == pytest.approx(0.15)
-    args.seeds = [1]
-    one = fidelity.reuse_ablation_row_f(args)  # a subset of the ablation's seeds
-    assert [r["seed"] for r in one["runs"]] == [1] and one["miou"]["mean"] == pytest.approx(0.2)
-    res1 = {"official/official": one, "paper/paper": {**_row([0.1]), "sampler": "paper", "loss_fidelity": "paper"}}
-    assert "seed std of the full model (ablation row f), 7.07" in fidelity.note(res1)
-    args.seeds = [0, 5]
-    assert fidelity.reuse_ablation_row_f(args) is None  # a seed the ablation did not run
-    args.seeds, args.steps = [0, 1], 10
-    assert fidelity.reuse_ablation_row_f(args) is None  # other config
-    args.steps, args.no_reuse = None, True
-    assert fidelity.reuse_ablation_row_f(args) is None
+
+def test_studies_share_their_runs(tmp_path):
+    # ablation row (f), the released combination and the official alpha sweep are one config, hence one run;
+    # the sampler comparison's paper sampler is the paper alpha sweep's
+    row_f = study.study_config(model_preset="synthetic_study_f", seed=3)
+    assert study.run_dir(row_f) == study.run_dir(fidelity.config("official/official", 3, None))
+    assert study.run_dir(row_f) == study.run_dir(alpha_sweep.config("official", 3, None))
+    assert study.run_dir(fidelity.config("paper sampler", 3, None)) == study.run_dir(
+        alpha_sweep.config("paper", 3, None)
+    )
+    assert study.run_dir(row_f) != study.run_dir(alpha_sweep.config("paper", 3, None))
+    assert study.run_dir(row_f) != study.run_dir(study.study_config(model_preset="synthetic_study_f", seed=2))
+    # a finished run (its result.json) is returned, not trained again
+    done = study.run_dir(row_f, tmp_path)
+    done.mkdir(parents=True)
+    (done / "result.json").write_text(json.dumps({"miou": 0.123, "completion_iou": 0.5}))
+    assert study.run_all([row_f], jobs=2, runs=tmp_path) == [{"miou": 0.123, "completion_iou": 0.5}]
 
 
 def test_write_results_is_complete_and_atomic(tmp_path):

@@ -22,6 +22,11 @@ def validate_workdir_args(args: argparse.Namespace):
     return validate_workdir(args.ckpt, args.which, arg="--ckpt")
 
 
+def add_override_argument(p: argparse.ArgumentParser, help: str) -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``args.overrides``: config overrides for ``apply_overrides``."""
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help)
+
+
 def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
     """``--coordinator``, ``--num-processes``, ``--process-id`` (or ``VOXDET_COORDINATOR`` etc.)."""
     g = p.add_argument_group("multi-host (jax.distributed)")

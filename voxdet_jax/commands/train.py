@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from voxdet_jax.commands._common import add_distributed_arguments, init_distributed
+from voxdet_jax.commands._common import add_distributed_arguments, add_override_argument, init_distributed
 
 NAME = "train"
 HELP = "train a VoxDet preset (synthetic benchmark by default), validate, checkpoint, report"
@@ -39,13 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"experiment preset (default {DEFAULT_PRESET}; --config is the old spelling)")  # fmt: skip
     p.add_argument("--data", default=None, help="SemanticKITTI-layout directory (default: synthetic, generated)")
     p.add_argument("--workdir", default=None, help="output directory (default: runs/<preset>)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value, e.g. --set train.steps=100 --set model.num_inst_layer=2 (keys below)",
+    add_override_argument(
+        p, "override a config value, e.g. --set train.steps=100 --set model.num_inst_layer=2 (keys below)"
     )
     p.add_argument("--no-resume", action="store_true", help="ignore existing checkpoints in --workdir")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -222,14 +222,15 @@ def _tiny_synthetic(model: VoxDetLiDARConfig = _TINY_MODEL, name: str = "tiny_sy
 
 
 def _synthetic_study(model: VoxDetLiDARConfig = _STUDY_MODEL, name: str = "synthetic_study"):
-    # 64x64x8 labels (the synthetic 256x256x32 scenes downsampled 4x), 800 batch-1 steps: long enough to learn
-    # the large classes (road, sidewalk, terrain, car, building)
+    # 64x64x8 labels (the synthetic 256x256x32 scenes downsampled 4x), 1000 batch-1 steps at the main job's
+    # max lr 8e-3 (at 3e-3 and 800 steps the classes appeared late and seeds differed by up to 9 mIoU points):
+    # ~5 min per run on one core, two runs side by side on the 2-core CPU (experiments/_study.py)
     return ExperimentConfig(
         name=name,
         model=model,
         data=DataConfig(num_train_scenes=32, num_val_scenes=8, label_downsample=4, max_points=8192, batch_size=1),
         train=TrainConfig(
-            steps=800, max_lr=3e-3, pct_start=0.1, eval_every=200, checkpoint_every=400, log_every=20, seed=0
+            steps=1000, max_lr=8e-3, pct_start=0.1, eval_every=250, checkpoint_every=1000, log_every=20, seed=0
         ),
     )
 
