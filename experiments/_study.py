@@ -180,6 +180,15 @@ def finish(name: str, t0: float, fields: dict, markdown, figure, out_dir=None) -
     return payload
 
 
+def report(name: str, markdown, figure, out_dir=None) -> dict:
+    """Rewrite ``<out>/<name>.md`` and ``.png`` from its committed ``.json`` (``--report``: no training)."""
+    out = Path(out_dir or RESULTS)
+    payload = json.loads((out / f"{name}.json").read_text())
+    write_results(name, payload, markdown(payload), figure(payload), out)
+    log(f"rewrote {out}/{name}.{{md,png}} from {name}.json")
+    return payload
+
+
 def spread(values) -> dict:
     """``{"mean", "std" (sample; 0 for one value), "se" (standard error of the mean), "min", "max", "n"}``."""
     values = [float(v) for v in values]

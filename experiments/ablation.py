@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import statistics
 import time
 
 import _study as study
@@ -51,8 +52,11 @@ def main(argv=None) -> dict:
     add_override_argument(p, "a config override for every run, as `voxdet-jax train --set` (repeatable)")
     p.add_argument("--name", default="ablation", help="results file name (default: ablation)")
     p.add_argument("--out", default=None, help="results directory (default: experiments/results)")
+    p.add_argument("--report", action="store_true", help="only rewrite the markdown and figure from the JSON")
     p.add_argument("--jobs", type=int, default=1, help="trainings side by side, one core each (default 1)")
     args = p.parse_args(argv)
+    if args.report:
+        return study.report(args.name, markdown, lambda payload: figure(payload["rows"]), args.out)
     from voxdet_jax.configs import ABLATION_ROWS
 
     t0 = time.time()
@@ -107,14 +111,15 @@ def markdown(payload: dict) -> str:
         f"training and {cfg['data']['num_val_scenes']} held-out scenes, scored at the dataset's grid with the "
         "official rule. In %: mean ± standard error over seeds (std: the seeds' sample standard deviation).",
         "",
-        "| row | change | params | IoU | mIoU | std | mIoU per seed |",
-        "|---|---|---:|---:|---:|---:|---|",
+        "| row | change | params | IoU | mIoU | std | mIoU per seed | car IoU per seed |",
+        "|---|---|---:|---:|---:|---:|---|---|",
     ]
     for key, r in rows.items():
         per_seed = ", ".join(f"{100 * run['miou']:.2f}" for run in r["runs"])
+        car = ", ".join(f"{100 * run['per_class_iou'].get('car', 0.0):.1f}" for run in r["runs"])
         lines.append(
             f"| ({key}) | {r['name']} | {r['params']:,} | {study.pct(r['completion_iou'], 'se')} | "
-            f"{study.pct(r['miou'], 'se')} | {100 * r['miou']['std']:.2f} | {per_seed} |"
+            f"{study.pct(r['miou'], 'se')} | {100 * r['miou']['std']:.2f} | {per_seed} | {car} |"
         )
     lines += ["", "Per-class IoU (%) of the large classes, mean over seeds:", ""]
     names = study.HEADLINE_CLASSES
@@ -145,12 +150,21 @@ def claims(rows: dict) -> list[tuple[str, dict]]:
 
 
 def target_gap(t: dict, rows: dict) -> str:
-    """Why the resolution target is missed: no gain to resolve, or how many seeds the spread would need."""
-    if t["gain"] <= 0:
-        return "the full model shows no gain over (a) at this scale, so no number of seeds can meet it."
+    """Why the resolution target is missed, and the seeds a 1-point mIoU difference would need at this spread."""
     n = min(r["miou"]["n"] for r in rows.values())
+    pooled = statistics.fmean(r["miou"]["std"] ** 2 for r in rows.values())  # the rows' pooled seed variance
+    need_1pt = math.ceil(8 * pooled / 0.01**2)  # 2 * sqrt(2 * var / n) <= 1 point
+    seconds = [run.get("train_seconds", 0.0) for r in rows.values() for run in r["runs"]]
+    cost = need_1pt * len(rows) * statistics.fmean(seconds) / 3600
+    tail = (
+        f" At the rows' pooled seed std ({100 * pooled**0.5:.2f} points), telling two rows 1 mIoU point apart "
+        f"(the difference beyond twice its standard error) needs about {need_1pt} seeds per row, ~{cost:.0f} "
+        f"CPU-hours for these {len(rows)} rows."
+    )
+    if t["gain"] <= 0:
+        return "the measured gain is not positive, so there is no gain for the target to resolve." + tail
     need = math.ceil(n * (t["largest_se"] / t["limit"]) ** 2)
-    return f"at this seed spread, about {need} seeds per row would meet it ({n} were run)."
+    return f"at this seed spread, about {need} seeds per row would meet it ({n} were run)." + tail
 
 
 def trend_note(rows: dict) -> str:
@@ -168,6 +182,11 @@ def trend_note(rows: dict) -> str:
     for text, d in claims(rows):
         lines.append(f"- {text}: {study.pts(d)} -> **{d['verdict']}**")
         tally.setdefault(d["verdict"], []).append(text)
+    if "a" in rows and "f" in rows:
+        d = study.difference(rows["a"]["completion_iou"], rows["f"]["completion_iou"])
+        lines.append(
+            f"- (geometry) the full model's completion IoU beats the baseline's: {study.pts(d)} -> **{d['verdict']}**"
+        )
     if "a" in rows and "f" in rows:
         t = study.se_target(rows, "a", "f")
         lines += [

@@ -80,7 +80,10 @@ def main(argv=None) -> dict:
     p.add_argument("--steps", type=int, default=None, help="train steps per run (default: the preset's)")
     p.add_argument("--jobs", type=int, default=1, help="trainings side by side, one core each (default 1)")
     p.add_argument("--out", default=None, help="results directory (default: experiments/results)")
+    p.add_argument("--report", action="store_true", help="only rewrite the markdown and figure from the JSON")
     args = p.parse_args(argv)
+    if args.report:
+        return study.report("alpha_sweep", markdown, figure, args.out)
     if any(a < 0 for a in args.alphas):
         p.error(f"--alphas must be >= 0, got {args.alphas}")
 

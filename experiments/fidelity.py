@@ -44,7 +44,10 @@ def main(argv=None) -> dict:
     p.add_argument("--steps", type=int, default=None, help="train steps per run (default: the preset's)")
     p.add_argument("--jobs", type=int, default=1, help="trainings side by side, one core each (default 1)")
     p.add_argument("--out", default=None, help="results directory (default: experiments/results)")
+    p.add_argument("--report", action="store_true", help="only rewrite the markdown and figure from the JSON")
     args = p.parse_args(argv)
+    if args.report:
+        return study.report("fidelity", markdown, lambda payload: figure(payload["results"]), args.out)
     if "official/official" not in args.combos:
         p.error("--combos must include official/official, the reference every variant is compared with")
 

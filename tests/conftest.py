@@ -39,17 +39,22 @@ if os.environ.get("VOXDET_TEST_FULL_OPT", "") != "1" and TEST_XLA_FLAGS not in o
 # (``--no-loadscope-reorder`` in pyproject.toml keeps this order; pytest-xdist would otherwise start the files with
 # the most tests first, leaving these one-to-three-test files for the end), so that ``--dist loadfile``'s two
 # workers finish together instead of one running a long file alone at the end. Only the order changes.
-# Per file on a busy day (load ~10-15, the lead's --durations=25 of the whole suite and this branch's runs):
-# test_train ~1050 s, test_voxdet_lidar ~900 s, test_sharding ~850 s, notebook 02 ~600 s, test_distributed ~550 s,
-# test_head ~450 s, test_parity_cli ~370 s, test_compile_cache ~300 s, test_torch_head ~250 s.
+# Per file, from the --durations of the last fresh-clone CI run (2-core machine, quiet): test_sharding ~230 s,
+# notebook 04 ~160 s, test_train ~145 s, test_camera_train ~120 s, notebook 02 ~95 s, test_parity_cli ~80 s,
+# test_voxdet_lidar ~80 s, test_cli_validation ~40 s, test_distributed ~35 s, notebook 03 ~35 s.
 LONG_FILES_FIRST = (
-    "tests/train/test_train.py",
-    "tests/models/test_voxdet_lidar.py",
     "tests/train/test_sharding.py",
+    "notebooks/04_camera_lifting.ipynb",
+    "tests/train/test_train.py",
+    "tests/train/test_camera_train.py",
     "notebooks/02_train_voxdet_l.ipynb",
-    "tests/train/test_distributed.py",
-    "tests/nn/test_head.py",
     "tests/porting/test_parity_cli.py",
+    "tests/models/test_voxdet_lidar.py",
+    "tests/commands/test_cli_validation.py",
+    "tests/train/test_distributed.py",
+    "notebooks/03_porting_parity.ipynb",
+    "tests/nn/test_head.py",
+    "notebooks/01_voxnt_free_lunch.ipynb",
     "tests/train/test_compile_cache.py",
     "tests/experiments/test_torch_head.py",
 )

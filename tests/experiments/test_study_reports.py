@@ -88,7 +88,10 @@ def test_ablation_resolution_target():
     assert "target **not met**" in note and "Largest standard error: 2.00 (row (a))" in note
     assert "about 6 seeds per row would meet it (2 were run)" in note  # 2 x (2.00 / (3.5 / 3))^2 = 5.9
     worse = {"a": _row([0.10, 0.11]), "f": _row([0.05, 0.06])}
-    assert "no gain over (a) at this scale, so no number of seeds can meet it" in ablation.trend_note(worse)
+    note = ablation.trend_note(worse)
+    assert "the measured gain is not positive" in note
+    # pooled std 0.71 points: a 1-point difference needs 8 x 0.71^2 = 4 seeds per row
+    assert "pooled seed std (0.71 points)" in note and "needs about 4 seeds per row" in note
 
 
 def test_ablation_markdown_lists_every_row_and_seed():
