@@ -1,8 +1,8 @@
 """Shared plumbing of the paper-analysis studies (``ablation.py``, ``alpha_sweep.py``, ``fidelity.py``).
 
 Every study trains the ``synthetic_study`` experiment preset (:mod:`voxdet_jax.configs.presets`: 16 channels,
-64x64x8 labels, 1000 batch-1 steps at max lr 8e-3) with the library's own :func:`voxdet_jax.train.loop.train`, on the same
-synthetic train split (``data.seed`` fixed) and evaluates on the same held-out split; a run's seed
+64x64x8 labels, 1000 batch-1 steps at max lr 8e-3) with the library's own :func:`voxdet_jax.train.loop.train`,
+on the same synthetic train split (``data.seed`` fixed) and evaluates on the same held-out split; a run's seed
 (``train.seed``) sets the initialisation, drop-path and the point subsampling only. Results go to
 ``experiments/results/<study>.{json,md,png}``; each JSON records the command, the runtime and the environment.
 
@@ -84,6 +84,7 @@ def train_and_score(cfg, runs: Path | None = None) -> dict:
         "grid": end["grid"],  # the label grid the scores were taken on (the dataset's)
         "curve": validation_curve(workdir),
         "train_seconds": time.time() - t0,
+        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1,
         "workdir": str(workdir),
     }
     atomic_write_text(done, json.dumps(result, indent=1, sort_keys=True) + "\n")
@@ -141,21 +142,11 @@ def run_all(configs: list, jobs: int = 1, runs: Path | None = None) -> list[dict
     return [train_and_score(c, runs) for c in configs]
 
 
-def train_seeds(make_config, seeds, label: str, jobs: int = 1) -> dict:
-    """Train ``make_config(seed)`` for every seed -> ``{"completion_iou": spread, "miou": spread, "runs": [...]}``."""
-    runs = []
-    for seed, r in zip(seeds, run_all([make_config(s) for s in seeds], jobs)):
-        log(
-            f"{label} seed {seed}: IoU {100 * r['completion_iou']:.2f} mIoU {100 * r['miou']:.2f} "
-            f"({r['train_seconds']:.0f} s, {r['params']:,} params)"
-        )
-        runs.append({"seed": seed, **r})
-    return summarize_runs(runs)
-
-
-def cores_per_run(jobs: int) -> float:
-    """CPU cores one training held: all of them alone, one each side by side (``run_all``'s ``jobs``)."""
-    return 1.0 if jobs > 1 else float(os.cpu_count() or 1)
+def cpu_hours(runs: list[dict], jobs: int) -> float:
+    """CPU-hours of training: each run's seconds times the cores it held (its ``cores``; runs recorded without
+    it held one core each when trained side by side, ``jobs > 1``, else all of them)."""
+    default = 1 if jobs > 1 else os.cpu_count() or 1
+    return sum(r["train_seconds"] * r.get("cores", default) for r in runs) / 3600
 
 
 def summarize_runs(runs: list[dict]) -> dict:

@@ -75,9 +75,7 @@ def main(argv=None) -> dict:
         res = study.summarize_runs(runs)
         rows[row] = {"name": ROW_NAMES[row], "switches": ABLATION_ROWS[row], "params": runs[0]["params"], **res}
     cfg0 = study.study_config(model_preset="synthetic_study_f", steps=args.steps, overrides=args.overrides)
-    cpu_hours = (
-        sum(run["train_seconds"] for r in rows.values() for run in r["runs"]) * study.cores_per_run(args.jobs) / 3600
-    )
+    cpu_hours = study.cpu_hours([run for r in rows.values() for run in r["runs"]], args.jobs)
     fields = {
         "config": cfg0.to_dict(),
         "overrides": args.overrides,
@@ -144,7 +142,7 @@ def claims(rows: dict) -> list[tuple[str, dict]]:
             out.append((STEPS[b], study.difference(rows[a]["miou"], rows[b]["miou"])))
     if "f" in rows:
         for k in keys:
-            if k not in ("f", "a"):
+            if k not in ("f", "a", "e"):  # (e) -> (f) and (a) -> (f) are claims above
                 out.append((f"(f) beats ({k})", study.difference(rows[k]["miou"], rows["f"]["miou"])))
     return out
 
